@@ -1,0 +1,267 @@
+"""The operating point (V_r, I_s) of Sec. "Equilibrium Point Analysis".
+
+Implements the theorem that chooses V_r and I_s:
+
+    min  alpha_V ||V_r - V-bar_r||^2 + alpha_I I_s
+    s.t. P_n 1 I_s - (B R^-1 B^T + Y_L) V_r = I-bar_L + diag(V_r)^-1 P_L   (current balance)
+         V_min <= V_r <= V_max,   I_s_min <= I_s <= I_s_max               (errata item 9)
+
+and then (Lm:equilibrium, Rm:currentsharing) I_tE = P_n 1 I_s,
+I-bar_E = R^-1 B^T V_r (Eq:EqLineCompact), u_S = V_r + R_t P_n 1 I_s (Eq:Rm:SteadyStateControl).
+
+Method.  The balance has N equations in N + 1 unknowns, so its solutions form a
+curve.  It is followed by continuation in the weighted mean voltage
+c = w^T V / w^T 1 (a bordered Newton system that stays regular through the fold
+of V(I_s) that a large CPL causes), scanned over the voltage window; the cost is
+minimised over the feasible part of the curve by a bounded scalar search and the
+balance polished to machine precision.  If no operating point exists, the whole
+load is scaled down by bisection and the error states the largest feasible scale.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import minimize_scalar
+
+from .network import arrays, laplacian
+from .schema import Grid, GridError, connected_components
+
+
+class InfeasibleOperatingPoint(GridError):
+    """No (V_r, I_s) satisfies the balance, the window and the bounds."""
+
+    def __init__(self, msg: str, max_load_scale: float | None = None):
+        super().__init__(msg)
+        self.max_load_scale = max_load_scale
+
+
+@dataclass
+class Loads:
+    """Per-DG ZIP load state: Y [S], I [A], P [W]."""
+
+    Y: np.ndarray
+    I: np.ndarray
+    P: np.ndarray
+
+    @classmethod
+    def nominal(cls, grid: Grid) -> "Loads":
+        a = arrays(grid)
+        return cls(a.Y.copy(), a.I.copy(), a.P.copy())
+
+    def scaled(self, s: float) -> "Loads":
+        return Loads(self.Y * s, self.I * s, self.P * s)
+
+    def current(self, V: np.ndarray) -> np.ndarray:
+        return self.Y * V + self.I + self.P / V
+
+    def copy(self) -> "Loads":
+        return Loads(self.Y.copy(), self.I.copy(), self.P.copy())
+
+
+@dataclass
+class OperatingPoint:
+    V_r: np.ndarray  # [V] reference (= equilibrium) voltages
+    I_s: float  # [A/kW] current-sharing ratio
+    I_t: np.ndarray  # [A] equilibrium converter currents, P_n I_s
+    I_line: np.ndarray  # [A] equilibrium line currents (0 for open lines)
+    u_s: np.ndarray  # [V] steady-state inputs
+    residual: float  # max |current balance| / max(|I_t|), relative
+    sharing_spread: float  # max_i |I_t,i/P_n,i - mean| / mean
+    cost: float
+    active: np.ndarray  # DGs that share current (not tripped)
+    closed: np.ndarray  # lines in service
+    loads: Loads = field(repr=False)
+
+
+def _bordered_newton(Lap, loads: "Loads", w: np.ndarray, c: float, V0: np.ndarray,
+                     Is0: float, tol: float = 1e-14, maxit: int = 50):
+    """Solve the balance with the weighted mean voltage fixed:
+
+        (Lap + Y) V + I + P / V - w I_s = 0,   w^T V / w^T 1 = c
+
+    for (V, I_s).  The bordered Jacobian [[Lap + Y - diag(P/V^2), -w], [w^T, 0]]
+    stays non-singular through the fold of V(I_s) that a large CPL creates, so the
+    curve of operating points is followed by continuation in c.  None on failure.
+    """
+    N = V0.size
+    V, Is = V0.copy(), float(Is0)
+    Ym = Lap + np.diag(loads.Y)
+    sw = w.sum()
+    J = np.zeros((N + 1, N + 1))
+    J[:N, N] = -w
+    J[N, :N] = w / sw
+    for _ in range(maxit):
+        F = np.empty(N + 1)
+        F[:N] = Ym @ V + loads.I + loads.P / V - w * Is
+        F[N] = w @ V / sw - c
+        J[:N, :N] = Ym - np.diag(loads.P / V**2)
+        try:
+            d = np.linalg.solve(J, -F)
+        except np.linalg.LinAlgError:
+            return None
+        if not np.all(np.isfinite(d)):
+            return None
+        step = 1.0
+        while np.any(V + step * d[:N] <= 0.2 * V):  # stay on positive voltages
+            step *= 0.5
+            if step < 1e-4:
+                return None
+        V = V + step * d[:N]
+        Is = Is + step * d[N]
+        if step == 1.0 and np.max(np.abs(d[:N])) <= tol * np.max(np.abs(V)):
+            return V, Is
+    res = np.max(np.abs(Ym @ V + loads.I + loads.P / V - w * Is))
+    return (V, Is) if res <= 1e-11 * max(1.0, np.max(np.abs(w * Is))) else None
+
+
+def _check_connected(grid: Grid, closed: np.ndarray) -> None:
+    edges = [e for e, c in zip(grid.endpoints(), closed) if c]
+    comps = connected_components(grid.N, edges)
+    if len(comps) > 1:
+        parts = "; ".join("{" + ", ".join(grid.dgs[i].name for i in c) + "}" for c in comps)
+        raise GridError(f"grid {grid.name!r}: the closed lines leave islands {parts}; "
+                        "one current-sharing ratio cannot balance separate islands")
+
+
+def operating_point(grid: Grid, loads: Loads | None = None, closed=None, active=None,
+                    alpha_V: float | None = None, alpha_I: float | None = None,
+                    V_bar: np.ndarray | float | None = None,
+                    _search_scale: bool = True) -> OperatingPoint:
+    """(V_r, I_s) of the theorem, with I_tE, line currents and u_S (see module doc).
+
+    loads: the load state (default: the grid's nominal ZIP loads).
+    closed: boolean per line (default all closed).  active: boolean per DG that
+    shares current (default all; a tripped DG has I_t = 0).
+    alpha_V [1/V^2], alpha_I [kW/A]: cost weights; defaults 1/V_ref^2 and
+    1e-3/I_s_max, so that voltage regulation dominates and I_s breaks ties.
+    """
+    a = arrays(grid)
+    N = grid.N
+    loads = Loads.nominal(grid) if loads is None else loads
+    closed = np.ones(grid.L, bool) if closed is None else np.asarray(closed, bool)
+    active = np.ones(N, bool) if active is None else np.asarray(active, bool)
+    if not active.any():
+        raise GridError(f"grid {grid.name!r}: no active DG left to supply the load")
+    for f in ("Y", "I", "P"):
+        v = getattr(loads, f)
+        if np.any(v < 0) or not np.all(np.isfinite(v)):
+            k = int(np.argmax((v < 0) | ~np.isfinite(v)))
+            raise GridError(f"load.{f} of {grid.dgs[k].name!r} = {v[k]!r} must be finite and non-negative")
+    _check_connected(grid, closed)
+    Lap = laplacian(grid, closed)
+    w = a.P_n * active  # sharing weights
+    V_bar = np.full(N, grid.V_ref) if V_bar is None else np.broadcast_to(np.asarray(V_bar, float), (N,)).copy()
+    Is_lo, Is_hi = grid.I_s_min, grid.I_s_upper
+    alpha_V = 1.0 / grid.V_ref**2 if alpha_V is None else alpha_V
+    alpha_I = 1e-3 / Is_hi if alpha_I is None else alpha_I
+
+    def fail(reason: str):
+        scale = _max_load_scale(grid, loads, closed, active, alpha_V, alpha_I, V_bar) if _search_scale else None
+        extra = f"; the largest feasible scale of this load is {scale:.4g}" if scale is not None else ""
+        raise InfeasibleOperatingPoint(f"grid {grid.name!r}: no operating point: {reason}{extra}", scale)
+
+    # Follow the curve of balanced points by continuation in the weighted mean
+    # voltage c, from the no-load point c = V_bar-mean, over the window.
+    sw = w.sum()
+    c0 = float(w @ V_bar / sw)
+    span = grid.V_max - grid.V_min
+    n_scan = 48
+    pts: dict[float, tuple[np.ndarray, float] | None] = {}
+
+    def solve_at(c: float, start):
+        if c not in pts:
+            pts[c] = _bordered_newton(Lap, loads, w, c, start[0], start[1])
+        return pts[c]
+
+    # start from the zero-load solution V = c0 1 (exact for zero load) with a homotopy in the load
+    sol = (np.full(N, c0), 0.0)
+    for lam in (0.25, 0.5, 0.75, 1.0):
+        part = Loads(loads.Y * lam, loads.I * lam, loads.P * lam)
+        sol = _bordered_newton(Lap, part, w, c0, sol[0], sol[1]) if sol is not None else None
+    if sol is None:
+        fail(f"the current balance has no solution with mean voltage {c0:.4g} V "
+             "(the constant-power load is beyond the grid's nose point)")
+    pts[c0] = sol
+    grid_c = np.linspace(grid.V_min, grid.V_max, n_scan + 1)
+    for direction in (1, -1):  # continuation up and down from c0
+        cur = sol
+        for c in (grid_c[grid_c > c0] if direction > 0 else grid_c[grid_c < c0][::-1]):
+            nxt = solve_at(float(c), cur)
+            if nxt is None:
+                break
+            cur = nxt
+
+    def viol(p) -> float:
+        """Largest violation of window and I_s bounds (<= 0 when feasible)."""
+        V, Is = p
+        return max(float(np.max(grid.V_min - V)), float(np.max(V - grid.V_max)),
+                   Is_lo - Is, Is - Is_hi)
+
+    def cost_of(p) -> float:
+        V, Is = p
+        return alpha_V * float(np.sum((V - V_bar) ** 2)) + alpha_I * Is
+
+    cs = sorted(c for c, p in pts.items() if p is not None)
+    feas = [c for c in cs if viol(pts[c]) <= 0]
+    if not feas:
+        best = min((viol(pts[c]), c) for c in cs)
+        V, Is = pts[best[1]]
+        fail(f"no balanced point meets the window [{grid.V_min:.4g}, {grid.V_max:.4g}] V and "
+             f"I_s in [{Is_lo:.4g}, {Is_hi:.4g}] A/kW; the closest has V = {np.min(V):.4g}..{np.max(V):.4g} V, "
+             f"I_s = {Is:.4g} A/kW")
+    # refine: bounded scalar minimisation of the cost around the best feasible scan point,
+    # keeping feasibility (infeasible points cost +inf)
+    cbest = min(feas, key=lambda c: cost_of(pts[c]))
+    k = cs.index(cbest)
+    a_, b_ = cs[max(k - 1, 0)], cs[min(k + 1, len(cs) - 1)]
+
+    def f(c: float) -> float:
+        near = min(cs, key=lambda q: abs(q - c))
+        p = _bordered_newton(Lap, loads, w, c, pts[near][0], pts[near][1])
+        if p is None:
+            return 1e30
+        v = viol(p)  # finite penalty keeps the scalar search well defined
+        return cost_of(p) + (1e6 * (1.0 + v) if v > 0 else 0.0)
+
+    if b_ > a_:
+        res = minimize_scalar(f, bounds=(a_, b_), method="bounded",
+                              options={"xatol": 1e-10 * span})
+        c_opt = float(res.x) if res.fun < cost_of(pts[cbest]) else cbest
+    else:
+        c_opt = cbest
+    near = min(cs, key=lambda q: abs(q - c_opt))
+    p = _bordered_newton(Lap, loads, w, c_opt, pts[near][0], pts[near][1], tol=1e-15)
+    V, Is = p if p is not None else pts[cbest]
+    I_t = w * Is
+    bal = I_t - (Lap + np.diag(loads.Y)) @ V - loads.I - loads.P / V
+    scale = max(1e-12, float(np.max(np.abs(I_t))), float(np.max(np.abs(loads.current(V)))))
+    B = a.B
+    I_line = (closed / a.R) * (B.T @ V)  # Eq:EqLineCompact
+    u_s = V + a.R_t * I_t  # Eq:Rm:SteadyStateControl
+    share = I_t[active] / a.P_n[active]
+    spread = float(np.max(np.abs(share - share.mean())) / share.mean()) if share.mean() > 0 else 0.0
+    return OperatingPoint(V_r=V, I_s=float(Is), I_t=I_t, I_line=I_line, u_s=u_s,
+                          residual=float(np.max(np.abs(bal)) / scale), sharing_spread=spread,
+                          cost=cost_of((V, Is)), active=active, closed=closed, loads=loads)
+
+
+def _max_load_scale(grid, loads, closed, active, alpha_V, alpha_I, V_bar, it=40) -> float | None:
+    """Largest s in [0, 1] such that s * loads has an operating point (bisection)."""
+    def ok(s):
+        try:
+            operating_point(grid, loads.scaled(s), closed, active, alpha_V, alpha_I, V_bar,
+                            _search_scale=False)
+            return True
+        except GridError:
+            return False
+
+    if not ok(1e-6):
+        return 0.0
+    lo, hi = 1e-6, 1.0
+    for _ in range(it):
+        m = 0.5 * (lo + hi)
+        lo, hi = (m, hi) if ok(m) else (lo, m)
+    return lo
