@@ -149,7 +149,7 @@ def operating_point(grid: Grid, loads: Loads | None = None, closed=None, active=
         v = getattr(loads, f)
         if np.any(v < 0) or not np.all(np.isfinite(v)):
             k = int(np.argmax((v < 0) | ~np.isfinite(v)))
-            raise GridError(f"load.{f} of {grid.dgs[k].name!r} = {v[k]!r} must be finite and non-negative")
+            raise GridError(f"load.{f} of {grid.dgs[k].name!r} = {float(v[k])!r} must be finite and non-negative")
     _check_connected(grid, closed)
     Lap = laplacian(grid, closed)
     w = a.P_n * active  # sharing weights

@@ -1,0 +1,125 @@
+"""The operating point of Sec. "Equilibrium Point Analysis": identities and failures."""
+
+import numpy as np
+import pytest
+
+from dcmg_model import scenarios
+from dcmg_model.equilibrium import InfeasibleOperatingPoint, Loads, operating_point
+from dcmg_model.network import arrays, incidence, laplacian
+from dcmg_model.schema import GridError
+
+
+@pytest.fixture(scope="module")
+def paper_op():
+    g = scenarios.paper_grid()
+    return g, operating_point(g)
+
+
+def test_paper_operating_point_acceptance(paper_op):
+    g, op = paper_op
+    assert op.residual <= 1e-9  # current-balance residual, relative
+    assert op.sharing_spread <= 1e-9  # designed sharing spread
+    assert np.all(op.V_r >= g.V_min) and np.all(op.V_r <= g.V_max)
+    # the nominal benchmark load needs ~ 18 A/kW (errata item 9: far above the printed bound 1)
+    assert 15.0 < op.I_s < 21.0
+
+
+def test_kcl_at_every_node(paper_op):
+    """KCL at each PCC: converter current = load current + current into the lines."""
+    g, op = paper_op
+    a = arrays(g)
+    I_load = op.loads.current(op.V_r)
+    I_net = a.B @ op.I_line  # Eq:DGCurrentNetOut
+    np.testing.assert_allclose(op.I_t, I_load + I_net, rtol=0, atol=1e-11 * np.max(op.I_t))
+    # and each line obeys Ohm's law at equilibrium: R_l I_l = V_from - V_to
+    np.testing.assert_allclose(a.R * op.I_line, a.B.T @ op.V_r, atol=1e-12)
+
+
+def test_power_balance(paper_op):
+    """Converter output power = load power + losses in R_t and in the lines."""
+    g, op = paper_op
+    a = arrays(g)
+    p_conv = np.sum(op.u_s * op.I_t)
+    p_load = np.sum(op.V_r * op.loads.current(op.V_r))
+    p_loss = np.sum(a.R_t * op.I_t**2) + np.sum(a.R * op.I_line**2)
+    assert p_conv == pytest.approx(p_load + p_loss, rel=1e-12)
+
+
+def test_steady_state_input_formula(paper_op):
+    g, op = paper_op
+    a = arrays(g)
+    # Eq:Rm:SteadyStateControl and Lm:equilibrium's u_E agree
+    u_E = (np.eye(g.N) + np.diag(a.R_t) @ (laplacian(g) + np.diag(a.Y))) @ op.V_r + a.R_t * (a.I + a.P / op.V_r)
+    np.testing.assert_allclose(op.u_s, u_E, rtol=1e-12)
+    np.testing.assert_allclose(op.u_s, op.V_r + a.R_t * a.P_n * op.I_s, rtol=1e-14)
+
+
+@pytest.mark.parametrize("N,seed", [(4, 1), (6, 2), (8, 3), (10, 4), (16, 5), (32, 6)])
+def test_uniqueness_remark_on_random_grids(N, seed):
+    """Remark after Lm:equilibrium: connected graph -> rank B = N - 1 and
+    B R^-1 B^T + Y_L is positive definite, so V_r maps one-to-one to the equilibrium."""
+    g = scenarios.random_grid(N, seed)
+    a = arrays(g)
+    B = incidence(g)
+    assert np.linalg.matrix_rank(B) == N - 1
+    M = laplacian(g) + np.diag(a.Y)
+    assert np.min(np.linalg.eigvalsh(M)) > 0
+    op = operating_point(g)
+    assert op.residual <= 1e-9 and op.sharing_spread <= 1e-12
+    # one-to-one: the equilibrium currents determined by V_r alone
+    I_tE = M @ op.V_r + a.I + a.P / op.V_r
+    np.testing.assert_allclose(I_tE, op.I_t, rtol=1e-9)
+    # and no other V_r near it gives the same I_tE: the map V -> M V + P/V has a regular Jacobian
+    J = M - np.diag(a.P / op.V_r**2)
+    assert np.linalg.cond(J) < 1e8
+
+
+def test_window_and_bounds_respected_under_heavy_cpl():
+    g = scenarios.paper_grid()
+    loads = Loads.nominal(g)
+    loads.P = loads.P * 10  # CPL-dominated: 1 kW per DG
+    op = operating_point(g, loads)
+    assert op.residual <= 1e-9
+    assert g.I_s_min <= op.I_s <= g.I_s_upper
+    assert np.all(op.V_r >= g.V_min - 1e-12) and np.all(op.V_r <= g.V_max + 1e-12)
+
+
+def test_infeasible_cpl_reports_largest_scale():
+    g = scenarios.paper_grid()
+    loads = Loads.nominal(g)
+    loads.P = loads.P * 30
+    with pytest.raises(InfeasibleOperatingPoint) as e:
+        operating_point(g, loads)
+    s = e.value.max_load_scale
+    assert s is not None and 0 < s < 1
+    assert f"{s:.4g}" in str(e.value) and "largest feasible scale" in str(e.value)
+    # the reported scale is feasible, and slightly more is not
+    operating_point(g, loads.scaled(s))
+    with pytest.raises(InfeasibleOperatingPoint):
+        operating_point(g, loads.scaled(min(1.0, s * 1.01)), _search_scale=False)
+
+
+def test_open_line_islanding_is_a_clear_error():
+    g = scenarios.paper_grid()
+    closed = np.array([False, True, True, True])  # L1 open: DG1 islanded
+    with pytest.raises(GridError, match=r"islands \{DG1\}"):
+        operating_point(g, closed=closed)
+    # opening a line inside the loop keeps the grid connected and feasible
+    op = operating_point(g, closed=np.array([True, True, False, True]))
+    assert op.I_line[2] == 0 and op.residual <= 1e-9
+
+
+def test_tripped_dg_carries_no_current():
+    g = scenarios.paper_grid()
+    op = operating_point(g, active=np.array([True, True, False, True]))
+    assert op.I_t[2] == 0 and op.residual <= 1e-9 and op.sharing_spread <= 1e-12
+    with pytest.raises(GridError, match="no active DG"):
+        operating_point(g, active=np.zeros(4, bool))
+
+
+def test_negative_load_state_rejected():
+    g = scenarios.paper_grid()
+    loads = Loads.nominal(g)
+    loads.I[1] = -2.0
+    with pytest.raises(GridError, match=r"load.I of 'DG2' = -2.0"):
+        operating_point(g, loads)
