@@ -1,0 +1,484 @@
+"""Offline simulation of a scenario under a controller law.
+
+Continuous mode (``control_period=None``): the closed loop of :mod:`dcmg_model.model`
+is integrated segment by segment between events by a stiff solver (scipy LSODA by
+default, or BDF / Radau) with the analytic Jacobian.  Tolerances: rtol = 1e-6 and
+absolute tolerances of 1e-5 V on V, 1e-5 A on I_t and I_l, 1e-8 V s on v.
+
+Sample-and-hold mode (``control_period=h``): at every sample t_k = k h the
+:class:`DiscreteController` reads V(t_k), I_t(t_k), outputs u_k (held over
+[t_k, t_k + h)) and advances its integrator by forward Euler,
+v_{k+1} = v_k + h dv(V_k, I_t_k, v_k).  The plant between samples is propagated
+by an exponential integrator: its linear part (with the CPL linearised at the
+voltages of the segment's start) exactly via expm, the remaining CPL nonlinearity
+by ETD2RK (Cox-Matthews), second order in the step.  Measured against Radau
+(rtol 1e-13) on the paper grid with the CPL 8 V away from its linearisation
+point, one 1 ms period errs by 8e-4 V (2e-4 V with ``zoh_substeps=2``); near the
+linearisation point the error is far smaller (tests/model/test_simulate.py).  In
+this mode events take effect at the first sample instant at or after their time.
+
+The run starts from the closed-loop steady state of the t = 0 load state
+(:func:`dcmg_model.model.steady_state`).  ``redesign(grid, plant_state)`` (returns an
+OperatingPoint or None) is called for the initial state and after every event
+to re-choose V_r, u_s, I_t_ref of a law that has ``set_operating_point``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from scipy.integrate import solve_ivp
+from scipy.linalg import expm
+
+from .model import (CPL_V_MIN, ClosedLoop, PlantState, StateIndex, _cpl, apply_event, held_mask,
+                    steady_state)
+from .network import arrays as grid_arrays
+from .schema import Grid, GridError, Scenario
+
+OUTPUT_DT = 1e-3  # [s] default sample interval of the trace in continuous mode
+
+
+@dataclass
+class SimResult:
+    """A simulated run.
+
+    t (T,) [s]; x (T, 3N+L) closed-loop states [V, I_t, v, I_l]; u (T, N) [V] the
+    applied converter voltage V_t = clip(u, 0, V_dc); events: list of dicts
+    {t, kind, description}; stages: list of dicts {t0, t1, V_r (N), label} (the
+    reference in force between events); meta: run information.
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    events: list
+    grid: Grid
+    meta: dict
+    stages: list = field(default_factory=list)
+
+    @property
+    def idx(self) -> StateIndex:
+        return StateIndex(self.grid.N, self.grid.L)
+
+    @property
+    def V(self) -> np.ndarray:
+        return self.x[:, self.idx.V]
+
+    @property
+    def I_t(self) -> np.ndarray:
+        return self.x[:, self.idx.I_t]
+
+    @property
+    def v(self) -> np.ndarray:
+        return self.x[:, self.idx.v]
+
+    @property
+    def I_l(self) -> np.ndarray:
+        return self.x[:, self.idx.I_l]
+
+
+# ---------------------------------------------------------------- discrete controller
+class DiscreteController:
+    """The sampled controller: u_k = law.u(V_k, I_t_k, v_k); v_{k+1} = v_k + h dv_k.
+
+    Vectorised (``index=None``): ``step(V, I_t)`` with length-N arrays -> u (N,).
+    One DG (``index=i``): ``step(V_i, I_ti, shares)`` -> u_i, where shares is a
+    length-N array of the received I_tj/P_nj (entries of DGs it does not listen to
+    are not read).  Offline ZOH simulation and the services use this same class.
+    """
+
+    def __init__(self, law, period: float, index: int | None = None, v0=None):
+        if not (period > 0 and math.isfinite(period)):
+            raise GridError(f"control period = {period!r} s must be positive")
+        self.law = law
+        self.h = float(period)
+        self.index = index
+        N = law.N
+        if index is None:
+            self.v = np.zeros(N) if v0 is None else np.array(v0, float).reshape(N)
+        else:
+            if not 0 <= index < N:
+                raise GridError(f"DiscreteController: index {index} out of range 0..{N - 1}")
+            self.v = 0.0 if v0 is None else float(v0)
+
+    def step(self, V, I_t, shares=None):
+        if self.index is None:
+            V = np.asarray(V, float)
+            I_t = np.asarray(I_t, float)
+            u = self.law.u(V, I_t, self.v)
+            self.v = self.v + self.h * self.law.dv(V, I_t, self.v)
+            return u
+        i = self.index
+        if shares is None:
+            shares = np.full(self.law.N, np.nan)
+        u = self.law.u_local(i, float(V), float(I_t), self.v, shares)
+        self.v = self.v + self.h * self.law.dv_local(i, float(V), float(I_t), self.v, shares)
+        return u
+
+
+# ---------------------------------------------------------------- ZOH plant propagator
+class ZOHPlant:
+    """Propagates x_p = [V, I_t, I_l] over one period h with the input u held.
+
+    dx/dt = A x + Bu sat(u) + b + r(V), with the CPL linearised at V0 inside A and
+    r(V) = -(P/V - P/V0 + P (V - V0)/V0^2)/C_t the remainder; ETD2RK on r.
+    """
+
+    def __init__(self, arrays, state: PlantState, h: float, V0: np.ndarray, substeps: int = 1):
+        a = arrays
+        self.substeps = int(substeps)
+        if self.substeps < 1:
+            raise GridError(f"zoh_substeps = {substeps!r} must be a positive integer")
+        h = h / self.substeps
+        N, L = a.N, a.n_lines
+        self.a, self.N, self.L, self.h = a, N, L, h
+        n = 2 * N + L
+        on = (~state.tripped).astype(float)
+        cl = state.closed.astype(float)
+        Bc = a.B * cl
+        ld = state.loads
+        self.P, self.invC = ld.P, 1.0 / a.C_t
+        self.V0 = np.maximum(np.asarray(V0, float), CPL_V_MIN)
+        A = np.zeros((n, n))
+        g0 = -self.P / self.V0**2  # d(P/V)/dV at V0
+        A[:N, :N] = np.diag(-(ld.Y + g0) * self.invC)
+        A[:N, N:2 * N] = np.diag(self.invC)
+        A[:N, 2 * N:] = -Bc * self.invC[:, None]
+        A[N:2 * N, :N] = np.diag(-on / a.L_t)
+        A[N:2 * N, N:2 * N] = np.diag(-a.R_t * on / a.L_t)
+        A[2 * N:, :N] = Bc.T * (cl / a.L)[:, None]
+        A[2 * N:, 2 * N:] = np.diag(-a.R * cl / a.L)
+        self.b = np.zeros(n)
+        self.b[:N] = -(ld.I + 2 * self.P / self.V0) * self.invC  # constant of the linearised CPL
+        self.gu = on / a.L_t
+        self.g0 = g0
+        # [E, phi1, phi2] from one expm of the 3n augmented matrix
+        M = np.zeros((3 * n, 3 * n))
+        M[:n, :n] = A * h
+        M[:n, n:2 * n] = np.eye(n)
+        M[n:2 * n, 2 * n:] = np.eye(n)
+        EM = expm(M)
+        self.E = EM[:n, :n]
+        self.F1 = h * EM[:n, n:2 * n]
+        self.F2 = h * EM[:n, 2 * n:]
+        self.F1V = np.ascontiguousarray(self.F1[:, :N])
+        self.F2V = np.ascontiguousarray(self.F2[:, :N])
+        self.F1I = np.ascontiguousarray(self.F1[:, N:2 * N])
+        self.F1b = self.F1 @ self.b
+
+    def _r(self, V):
+        cur = self.P / V if V.min() >= 1.0 else _cpl(self.P, V)[0]
+        # -(P/V)/C minus its linearisation (-(2P/V0 - P V/V0^2))/C
+        return -(cur - 2 * self.P / self.V0 - self.g0 * V) * self.invC
+
+    def step(self, xp: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """x_p after one control period with u held (V_t = clip(u, 0, V_dc))."""
+        N = self.N
+        V_t = np.minimum(np.maximum(u, 0.0), self.a.V_dc)
+        c = self.F1b + self.F1I @ (V_t * self.gu)
+        for _ in range(self.substeps):
+            r0 = self._r(xp[:N])
+            xa = self.E @ xp + c + self.F1V @ r0
+            r1 = self._r(xa[:N])
+            xp = xa + self.F2V @ (r1 - r0)
+        return xp
+
+
+# ---------------------------------------------------------------- the run
+def _event_groups(scenario: Scenario):
+    evs = sorted([e for e in scenario.events if e.t > 0], key=lambda e: e.t)
+    groups: list[tuple[float, list]] = []
+    for e in evs:
+        if groups and abs(groups[-1][0] - e.t) <= 1e-12:
+            groups[-1][1].append(e)
+        else:
+            groups.append((float(e.t), [e]))
+    return groups
+
+
+def _kind(ev) -> str:
+    return {"LoadEvent": "load", "LineEvent": "line", "DGTripEvent": "dg_trip"}.get(
+        type(ev).__name__, type(ev).__name__)
+
+
+def _describe(grid: Grid, e) -> str:
+    return apply_event(grid, PlantState.nominal(grid), e)
+
+
+ATOL = {"V": 1e-5, "I_t": 1e-5, "v": 1e-8, "I_l": 1e-5}  # [V], [A], [V s], [A]
+
+
+def simulate(scenario: Scenario, law, *, control_period: float | None = None,
+             redesign: Callable | None = None, progress: Callable | None = None,
+             method: str = "LSODA", rtol: float = 1e-6, output_dt: float | None = None,
+             x0: np.ndarray | None = None, zoh_substeps: int = 1) -> SimResult:
+    """Simulate `scenario` under `law` (see module doc).
+
+    progress(t, duration) is called as the run advances (about every 5 % of it).
+    output_dt: trace sample interval in continuous mode [s] (default 1 ms); in
+    ZOH mode the trace is sampled at every control instant.  zoh_substeps: ETD2RK
+    steps per control period for the plant (ZOH mode).
+    """
+    grid = scenario.grid
+    a = grid_arrays(grid)
+    N, L = grid.N, grid.L
+    idx = StateIndex(N, L)
+    if redesign is not None and not hasattr(law, "set_operating_point"):
+        raise GridError(f"redesign given but the {getattr(law, 'name', type(law).__name__)} law "
+                        "has no operating point to re-choose")
+    if control_period is not None and not (control_period > 0 and math.isfinite(control_period)):
+        raise GridError(f"control_period = {control_period!r} s must be positive")
+    wall0 = time.perf_counter()
+    T = float(scenario.duration)
+    state = PlantState.initial(scenario)
+    events_log: list[dict] = [{"t": 0.0, "kind": _kind(e), "description": _describe(grid, e)}
+                              for e in scenario.events if e.t == 0]
+    prog = _Progress(progress, T)
+
+    def do_redesign(t: float):
+        if redesign is None:
+            return
+        try:
+            op = redesign(grid, state)
+        except GridError as err:
+            events_log.append({"t": t, "kind": "redesign_failed", "description": str(err)})
+            return
+        if op is not None:
+            law.set_operating_point(op)
+            events_log.append({"t": t, "kind": "redesign",
+                               "description": f"V_r mean {np.mean(op.V_r):.4f} V, I_s {op.I_s:.4f} A/kW"})
+
+    if hasattr(law, "set_active"):
+        law.set_active(state.active)
+    do_redesign(0.0)
+    x = steady_state(grid, state, law) if x0 is None else np.array(x0, float)
+    groups = _event_groups(scenario)
+    bounds = [0.0] + [g[0] for g in groups] + [T]
+    stages, ts, xs, us = [], [], [], []
+    counters = {"n_rhs": 0, "n_jac": 0, "n_steps": 0}
+    ctrl = None
+    if control_period is not None:
+        h = float(control_period)
+        ctrl = DiscreteController(law, h, v0=x[idx.v])
+        n_steps = int(round(T / h))
+        step_of = [min(n_steps, int(math.ceil(b / h - 1e-9))) for b in bounds]
+        step_of[-1] = n_steps
+    else:
+        dt = float(output_dt or OUTPUT_DT)
+        t_grid = np.arange(0, int(math.floor(T / dt + 1e-9)) + 1) * dt
+        if T - t_grid[-1] > 1e-9:
+            t_grid = np.append(t_grid, T)
+    for k in range(len(bounds) - 1):
+        t0, t1 = bounds[k], bounds[k + 1]
+        last = k == len(bounds) - 2
+        if k > 0:
+            for e in groups[k - 1][1]:
+                events_log.append({"t": t0, "kind": _kind(e), "description": apply_event(grid, state, e)})
+            x[idx.I_t] = np.where(state.tripped, 0.0, x[idx.I_t])  # breaker opens: current forced to 0
+            x[idx.I_l] = np.where(state.closed, x[idx.I_l], 0.0)
+            if hasattr(law, "set_active"):
+                law.set_active(state.active)
+            do_redesign(t0)
+        stages.append({"t0": t0, "t1": t1, "V_r": np.array(law.V_r, float).tolist(),
+                       "active": state.active.tolist(), "closed": state.closed.tolist(),
+                       "label": "initial" if k == 0 else "; ".join(_describe(grid, e) for e in groups[k - 1][1])})
+        if ctrl is None:
+            sel = (t_grid >= t0 - 1e-12) & ((t_grid < t1 - 1e-12) | (last & (t_grid <= t1 + 1e-12)))
+            x, xx = _run_continuous(a, state, law, x, t0, t1, t_grid[sel], method, rtol, prog, counters)
+            tt = t_grid[sel]
+            uu = law.u(xx[:, idx.V], xx[:, idx.I_t], xx[:, idx.v])
+        else:
+            s0, s1 = step_of[k], step_of[k + 1]
+            x, tt, xx, uu = _run_zoh(a, state, law, ctrl, x, s0, s1, h, last, prog, idx, counters,
+                                     zoh_substeps)
+        ts.append(tt)
+        xs.append(xx)
+        us.append(uu)
+    prog(T, force=True)
+    wall = time.perf_counter() - wall0
+    t_all = np.concatenate(ts)
+    x_all = np.vstack(xs)
+    u_all = np.minimum(np.maximum(np.vstack(us), 0.0), a.V_dc)
+    meta = {
+        "scenario": scenario.name, "controller": getattr(law, "name", type(law).__name__),
+        "law": law.describe() if hasattr(law, "describe") else {},
+        "mode": "continuous" if ctrl is None else "zoh", "control_period": control_period,
+        "method": method if ctrl is None else "ZOH + ETD2RK (expm)",
+        "rtol": rtol if ctrl is None else None, "atol": ATOL if ctrl is None else None,
+        "zoh_substeps": zoh_substeps if ctrl is not None else None,
+        **counters, "wall_time_s": wall, "duration_s": T,
+        "speed_ratio": T / wall if wall > 0 else None, "redesign": redesign is not None,
+    }
+    return SimResult(t=t_all, x=x_all, u=u_all, events=events_log, grid=grid, meta=meta, stages=stages)
+
+
+class _Progress:
+    def __init__(self, cb, T):
+        self.cb, self.T, self.next = cb, T, 0.0
+
+    def __call__(self, t, force=False):
+        if self.cb is not None and (force or t >= self.next):
+            self.cb(min(float(t), self.T), self.T)
+            self.next = float(t) + 0.05 * self.T
+
+
+def _atol_vector(N: int, L: int) -> np.ndarray:
+    return np.concatenate([np.full(N, ATOL["V"]), np.full(N, ATOL["I_t"]),
+                           np.full(N, ATOL["v"]), np.full(L, ATOL["I_l"])])
+
+
+def _run_continuous(a, state, law, x, t0, t1, t_eval, method, rtol, prog, counters):
+    cl = ClosedLoop(a, state, law)
+    N, L = a.N, a.n_lines
+    if prog.cb is not None:
+        f0 = cl.rhs
+
+        def fun(t, y):
+            if t >= prog.next:
+                prog(t)
+            return f0(t, y)
+    else:
+        fun = cl.rhs
+    te = t_eval if (t_eval.size and t_eval[-1] >= t1 - 1e-12) else np.append(t_eval, t1)
+    sol = solve_ivp(fun, (t0, t1), x, method=method, jac=cl.jac, rtol=rtol,
+                    atol=_atol_vector(N, L), t_eval=te)
+    if sol.status != 0:
+        raise GridError(f"integration failed at t = {sol.t[-1]:.6g} s: {sol.message}")
+    counters["n_rhs"] += int(sol.nfev)
+    counters["n_jac"] += int(sol.njev)
+    y = sol.y.T.copy()
+    held = held_mask(state)
+    y[:, held] = x[held]  # held states (tripped I_t and v, open-line I_l) stay exactly at their values
+    return y[-1].copy(), y[:t_eval.size]
+
+
+def _run_zoh(a, state, law, ctrl, x, s0, s1, h, last, prog, idx, counters, substeps=1):
+    N = a.N
+    n_out = s1 - s0 + (1 if last else 0)
+    tt = (s0 + np.arange(n_out)) * h
+    xx = np.empty((n_out, x.size))
+    uu = np.empty((n_out, N))
+    if n_out == 0:
+        return x, tt, xx, uu
+    plant = ZOHPlant(a, state, h, x[idx.V], substeps)
+    xp = idx.plant(x)
+    V_sl, I_sl = slice(0, N), slice(N, 2 * N)
+    nsteps = s1 - s0
+    for j in range(nsteps):
+        V, I_t = xp[V_sl], xp[I_sl]
+        xx[j, :2 * N] = xp[:2 * N]
+        xx[j, idx.v] = ctrl.v
+        xx[j, idx.I_l] = xp[2 * N:]
+        u = ctrl.step(V, I_t)
+        uu[j] = u
+        xp = plant.step(xp, u)
+        if (j & 255) == 0:
+            prog(tt[j])
+    counters["n_steps"] += nsteps
+    x_end = np.concatenate([xp[:2 * N], ctrl.v, xp[2 * N:]])
+    if last:
+        xx[-1] = x_end
+        uu[-1] = law.u(x_end[idx.V], x_end[idx.I_t], x_end[idx.v])
+    return x_end, tt, xx, uu
+
+
+# ---------------------------------------------------------------- trace file
+TRACE_FORMAT = "Apache Parquet (pyarrow), one row per sample"
+
+
+def trace_columns(result: SimResult) -> dict[str, np.ndarray]:
+    """Columns of the trace: t [s], V_<dg> [V], I_t_<dg> [A], v_<dg> [V s], I_<line> [A], u_<dg> [V]."""
+    g, idx = result.grid, result.idx
+    cols: dict[str, np.ndarray] = {"t": result.t}
+    for name, sl in (("V", idx.V), ("I_t", idx.I_t), ("v", idx.v)):
+        block = result.x[:, sl]
+        for i, dg in enumerate(g.dgs):
+            cols[f"{name}_{dg.name}"] = block[:, i]
+    for l, ln in enumerate(g.lines):
+        cols[f"I_{ln.name}"] = result.x[:, idx.I_l][:, l]
+    for i, dg in enumerate(g.dgs):
+        cols[f"u_{dg.name}"] = result.u[:, i]
+    stage = np.zeros(result.t.size, np.int32)
+    for k, st in enumerate(result.stages[1:], start=1):
+        stage[result.t >= st["t0"] - 1e-12] = k
+    cols["stage"] = stage
+    return cols
+
+
+def write_trace(result: SimResult, path) -> None:
+    """Write the trace as Parquet; run metadata (meta, events, stages) in the schema metadata."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.table(trace_columns(result))
+    md = {b"dcmg.meta": json.dumps(result.meta, default=_json_default).encode(),
+          b"dcmg.events": json.dumps(result.events, default=_json_default).encode(),
+          b"dcmg.stages": json.dumps(result.stages, default=_json_default).encode(),
+          b"dcmg.format": b"dcmg.trace/1"}
+    table = table.replace_schema_metadata({**(table.schema.metadata or {}), **md})
+    pq.write_table(table, str(path), compression="zstd")
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def metrics(result: SimResult) -> dict:
+    """Per-stage metrics (see :mod:`dcmg_model.metrics`)."""
+    from .metrics import metrics as _m
+    return _m(result)
+
+
+# ---------------------------------------------------------------- droop tuning
+def droop_cost(result) -> tuple[float, bool]:
+    """(J, feasible) of a droop run:
+        J = mean_t max_i |V_i - V_ref| / V_ref  +  mean_t max_i |I_ti/P_ni - mean_j I_tj/P_nj| / I_s,nom
+    (I_s,nom = :func:`nominal_sharing_ratio`: the sharing error relative to the rated
+    sharing ratio, which stays well defined when a transient takes the mean current
+    through zero); feasible iff every stage ends with all voltages inside [V_min, V_max]."""
+    from .model import nominal_sharing_ratio
+    g = result.grid
+    P_n = np.array([d.P_n for d in g.dgs])
+    T = result.t[-1] - result.t[0]
+    dv = np.abs(result.V - g.V_ref).max(axis=1) / g.V_ref
+    r = result.I_t / P_n
+    sp = np.abs(r - r.mean(axis=1, keepdims=True)).max(axis=1) / nominal_sharing_ratio(g)
+    J = float((np.trapezoid(dv, result.t) + np.trapezoid(sp, result.t)) / T)
+    ends = [np.searchsorted(result.t, st["t1"] - 1e-12) - 1 for st in result.stages]
+    Vend = result.V[np.clip(ends, 0, result.t.size - 1)]
+    feasible = bool(np.all(Vend >= g.V_min) and np.all(Vend <= g.V_max))
+    return J, feasible
+
+
+def tune_droop(scenario: Scenario | None = None, K0=None, bounds=(0.02, 1.0), xatol: float = 0.01):
+    """1-D search of the droop fraction rho (m = rho (V_ref - V_min) / I_s,nominal) that
+    minimises :func:`droop_cost` on `scenario` (default: the paper's) with inner gains K0
+    (default :func:`local_pi_gains`).  Infeasible rho cost J + 1.  Returns
+    {"rho", "m", "cost", "evaluations": [(rho, J, feasible)]}."""
+    from scipy.optimize import minimize_scalar
+
+    from .model import DroopLaw, droop_slope
+    from .scenarios import paper
+
+    sc = paper() if scenario is None else scenario
+    g = sc.grid
+    evals = []
+
+    def f(rho):
+        r = simulate(sc, DroopLaw(g, K0=K0, m=droop_slope(g, rho)))
+        J, ok = droop_cost(r)
+        evals.append((float(rho), J, ok))
+        return J if ok else J + 1.0
+
+    res = minimize_scalar(f, bounds=bounds, method="bounded", options={"xatol": xatol})
+    rho = float(res.x)
+    return {"rho": rho, "m": droop_slope(g, rho), "cost": float(res.fun), "evaluations": evals}

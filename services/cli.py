@@ -1,0 +1,233 @@
+"""The ``dcmg`` command line (console script ``dcmg = services.cli:main``).
+
+Subcommands are registered with :func:`subcommand`; adding one is one decorated
+function that takes the parsed ``argparse.Namespace`` and returns an exit code::
+
+    @subcommand("design", "co-design controller and communication topology",
+                arg("--scenario", default="paper"), arg("--out", default="out"))
+    def design(ns) -> int:
+        ...
+        return 0
+
+Bad input (unknown scenario, bad TOML, a wrong unit, a missing file, ...) raises
+GridError / CliError / OSError inside a subcommand; :func:`main` turns it into one
+line ``dcmg <cmd>: error: ...`` on stderr and exit code 2, never a traceback.
+Heavy imports happen inside the subcommand functions so ``dcmg --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit code 2."""
+
+
+@dataclass
+class Subcommand:
+    name: str
+    help: str
+    args: list = field(default_factory=list)
+    func: Callable | None = None
+
+
+SUBCOMMANDS: dict[str, Subcommand] = {}
+
+
+def arg(*flags, **kw):
+    """An argument of a subcommand (the arguments of ``ArgumentParser.add_argument``)."""
+    return (flags, kw)
+
+
+def subcommand(name: str, help: str, *args):
+    """Register ``func(ns) -> int`` as ``dcmg <name>`` with the given :func:`arg` arguments."""
+
+    def deco(func):
+        if name in SUBCOMMANDS:
+            raise RuntimeError(f"subcommand {name!r} registered twice")
+        SUBCOMMANDS[name] = Subcommand(name, help, list(args), func)
+        return func
+
+    return deco
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="dcmg",
+        description="DC microgrid: dissipativity-based control and communication-topology co-design.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for sc in SUBCOMMANDS.values():
+        sp = sub.add_parser(sc.name, help=sc.help, description=sc.help)
+        for flags, kw in sc.args:
+            sp.add_argument(*flags, **kw)
+        sp.set_defaults(_func=sc.func, _name=sc.name)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    ns = parser.parse_args(argv)  # argparse itself exits 2 with a one-line message on bad flags
+    from dcmg_model.schema import GridError
+
+    try:
+        import msgspec
+        decode_errors: tuple = (msgspec.DecodeError, msgspec.ValidationError)
+    except ImportError:  # pragma: no cover
+        decode_errors = ()
+    try:
+        return int(ns._func(ns) or 0)
+    except (CliError, GridError, OSError, *decode_errors) as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        print(f"dcmg {ns._name}: error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"dcmg {ns._name}: interrupted", file=sys.stderr)
+        return 130
+
+
+# ---------------------------------------------------------------- shared helpers
+def load_scenario_arg(name: str, n: int | None = None, seed: int | None = None,
+                      threshold: float | None = None):
+    """--scenario NAME|FILE [--n N --seed S --threshold T] -> Scenario."""
+    from dcmg_model import scenarios
+
+    if name == "random":
+        kw = {"N": 4 if n is None else n, "seed": 0 if seed is None else seed, "threshold": threshold}
+        return scenarios.get("random", **kw)
+    if n is not None or seed is not None or threshold is not None:
+        raise CliError(f"--n/--seed/--threshold apply only to --scenario random, not {name!r}")
+    return scenarios.get(name)
+
+
+def load_design(path: str):
+    """The co-design artifact (design.json, schema dcmg.design/1) via codesign.artifact.load_design."""
+    try:
+        from codesign.artifact import load_design as _load
+    except ImportError:
+        raise CliError(f"--design {path}: reading designs needs codesign.artifact.load_design, "
+                       "which this installation does not have yet") from None
+    p = Path(path)
+    if not p.exists():
+        raise CliError(f"--design {path}: no such file")
+    try:
+        return _load(p)
+    except (ValueError, KeyError, TypeError) as e:
+        raise CliError(f"--design {path}: {e}") from None
+
+
+def law_from_design(design, grid):
+    """A HierarchicalLaw from a design: design.law(grid), or its fields local[i].K0,
+    global.k and equilibrium (V_r, u_s, I_t / I_t_ref)."""
+    import numpy as np
+
+    from dcmg_model.model import HierarchicalLaw
+
+    if hasattr(design, "law"):
+        return design.law(grid)
+    try:
+        K0 = np.array([np.asarray(loc.K0, float).reshape(3) for loc in design.local])
+        k = np.asarray(getattr(design, "global").k, float)
+        eq = design.equilibrium
+        I_ref = getattr(eq, "I_t", None)
+        if I_ref is None:
+            I_ref = getattr(eq, "I_t_ref")
+        return HierarchicalLaw(grid, K0, k, eq.V_r, eq.u_s, I_ref)
+    except AttributeError as e:
+        raise CliError(f"design: missing field ({e})") from None
+
+
+def _progress_printer(label: str):
+    tty = sys.stderr.isatty()
+    last = [-1]
+
+    def cb(t: float, T: float) -> None:
+        pct = int(100 * t / T) if T > 0 else 100
+        if tty:
+            print(f"\r{label}: {pct:3d}% (t = {t:.2f} / {T:g} s)", end="" if pct < 100 else "\n",
+                  file=sys.stderr, flush=True)
+        elif pct // 10 != last[0] // 10 or pct == 100 and last[0] != 100:
+            print(f"{label}: {pct:3d}% (t = {t:.2f} / {T:g} s)", file=sys.stderr, flush=True)
+        last[0] = pct
+
+    return cb
+
+
+# ---------------------------------------------------------------- dcmg simulate
+@subcommand(
+    "simulate", "simulate a scenario offline; writes trace.parquet, metrics.json and figures",
+    arg("--scenario", default="paper", help="built-in name (paper, random) or a scenario TOML file"),
+    arg("--n", type=int, default=None, help="number of DGs (random scenario)"),
+    arg("--seed", type=int, default=None, help="random seed (random scenario)"),
+    arg("--threshold", type=float, default=None, help="line distance threshold (random scenario)"),
+    arg("--controller", choices=["hierarchical", "droop"], default=None,
+        help="control law (default: hierarchical with --design, else droop)"),
+    arg("--design", default=None, help="design.json from `dcmg design` (needed by hierarchical)"),
+    arg("--control-period", type=float, default=None, metavar="SECONDS",
+        help="sample-and-hold controller at this period (default: continuous)"),
+    arg("--no-redesign", action="store_true",
+        help="keep the design's operating point at load events (default: re-choose V_r, u_s at each event)"),
+    arg("--out", default="out/simulate", help="output directory"),
+    arg("--quiet", action="store_true", help="no progress on stderr"),
+)
+def cmd_simulate(ns) -> int:
+    scenario = load_scenario_arg(ns.scenario, ns.n, ns.seed, ns.threshold)
+    controller = ns.controller or ("hierarchical" if ns.design else "droop")
+    if controller == "hierarchical" and not ns.design:
+        raise CliError("--controller hierarchical needs --design FILE (its gains come from the "
+                       "co-design); run `dcmg design` first")
+    if ns.control_period is not None and not ns.control_period > 0:
+        raise CliError(f"--control-period = {ns.control_period} must be positive")
+    from dcmg_model.equilibrium import operating_point
+    from dcmg_model.figures import write_figures
+    from dcmg_model.metrics import metrics
+    from dcmg_model.model import DroopLaw
+    from dcmg_model.simulate import simulate, write_trace
+
+    grid = scenario.grid
+    out = Path(ns.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    def redesign(g, st):
+        return operating_point(g, st.loads, st.closed, ~st.tripped)
+
+    def run(law, name):
+        cb = None if ns.quiet else _progress_printer(f"simulate {scenario.name} ({name})")
+        rd = redesign if (hasattr(law, "set_operating_point") and not ns.no_redesign) else None
+        return simulate(scenario, law, control_period=ns.control_period, redesign=rd, progress=cb)
+
+    runs = {}
+    if ns.design:
+        hier = law_from_design(load_design(ns.design), grid)
+        runs["hierarchical"] = run(hier, "hierarchical")
+        # the baseline gets the same inner-loop gains as the design (a fair comparison)
+        runs["droop"] = run(DroopLaw(grid, K0=hier.K0), "droop")
+    else:
+        runs["droop"] = run(DroopLaw(grid), "droop")
+    main_run = runs[controller]
+    others = {k: v for k, v in runs.items() if k != controller}
+    write_trace(main_run, out / "trace.parquet")
+    m = metrics(main_run)
+    if others:
+        m["comparison"] = {k: metrics(v) for k, v in others.items()}
+    (out / "metrics.json").write_text(json.dumps(m, indent=2))
+    figs = write_figures(main_run, out, compare=others)
+    s = m["summary"]
+    print(f"scenario {scenario.name}: {controller}, {main_run.meta['mode']}, "
+          f"{main_run.meta['duration_s']:g} s simulated in {main_run.meta['wall_time_s']:.2f} s "
+          f"({main_run.meta['speed_ratio']:.0f}x real time)")
+    print(f"max deviation {100 * s['max_dev_rel']:.2f} %, worst end-of-stage error "
+          f"{100 * s['max_end_error_rel']:.3f} %, worst end-of-stage sharing spread "
+          f"{100 * s['max_sharing_spread_end']:.2f} %")
+    print(f"wrote {out / 'trace.parquet'}, {out / 'metrics.json'}, " + ", ".join(str(f) for f in figs))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
