@@ -171,8 +171,9 @@ def _progress_printer(label: str):
     arg("--design", default=None, help="design.json from `dcmg design` (needed by hierarchical)"),
     arg("--control-period", type=float, default=None, metavar="SECONDS",
         help="sample-and-hold controller at this period (default: continuous)"),
-    arg("--no-redesign", action="store_true",
-        help="keep the design's operating point at load events (default: re-choose V_r, u_s at each event)"),
+    arg("--redesign", action="store_true",
+        help="re-choose the operating point (V_r, I_s, u_S) at every event, as the manager does "
+             "(default: keep the design's operating point)"),
     arg("--out", default="out/simulate", help="output directory"),
     arg("--quiet", action="store_true", help="no progress on stderr"),
 )
@@ -199,7 +200,7 @@ def cmd_simulate(ns) -> int:
 
     def run(law, name):
         cb = None if ns.quiet else _progress_printer(f"simulate {scenario.name} ({name})")
-        rd = redesign if (hasattr(law, "set_operating_point") and not ns.no_redesign) else None
+        rd = redesign if (hasattr(law, "set_operating_point") and ns.redesign) else None
         return simulate(scenario, law, control_period=ns.control_period, redesign=rd, progress=cb)
 
     runs = {}
