@@ -68,7 +68,29 @@ def build_parser() -> argparse.ArgumentParser:
         for flags, kw in sc.args:
             sp.add_argument(*flags, **kw)
         sp.set_defaults(_func=sc.func, _name=sc.name)
+    _add_service_parsers(sub)
     return p
+
+
+# The Zenoh services (issue 4): each module's add_parser(subparsers) adds its subcommand
+# and sets _func to its run(ns).  Listed by module; a module that is absent is skipped.
+SERVICE_MODULES = ("services.plant", "services.controller", "services.manager", "services.recorder",
+                   "services.monitor", "services.launcher", "services.router")
+
+
+def _add_service_parsers(sub) -> None:
+    import importlib
+
+    for mod_name in SERVICE_MODULES:
+        try:
+            mod = importlib.import_module(mod_name)
+        except ImportError:
+            continue
+        if not hasattr(mod, "add_parser"):
+            continue
+        sp = mod.add_parser(sub)
+        if sp is not None:
+            sp.set_defaults(_name=sp.prog.split()[-1])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,455 @@
+"""`dcmg up`: start the whole system on one host, run a scenario, stop, write results.
+
+Processes (each its own OS process, `python -m services.<name>`): recorder,
+manager, one controller per DG, plant (and `--monitor`).  The launcher's own
+Zenoh session is a router listening on `--listen` (default tcp/127.0.0.1:7447);
+the children connect to it explicitly (no multicast).  With `--connect` the
+launcher joins an existing router instead and the children connect there.
+
+Sequence: spawn; wait for every liveliness token (alive/<role>[/<i>]); send
+`start`; wait for the plant to finish the scenario; stop the others (SIGTERM, then
+SIGKILL after a grace period); build the trace from the recorder's streams and
+write trace.parquet, metrics.json, figures (as `dcmg simulate`), run.json.
+SIGINT/SIGTERM on the launcher stops every child the same way.  Children also get
+PR_SET_PDEATHSIG so that they die if the launcher is killed outright.  Exit code
+0 when every child ended cleanly, 1 if one failed, 2 on bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import protocol as P
+from .runtime import log, set_pdeathsig
+from .zsession import DEFAULT_ENDPOINT, open_session, router_config
+
+ROLE = "launcher"
+
+
+class Child:
+    def __init__(self, name: str, argv: list[str], log_path: Path, env: dict):
+        self.name = name
+        self.argv = argv
+        self.log_path = log_path
+        self._log = open(log_path, "wb")
+        self.proc = subprocess.Popen(argv, stdout=self._log, stderr=subprocess.STDOUT, env=env,
+                                     preexec_fn=set_pdeathsig, start_new_session=True)
+        self.stopped_by_us = False
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def poll(self):
+        return self.proc.poll()
+
+    def terminate(self):
+        if self.proc.poll() is None:
+            self.stopped_by_us = True
+            try:
+                self.proc.send_signal(signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+
+    def kill(self):
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                self.proc.kill()
+
+    def close(self):
+        try:
+            self._log.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+    def tail(self, n: int = 5) -> str:
+        try:
+            lines = self.log_path.read_text(errors="replace").strip().splitlines()
+            return "\n".join(lines[-n:])
+        except OSError:
+            return ""
+
+
+class Supervisor:
+    """Starts children, stops them all (SIGTERM, grace, SIGKILL), reports failures."""
+
+    def __init__(self, log_dir: Path, env: dict | None = None):
+        self.children: list[Child] = []
+        self.log_dir = log_dir
+        log_dir.mkdir(parents=True, exist_ok=True)
+        self.env = dict(os.environ if env is None else env)
+        self.env.setdefault("PYTHONUNBUFFERED", "1")
+        from .zsession import SMALL_RUNTIME
+
+        self.env.setdefault("ZENOH_RUNTIME", SMALL_RUNTIME)
+
+    def spawn(self, name: str, argv: list[str]) -> Child:
+        c = Child(name, argv, self.log_dir / f"{name.replace('/', '-')}.log", self.env)
+        self.children.append(c)
+        return c
+
+    def failed(self) -> list[Child]:
+        """Children that exited with a non-zero code not caused by our stop."""
+        out = []
+        for c in self.children:
+            rc = c.poll()
+            if rc is not None and rc != 0 and not (c.stopped_by_us and rc in (-signal.SIGTERM, 143)):
+                out.append(c)
+        return out
+
+    def stop_all(self, grace: float = 10.0, order=None) -> None:
+        kids = order or self.children
+        for c in kids:
+            c.terminate()
+        t_end = time.monotonic() + grace
+        for c in kids:
+            try:
+                c.proc.wait(max(0.0, t_end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log(ROLE, f"{c.name} (pid {c.pid}) did not stop in {grace} s: SIGKILL")
+                c.kill()
+                c.proc.wait(5)
+        for c in kids:
+            c.close()
+
+
+def child_argv(module: str, args: list[str]) -> list[str]:
+    return [sys.executable, "-m", f"services.{module}", *args]
+
+
+def run_up(ns) -> int:
+    from dcmg_model.schema import GridError
+
+    from .manager import initial_design
+    from .runtime import scenario_from_args
+
+    sc = scenario_from_args(ns)
+    if ns.record == "essential":
+        from .recorder import ESSENTIAL
+
+        ns.record = ESSENTIAL
+    if ns.duration is not None:
+        if not ns.duration > 0:
+            raise GridError(f"--duration = {ns.duration} must be positive")
+        sc.duration = float(ns.duration)
+    out = Path(ns.out)
+    out.mkdir(parents=True, exist_ok=True)
+    design = initial_design(sc, ns.design)
+    (out / "design.json").write_text(json.dumps(design, indent=2))
+    endpoint = ns.connect or ns.listen
+    scen_args = ["--scenario", ns.scenario]
+    if ns.scenario == "random":
+        scen_args += ["--n", str(ns.n or 4), "--seed", str(ns.seed or 0)]
+    if ns.scenario not in ("paper", "random") and ns.duration is not None:
+        pass  # the plant gets --duration explicitly below
+    common = [*scen_args, "--connect", endpoint]
+    keys = P.Keys(sc.grid.name)
+    N = sc.grid.N
+    stop = threading.Event()
+    got_signal = []
+
+    def on_signal(signum, frame):
+        got_signal.append(signum)
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    sup = Supervisor(out / "logs")
+    alive: set[str] = set()
+    plant_status = {}
+    wall0 = time.perf_counter()
+    rc = 0
+    try:
+        with open_session(router_config(ns.listen, ns.connect)) as s:
+            import zenoh
+
+            def on_alive(sample):
+                k = str(sample.key_expr).split("/alive/", 1)[-1]
+                if sample.kind == zenoh.SampleKind.PUT:
+                    alive.add(k)
+                else:
+                    alive.discard(k)
+
+            def on_plant_status(sample):
+                try:
+                    m = P.decode(sample.payload.to_bytes(), P.Status)
+                    plant_status.update({"text": m.text, "tick": m.tick})
+                except P.ProtocolError:
+                    pass
+
+            lsub = s.liveliness().declare_subscriber(f"{keys.base}/alive/**", on_alive, history=True)
+            ssub = s.declare_subscriber(keys.status("plant"), on_plant_status)
+            mode = ns.mode
+            stats_path = out / "plant_stats.json"
+            names = ["recorder", "manager", *(f"controller/{i}" for i in range(N)), "plant"]
+            if ns.monitor:
+                names.append("monitor")
+            from .zsession import free_port
+
+            eps = {n: f"tcp/127.0.0.1:{free_port()}" for n in names}
+
+            def mesh(name):
+                """This child's own endpoint; it connects to the children before it in `names`
+                (each pair linked once, by the later one: no simultaneous-open race) and
+                waits for links to all the others."""
+                before = names[:names.index(name)]
+                return ["--listen", eps[name], "--mesh", ",".join(eps[n] for n in before),
+                        "--mesh-size", str(len(names) - 1)]
+
+            sup.spawn("recorder", child_argv("recorder", [*common, *mesh("recorder"), "--out", str(out / "raw"),
+                                                          "--streams", ns.record]))
+            margs = [*common, *mesh("manager"), "--design", str(out / "design.json"), "--period", str(ns.period),
+                     "--out", str(out)]
+            if ns.no_redesign:
+                margs.append("--no-redesign")
+            if ns.redesign_initial:
+                margs.append("--redesign-initial")
+            if ns.margin is not None:
+                margs += ["--margin", str(ns.margin)]
+            sup.spawn("manager", child_argv("manager", margs))
+            for i in range(N):
+                sup.spawn(f"controller/{i}", child_argv("controller", [*common, *mesh(f"controller/{i}"), "--dg", str(i),
+                                                                       "--mode", mode]))
+            pargs = [*common, *mesh("plant"), "--mode", mode, "--period", str(ns.period), "--duration",
+                     str(sc.duration), "--stats-out", str(stats_path), "--timeout", str(ns.timeout)]
+            plant = sup.spawn("plant", child_argv("plant", pargs))
+            if ns.monitor:
+                sup.spawn("monitor", child_argv("monitor", [*common, *mesh("monitor")]))
+            expected = {"recorder", "manager", "plant", *(f"controller/{i}" for i in range(N))}
+            t0 = time.monotonic()
+            while not stop.is_set() and not expected <= alive:
+                if sup.failed():
+                    raise RuntimeError("a process failed during start-up")
+                if time.monotonic() - t0 > ns.start_timeout:
+                    for c in sup.children:  # stacks of the missing ones into their logs
+                        if c.name in expected - alive and c.poll() is None:
+                            os.kill(c.pid, signal.SIGUSR1)
+                    time.sleep(0.5)
+                    raise RuntimeError(f"not every process came up within {ns.start_timeout} s; "
+                                       f"missing {sorted(expected - alive)}")
+                time.sleep(0.02)
+            t_up = time.monotonic() - t0
+            if not stop.is_set():
+                log(ROLE, f"all {len(expected)} processes alive after {t_up:.2f} s; starting {mode} run "
+                          f"of {sc.name} ({sc.duration:g} s)")
+            time.sleep(0.1)  # let the last declarations settle
+            t_start = time.monotonic()
+            nxt = 0.0
+            reported: set[str] = set()
+            while not stop.is_set():
+                now = time.monotonic()
+                if plant_status.get("text") in (None, "waiting") and now >= nxt:
+                    s.put(keys.ctl, P.encode(P.Control(P.SCHEMA_VERSION, "start")))
+                    nxt = now + 0.25
+                if plant.poll() is not None:
+                    break
+                bad = sup.failed()
+                if any(not c.name.startswith("controller/") for c in bad):
+                    break  # a controller may die (the manager re-designs); the others may not
+                for c in bad:
+                    if c.name not in reported:
+                        reported.add(c.name)
+                        log(ROLE, f"{c.name} exited with code {c.poll()}; the run goes on")
+                if ns.wall_timeout and now - t_start > ns.wall_timeout:
+                    log(ROLE, f"wall-clock timeout {ns.wall_timeout} s")
+                    rc = 1
+                    break
+                stop.wait(0.02)
+            # stop: recorder last so that it holds every sample
+            s.put(keys.ctl, P.encode(P.Control(P.SCHEMA_VERSION, "stop")))
+            others = [c for c in sup.children if c.name != "recorder"]
+            rec = [c for c in sup.children if c.name == "recorder"]
+            sup.stop_all(grace=10.0, order=others)
+            time.sleep(0.05)
+            sup.stop_all(grace=20.0, order=rec)
+            lsub.undeclare()
+            ssub.undeclare()
+    except RuntimeError as e:
+        log(ROLE, f"error: {e}")
+        rc = 1
+    finally:
+        sup.stop_all(grace=5.0)
+        for sgn, h in old.items():
+            signal.signal(sgn, h)
+    failed = sup.failed()
+    for c in failed:
+        log(ROLE, f"{c.name} failed with exit code {c.poll()}:\n{c.tail()}")
+    if failed:
+        rc = 1
+    wall = time.perf_counter() - wall0
+    run = {"scenario": sc.name, "mode": ns.mode, "duration_s": sc.duration, "wall_s": wall,
+           "signal": got_signal[0] if got_signal else None,
+           "children": {c.name: c.poll() for c in sup.children}}
+    stats_path = out / "plant_stats.json"
+    if stats_path.exists():
+        run["plant"] = json.loads(stats_path.read_text())
+    if (out / "manager.json").exists():
+        run["manager"] = json.loads((out / "manager.json").read_text())
+    streams = out / "raw" / "streams.parquet"
+    if streams.exists() and not got_signal:
+        try:
+            res = build_result(streams, sc, run)
+            from dcmg_model.figures import write_figures
+            from dcmg_model.metrics import metrics
+            from dcmg_model.simulate import write_trace
+
+            write_trace(res, out / "trace.parquet")
+            m = metrics(res)
+            m["services"] = {k: run.get(k) for k in ("plant", "manager")}
+            (out / "metrics.json").write_text(json.dumps(m, indent=2, default=_jd))
+            write_figures(res, out)
+            run["trace_ticks"] = int(res.t.size)
+            print(f"dcmg up {sc.name} ({ns.mode}): {res.t.size} ticks, wall {wall:.1f} s; wrote "
+                  f"{out / 'trace.parquet'}, {out / 'metrics.json'}, figures")
+        except Exception as e:  # noqa: BLE001
+            log(ROLE, f"could not build the trace: {type(e).__name__}: {e}")
+            rc = rc or 1
+    (out / "run.json").write_text(json.dumps(run, indent=2, default=_jd))
+    return rc
+
+
+def _jd(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    if isinstance(o, set):
+        return sorted(o)
+    raise TypeError(type(o).__name__)
+
+
+def build_result(streams_path, scenario, run: dict | None = None):
+    """A dcmg_model SimResult from a recorder's streams: per plant tick, V, I_t, I_l from
+    telemetry and v (integrator), u from the controllers' commands of that tick."""
+    from dcmg_model.model import StateIndex
+    from dcmg_model.network import arrays as grid_arrays
+    from dcmg_model.simulate import SimResult
+
+    from .recorder import load_streams
+
+    grid = scenario.grid
+    N, L = grid.N, grid.L
+    idx = StateIndex(N, L)
+    st = load_streams(streams_path)
+    tel = {m.tick: m for m in st.get("telemetry", []) if not m.final}
+    if not tel:
+        raise RuntimeError(f"{streams_path}: no telemetry recorded")
+    ticks = np.array(sorted(tel))
+    pos = {k: n for n, k in enumerate(ticks)}
+    T = ticks.size
+    x = np.full((T, idx.n), np.nan)
+    u = np.full((T, N), np.nan)
+    t = np.array([tel[k].t for k in ticks])
+    for n, k in enumerate(ticks):
+        m = tel[k]
+        x[n, idx.V] = m.V
+        x[n, idx.I_t] = m.I_t
+        x[n, idx.I_l] = m.I_l
+    # u and v: the commands the plant applied (carried by the next telemetry sample) ...
+    for m in st.get("telemetry", []):
+        n = pos.get(m.cmd_tick)
+        if n is not None and len(m.u) == N:
+            u[n] = m.u
+            x[n, idx.v] = m.xi
+    # ... or, where that is missing, the command stream
+    for c in st.get("cmd", []):
+        n = pos.get(c.tick)
+        if n is not None and 0 <= c.dg < N and np.isnan(u[n, c.dg]):
+            x[n, 2 * N + c.dg] = c.xi
+            u[n, c.dg] = c.u
+    V_dc = grid_arrays(grid).V_dc
+    u = np.minimum(np.maximum(u, 0.0), V_dc)
+    # events and stages; V_r of a stage: the one in force at its end (after any re-design)
+    cfgs = sorted({(c.epoch, c.dg): c for c in st.get("config", [])}.values(),
+                  key=lambda c: (c.activation_tick, c.epoch))
+    def V_r_at(tick):
+        V_r = np.full(N, grid.V_ref)
+        for c in cfgs:
+            if c.activation_tick <= tick:
+                V_r[c.dg] = c.V_r
+        return V_r
+    h = (t[1] - t[0]) if T > 1 else 1e-3
+    events, bounds = [], [(0, "initial", tel[ticks[0]])]
+    for k in ticks:
+        m = tel[k]
+        for d in m.events:
+            events.append({"t": m.t, "kind": "event", "description": d})
+        if m.events and k > ticks[0]:
+            bounds.append((k, "; ".join(m.events), m))
+    stages = []
+    for b, (k, label, m) in enumerate(bounds):
+        k1 = bounds[b + 1][0] if b + 1 < len(bounds) else int(ticks[-1]) + 1
+        stages.append({"t0": float(k * h), "t1": float(min(k1 * h, t[-1])) if b + 1 < len(bounds) else float(t[-1]),
+                       "V_r": V_r_at(k1 - 1).tolist(), "active": [not x for x in m.tripped],
+                       "closed": list(m.closed), "label": label})
+    meta = {"scenario": scenario.name, "controller": "hierarchical (services)",
+            "mode": f"services-{(run or {}).get('mode', '')}", "control_period": float(h),
+            "wall_time_s": (run or {}).get("wall_s"), "duration_s": float(t[-1]),
+            "speed_ratio": (float(t[-1]) / run["wall_s"]) if run and run.get("wall_s") else None,
+            "missing_commands": int(np.isnan(u).sum()), "ticks": int(T)}
+    u = np.nan_to_num(u, nan=0.0)
+    return SimResult(t=t, x=x, u=u, events=events, grid=grid, meta=meta, stages=stages)
+
+
+def _args(p):
+    p.add_argument("--scenario", default="paper", help="built-in name or scenario TOML file")
+    p.add_argument("--n", type=int, default=None, help="number of DGs (random scenario)")
+    p.add_argument("--seed", type=int, default=None, help="seed (random scenario)")
+    p.add_argument("--design", default=None, help="design.json (default: run the co-design)")
+    p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
+    p.add_argument("--duration", type=float, default=None, help="[s] (default: the scenario's)")
+    p.add_argument("--period", type=float, default=1e-3, help="control period [s]")
+    p.add_argument("--out", default="out/up", help="output directory")
+    p.add_argument("--listen", default=DEFAULT_ENDPOINT, metavar="ENDPOINT",
+                   help=f"the launcher's zenoh router endpoint (default {DEFAULT_ENDPOINT})")
+    p.add_argument("--connect", default=None, metavar="ENDPOINT",
+                   help="join an existing zenoh router instead of listening")
+    p.add_argument("--monitor", action="store_true", help="also start `dcmg monitor`")
+    p.add_argument("--record", default="all",
+                   help="recorder streams: 'all' or 'essential' (telemetry, configs, acks, "
+                        "events, status: meas, share and cmd are implied by telemetry) or a comma list")
+    p.add_argument("--no-redesign", action="store_true", help="the manager keeps the initial design")
+    p.add_argument("--redesign-initial", action="store_true",
+                   help="the manager re-chooses the operating point for the initial loads")
+    p.add_argument("--margin", type=int, default=None, help="activation margin [ticks]")
+    p.add_argument("--timeout", type=float, default=2.0, help="plant: lockstep command timeout [s]")
+    p.add_argument("--start-timeout", type=float, default=60.0, help="[s] to wait for every process")
+    p.add_argument("--wall-timeout", type=float, default=None, help="[s] abort the run after this")
+
+
+def add_parser(subparsers):
+    p = subparsers.add_parser("up", help="run the whole multi-process system on one host")
+    _args(p)
+    p.set_defaults(_func=run)
+    return p
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="dcmg up", description=__doc__.split("\n")[0])
+    _args(p)
+    ns = p.parse_args(argv)
+    return run(ns)
+
+
+def run(ns) -> int:
+    """Run with parsed arguments (`dcmg up` calls this)."""
+    try:
+        return run_up(ns)
+    except (ValueError, OSError) as e:
+        print(f"dcmg up: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,301 @@
+"""The wire protocol of the dcmg services (see docs/protocol.md).
+
+Every payload is one msgspec Struct encoded as MessagePack.  Each Struct is a
+positional array (``array_like``) whose first element is the schema version
+``v`` (:data:`SCHEMA_VERSION`) and whose tag names the message kind, so that a
+sample on the wrong key, of an older/newer schema, truncated or garbage is
+rejected by :func:`decode` with :class:`ProtocolError` (never a crash).
+
+Key expressions (all under ``dcmg/<grid>/``; ``<i>`` is the 0-based DG index):
+
+===========================  ==================  ============================================
+key                          message             from -> to
+===========================  ==================  ============================================
+meas/<i>                     Measurement         plant -> controller i (every tick)
+cmd/<i>                      Command             controller i -> plant (every tick)
+share/<i>                    Share               controller i -> the controllers that listen
+config/<i>                   Config              manager -> controller i (also a queryable)
+ack/<i>                      ConfigAck           controller i -> manager, plant
+telemetry                    Telemetry           plant -> manager, recorder, monitor
+events                       EventMsg            anyone (manager, launcher, drills) -> plant
+status/<role>[/<i>]          Status              every process -> manager, recorder, monitor
+ctl                          Control             launcher -> all (start / stop)
+design                       (queryable)         manager: replies with design.json bytes
+init                         (queryable)         manager: InitialState for the plant
+alive/<role>[/<i>]           (liveliness token)  every process
+faults/**                    reserved for fault injection (drills)
+===========================  ==================  ============================================
+
+Units: V [V], I_t, I_load, I_l [A], shares s = I_t/P_n [A/kW], t [s], stamps [ns]
+(``time.monotonic_ns`` of the host: all processes run on one host).
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Union
+
+import msgspec
+
+from dcmg_model.schema import DGTripEvent, LineEvent, LoadEvent
+
+SCHEMA_VERSION = 1
+ROOT = "dcmg"
+
+
+class ProtocolError(ValueError):
+    """A payload that is not a valid message of the expected kind and schema version."""
+
+
+_S = dict(array_like=True, tag_field="kind", forbid_unknown_fields=True)
+
+
+class Measurement(msgspec.Struct, tag="meas", **_S):
+    """Plant -> controller i at tick k: the PCC voltage, converter and load currents."""
+
+    v: int
+    tick: int
+    t: float  # [s] plant time k h
+    dg: int
+    V: float  # [V]
+    I_t: float  # [A]
+    I_load: float  # [A] load meter reading at this DG
+    tripped_mask: int  # bit j set: DG j is tripped (the consensus drops it)
+    stamp: int  # [ns] plant monotonic clock when published
+    resend: bool = False  # a repeat of a lost tick (lockstep)
+
+
+class Command(msgspec.Struct, tag="cmd", **_S):
+    """Controller i -> plant: u_i for tick k (held over [t_k, t_k+1))."""
+
+    v: int
+    tick: int
+    dg: int
+    u: float  # [V] converter voltage command (the plant clips to [0, V_dc])
+    xi: float  # [V s] the integrator state v_i used for this tick
+    epoch: int  # config epoch in force
+    meas_stamp: int  # [ns] stamp of the measurement this answers (latency)
+    stale: list[int] = []  # peers whose term was dropped this tick (stale share)
+
+
+class Share(msgspec.Struct, tag="share", **_S):
+    """Controller i -> peers: s_i = I_ti / P_ni of tick k."""
+
+    v: int
+    tick: int
+    dg: int
+    s: float  # [A/kW]
+    epoch: int
+
+
+class Peer(msgspec.Struct, array_like=True, forbid_unknown_fields=True):
+    j: int
+    k: float  # k_ij [V per A/kW]
+
+
+class Config(msgspec.Struct, tag="config", **_S):
+    """Manager -> controller i: the law of DG i from `activation_tick` on.
+
+    u_i = u_s + K0[0] (V - V_r) + K0[1] (I_t - I_t_ref) + K0[2] v_i
+          + sum_peers k (I_t/P_n - s_j)            (Eq:Controller, Eq:ControllerG)
+    """
+
+    v: int
+    epoch: int
+    dg: int
+    K0: list[float]  # [k_V, k_I, k_v]
+    V_r: float  # [V]
+    u_s: float  # [V]
+    I_t_ref: float  # [A]
+    P_n: float  # [kW]
+    peers: list[Peer]
+    activation_tick: int
+    period: float  # [s] control period h
+    stale_ticks: int  # a peer share older than this many ticks is dropped
+    v0: float | None = None  # [V s] initial integrator state (first config of a run only)
+    design_id: str = ""
+    reason: str = ""
+    manager: str = "manager"  # identity of the issuing manager (services/security.py checks it)
+    sig: bytes = b""  # HMAC tag over the message with sig emptied (services/security.py)
+    # config authenticity (services/security.py, ConfigGuard): the manager's identity and an
+    # HMAC-SHA256 tag over the message with sig = b"" (empty when no key is configured)
+    manager: str = ""
+    sig: bytes = b""
+
+
+class ConfigAck(msgspec.Struct, tag="ack", **_S):
+    """Controller i: received (active = False) or switched to (active = True) an epoch."""
+
+    v: int
+    dg: int
+    epoch: int
+    activation_tick: int
+    active: bool
+    tick: int  # controller's latest tick when sending
+
+
+class Telemetry(msgspec.Struct, tag="telemetry", **_S):
+    """Plant -> manager/recorder/monitor every tick."""
+
+    v: int
+    tick: int
+    t: float
+    V: list[float]
+    I_t: list[float]
+    I_load: list[float]  # load meter per DG [A]
+    I_l: list[float]  # line currents [A]
+    closed: list[bool]
+    tripped: list[bool]
+    Y: list[float]  # present ZIP load parts per DG: [S], [A], [W]
+    I: list[float]
+    P: list[float]
+    stamp: int
+    events: list[str] = []  # descriptions of events applied at this tick
+    cmd_tick: int = -1  # the tick of the commands below (-1: none)
+    u: list[float] = []  # [V] commands applied over [t_cmd_tick, t_cmd_tick + h), per DG
+    xi: list[float] = []  # [V s] the controllers' integrator states v_i of cmd_tick
+    final: bool = False  # the closing sample: only the commands of the last tick
+
+
+class EventMsg(msgspec.Struct, tag="event", **_S):
+    """Into the plant: apply `event` (its t is ignored) at the next tick or at `at_tick`."""
+
+    v: int
+    event: Union[LoadEvent, LineEvent, DGTripEvent]
+    at_tick: int | None = None
+    source: str = ""
+
+
+class Status(msgspec.Struct, tag="status", **_S):
+    """Periodic report of a process: counters and latencies, stale peers (lost links)."""
+
+    v: int
+    role: str
+    dg: int  # -1 for roles without a DG
+    tick: int
+    epoch: int
+    counters: dict[str, int]
+    stale_peers: list[int] = []  # controller: peers whose share is stale now (lost links)
+    values: dict[str, float] = {}
+    text: str = ""
+
+
+class Control(msgspec.Struct, tag="ctl", **_S):
+    """Launcher -> all: 'start' (begin ticking) or 'stop'."""
+
+    v: int
+    cmd: str
+    tick: int = 0
+
+
+class InitialState(msgspec.Struct, tag="init", **_S):
+    """Manager -> plant: the closed-loop initial state x0 = [V, I_t, v, I_l] and the epoch."""
+
+    v: int
+    x0: list[float]
+    epoch: int
+    period: float
+    design_id: str = ""
+
+
+Message = Union[Measurement, Command, Share, Config, ConfigAck, Telemetry, EventMsg, Status,
+                Control, InitialState]
+
+_ENC = msgspec.msgpack.Encoder()
+_DECODERS: dict[type, msgspec.msgpack.Decoder] = {}
+
+
+def encode(msg) -> bytes:
+    return _ENC.encode(msg)
+
+
+def decode(data, typ: type):
+    """Decode `data` (bytes-like) as a `typ` message of this schema version.
+
+    Raises ProtocolError naming the expected kind and the problem."""
+    dec = _DECODERS.get(typ)
+    if dec is None:
+        dec = _DECODERS[typ] = msgspec.msgpack.Decoder(typ)
+    try:
+        msg = dec.decode(data)
+    except (msgspec.DecodeError, msgspec.ValidationError) as e:
+        raise ProtocolError(f"bad {typ.__name__} payload ({len(data)} bytes): {e}") from None
+    if msg.v != SCHEMA_VERSION:
+        raise ProtocolError(f"{typ.__name__}: schema version v = {msg.v}, expected {SCHEMA_VERSION}")
+    return msg
+
+
+# ---------------------------------------------------------------- key expressions
+_BAD = re.compile(r"[^A-Za-z0-9_.\-]")
+
+
+def grid_key(name: str) -> str:
+    """A grid name as a key-expression chunk (characters other than [A-Za-z0-9_.-] -> '_')."""
+    s = _BAD.sub("_", name)
+    if not s:
+        raise ValueError(f"grid name {name!r} gives an empty key chunk")
+    return s
+
+
+class Keys:
+    """Key-expression builders under dcmg/<grid>/."""
+
+    def __init__(self, grid: str):
+        self.grid = grid_key(grid)
+        self.base = f"{ROOT}/{self.grid}"
+
+    def meas(self, i) -> str:
+        return f"{self.base}/meas/{i}"
+
+    def cmd(self, i) -> str:
+        return f"{self.base}/cmd/{i}"
+
+    def share(self, i) -> str:
+        return f"{self.base}/share/{i}"
+
+    def config(self, i) -> str:
+        return f"{self.base}/config/{i}"
+
+    def ack(self, i) -> str:
+        return f"{self.base}/ack/{i}"
+
+    @property
+    def telemetry(self) -> str:
+        return f"{self.base}/telemetry"
+
+    @property
+    def events(self) -> str:
+        return f"{self.base}/events"
+
+    def status(self, role: str, i=None) -> str:
+        return f"{self.base}/status/{role}" + ("" if i is None else f"/{i}")
+
+    @property
+    def ctl(self) -> str:
+        return f"{self.base}/ctl"
+
+    @property
+    def design(self) -> str:
+        return f"{self.base}/design"
+
+    @property
+    def init(self) -> str:
+        return f"{self.base}/init"
+
+    def alive(self, role: str, i=None) -> str:
+        return f"{self.base}/alive/{role}" + ("" if i is None else f"/{i}")
+
+    def faults(self, rest: str = "**") -> str:
+        return f"{self.base}/faults/{rest}"
+
+    @property
+    def all(self) -> str:
+        return f"{self.base}/**"
+
+    @staticmethod
+    def last_index(key: str) -> int:
+        """The trailing DG index of a key like dcmg/g/meas/3 (ProtocolError if absent)."""
+        tail = str(key).rsplit("/", 1)[-1]
+        if not tail.isdigit():
+            raise ProtocolError(f"key {key!r} does not end in a DG index")
+        return int(tail)

@@ -1,0 +1,242 @@
+"""What every dcmg service process shares: its session, liveliness token, decoding of
+subscribed samples (malformed ones counted and dropped), status reports, stop on
+SIGINT/SIGTERM, and a small I/O worker so that the control path never waits on
+declarations or status publication."""
+
+from __future__ import annotations
+
+import collections
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+import traceback
+
+from . import protocol as P
+from .zsession import peer_config
+
+
+import faulthandler
+
+faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 <pid>`: thread stacks
+
+
+def log(role: str, msg: str) -> None:
+    print(f"[{role} {os.getpid()}] {msg}", file=sys.stderr, flush=True)
+
+
+def set_pdeathsig() -> None:
+    """Linux: ask the kernel to SIGTERM this process when its parent dies (no orphans
+    even if the launcher is killed with SIGKILL).  Used as Popen(preexec_fn=...)."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except Exception:  # noqa: BLE001 - not Linux: the launcher's own cleanup still applies
+        pass
+
+
+class Service:
+    """Base of a service process.  Subclasses declare subscriptions in `setup`, then
+    `run()` loops until `stop` is set (by a signal, a 'stop' Control or the subclass)."""
+
+    role = "service"
+
+    def __init__(self, grid_name: str, dg: int | None = None, connect: str | None = None,
+                 status_period: float = 0.5, listen: str | None = None, mesh=(),
+                 mesh_size: int | None = None):
+        self.keys = P.Keys(grid_name)
+        self.dg = dg
+        self.connect = connect
+        self.listen = listen
+        self.mesh = [m for m in (mesh.split(",") if isinstance(mesh, str) else mesh) if m]
+        self.mesh_size = len(self.mesh) if mesh_size is None else int(mesh_size)
+        self.counters: collections.Counter = collections.Counter()
+        self.stop = threading.Event()
+        self.status_period = status_period
+        self.session = None
+        self.token = None
+        self._io: queue.SimpleQueue = queue.SimpleQueue()
+        self._io_thread: threading.Thread | None = None
+        self.errors: list[str] = []
+        self.name = self.role if dg is None else f"{self.role}/{dg}"
+
+    # ------------------------------------------------------------ plumbing
+    def open(self):
+        import zenoh
+
+        self.session = zenoh.open(peer_config(self.connect, self.listen, self.mesh))
+        self._io_thread = threading.Thread(target=self._io_loop, name="io", daemon=True)
+        self._io_thread.start()
+        return self.session
+
+    def close(self):
+        try:
+            if self.token is not None:
+                self.token.undeclare()
+        except Exception:  # noqa: BLE001
+            pass
+        self._io.put(None)
+        if self._io_thread is not None:
+            self._io_thread.join(timeout=2.0)
+        if self.session is not None:
+            try:
+                self.session.close()
+            except Exception:  # noqa: BLE001
+                pass
+            self.session = None
+
+    def wait_mesh(self, timeout: float = 30.0) -> None:
+        """Until linked to every --mesh endpoint (the peers it must reach directly)."""
+        if not self.mesh_size:
+            return
+        t_end = time.monotonic() + timeout
+        while True:
+            n = len(list(self.session.info.peers_zid()))
+            if n >= self.mesh_size:
+                return
+            if time.monotonic() > t_end:
+                raise RuntimeError(f"linked to {n} of {self.mesh_size} mesh peers after {timeout} s")
+            if self.stop.wait(0.01):
+                return
+
+    def declare_alive(self):
+        self.wait_mesh()
+        self.token = self.session.liveliness().declare_token(self.keys.alive(self.role, self.dg))
+
+    def defer(self, fn, *args) -> None:
+        """Run fn(*args) on the I/O worker (off the control path)."""
+        self._io.put((fn, args))
+
+    def _io_loop(self):
+        while True:
+            item = self._io.get()
+            if item is None:
+                return
+            fn, args = item
+            try:
+                fn(*args)
+            except Exception as e:  # noqa: BLE001
+                self.counters["io_errors"] += 1
+                log(self.name, f"I/O task {getattr(fn, '__name__', fn)} failed: {e}")
+
+    def subscribe(self, key: str, typ: type, handler, raw: bool = False):
+        """Declare a subscriber whose samples are decoded as `typ`; malformed payloads
+        are counted under malformed[<category>] and dropped; handler errors are counted."""
+        cat = key.split("/")[2] if key.count("/") >= 2 else key
+        counters = self.counters
+
+        def cb(sample):
+            try:
+                data = sample.payload.to_bytes()
+                msg = P.decode(data, typ)
+            except P.ProtocolError:
+                counters["malformed"] += 1
+                counters[f"malformed.{cat}"] += 1
+                return
+            except Exception:  # noqa: BLE001 - e.g. a payload that is not bytes
+                counters["malformed"] += 1
+                counters[f"malformed.{cat}"] += 1
+                return
+            try:
+                handler(msg, sample)
+            except Exception as e:  # noqa: BLE001 - a bad message must not kill the service
+                counters["handler_errors"] += 1
+                counters[f"rejected.{cat}"] += 1
+                if counters["handler_errors"] <= 5:
+                    log(self.name, f"{cat}: {type(e).__name__}: {e}")
+                    if os.environ.get("DCMG_DEBUG"):
+                        traceback.print_exc()
+
+        return self.session.declare_subscriber(key, cb)
+
+    def status_msg(self, tick: int = -1, epoch: int = 0, **kw) -> P.Status:
+        return P.Status(v=P.SCHEMA_VERSION, role=self.role, dg=-1 if self.dg is None else self.dg,
+                        tick=tick, epoch=epoch, counters=dict(self.counters), **kw)
+
+    def publish_status(self, msg: P.Status | None = None) -> None:
+        msg = msg or self.status_msg()
+        self.session.put(self.keys.status(self.role, self.dg), P.encode(msg))
+
+    def on_control(self, msg: P.Control, sample) -> None:
+        if msg.cmd == "stop":
+            log(self.name, "stop requested (control message)")
+            self.stop.set()
+
+    # ------------------------------------------------------------ lifecycle
+    def setup(self) -> None:  # pragma: no cover - overridden
+        pass
+
+    def loop_once(self) -> None:
+        """Called about every status period from the main thread."""
+        self.publish_status()
+
+    def finish(self) -> None:
+        """Called once after stop (before the session closes)."""
+
+    def run(self) -> int:
+        def on_signal(signum, frame):
+            self.stop.set()
+
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+        rc = 0
+        try:
+            self.open()
+            self.subscribe(self.keys.ctl, P.Control, self.on_control)
+            self.setup()
+            nxt = time.monotonic()
+            while not self.stop.is_set():
+                now = time.monotonic()
+                if now >= nxt:
+                    try:
+                        self.loop_once()
+                    except Exception as e:  # noqa: BLE001
+                        self.counters["loop_errors"] += 1
+                        log(self.name, f"loop: {type(e).__name__}: {e}")
+                    nxt = now + self.status_period
+                self.stop.wait(min(0.05, max(0.0, nxt - time.monotonic())))
+            rc = self.exit_code()
+        except Exception as e:  # noqa: BLE001
+            log(self.name, f"failed: {type(e).__name__}: {e}")
+            traceback.print_exc()
+            rc = 1
+        finally:
+            # shutting down: a second SIGTERM/SIGINT must not kill the process halfway through
+            # writing its results (the launcher escalates to SIGKILL after a grace period)
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            try:
+                self.finish()
+            except Exception as e:  # noqa: BLE001
+                log(self.name, f"finish failed: {e}")
+                rc = rc or 1
+            self.close()
+        return rc
+
+    def exit_code(self) -> int:
+        return 0
+
+
+def common_args(p, dg: bool = False) -> None:
+    from .zsession import add_zenoh_args
+
+    p.add_argument("--scenario", default="paper", help="built-in name or scenario TOML file")
+    p.add_argument("--n", type=int, default=None, help="number of DGs (random scenario)")
+    p.add_argument("--seed", type=int, default=None, help="seed (random scenario)")
+    add_zenoh_args(p)
+
+
+def zenoh_kw(ns) -> dict:
+    return {"connect": ns.connect, "listen": ns.listen, "mesh": ns.mesh, "mesh_size": ns.mesh_size}
+
+
+def scenario_from_args(ns):
+    from dcmg_model import scenarios
+
+    if ns.scenario == "random":
+        return scenarios.get("random", N=ns.n or 4, seed=ns.seed or 0)
+    return scenarios.get(ns.scenario)

@@ -1,0 +1,489 @@
+"""Security of a dcmg deployment: config authenticity and the Zenoh access control.
+
+Two independent layers (docs/deploy.md, "Security"):
+
+1. **Zenoh access control on the routers** (:func:`acl_config`, :func:`router_config`).
+   Every process connects as a Zenoh *client* to a router over mutual TLS; the router knows
+   who it is by the common name (CN) of its client certificate (``docker/make-certs.sh``)
+   and applies a default-deny ACL built from the key layout of :class:`services.protocol.Keys`:
+   only ``manager`` may put ``config/*``, ``controller-<i>`` may put only ``cmd/<i>``,
+   ``share/<i>``, ``ack/<i>`` and its own status, ``plant`` only ``meas/*``, ``telemetry``
+   and its status, ...  A denied put is dropped at the router: no subscriber sees it.
+
+2. **Config authenticity in the controller** (:class:`ConfigGuard`).  Each config carries
+   its ``epoch`` and the manager's identity (``manager``) and, when a key is configured, an
+   HMAC-SHA256 tag (``sig``).  A controller accepts a config only if it names the expected
+   manager, its epoch is newer than the last one accepted, and (with a key) the tag
+   verifies.  This holds even where the ACL is absent (one host, peer mode) or bypassed.
+
+Keys (HMAC-SHA256, RFC 2104; hex text in files or environment variables):
+
+* the manager holds a 32-byte *master* key ``K`` (``config-master.key``);
+* controller ``i`` holds only ``K_i = HMAC(K, "dcmg-config/controller-<i>")``
+  (``config-controller-<i>.key``; :func:`derive_key`, the same derivation as
+  ``make-certs.sh`` does with ``openssl dgst -mac HMAC``);
+* the manager signs the config for DG ``i`` with ``K_i``, so a controller that knows its own
+  key cannot forge a config for any other DG, and a config for DG ``j`` does not verify at
+  DG ``i``.
+* ``$DCMG_CONFIG_KEY`` (hex) or ``$DCMG_CONFIG_KEY_FILE`` (a file with the hex) give a
+  process its key (:func:`load_key`): the manager's master key, a controller's own key.
+
+The tag covers the whole message with its ``sig`` field emptied (:func:`signing_bytes`), so
+epoch, DG, gains, peers, activation tick and the manager's name are all authenticated.
+The guard is independent of the exact Config Struct: it needs attributes ``epoch`` and
+``manager`` (and ``sig``, ``dg`` when used); :meth:`ConfigGuard.check` takes the values.
+
+Known limits: a restarted controller starts with no last epoch, so it would accept a
+replayed old config once (the controller should also require ``activation_tick`` in the
+future); the HMAC key of a DG is shared by the manager and that DG only (no public-key
+signatures: the standard library has none and the allowed packages add none).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any, Iterable, NamedTuple
+
+CONFIG_KEY_ENV = "DCMG_CONFIG_KEY"
+CONFIG_KEY_FILE_ENV = "DCMG_CONFIG_KEY_FILE"
+KEY_LABEL = "dcmg-config/"  # derive_key: K_i = HMAC(K, KEY_LABEL + identity)
+DEFAULT_MANAGER = "manager"
+SIG_FIELD = "sig"
+
+
+def controller_identity(i: int) -> str:
+    """The identity (certificate CN, key label) of the controller of DG index i."""
+    if not isinstance(i, int) or i < 0:
+        raise ValueError(f"DG index i = {i!r}: expected an integer >= 0")
+    return f"controller-{i}"
+
+
+# ================================================================ config authenticity
+def derive_key(master: bytes, identity: str) -> bytes:
+    """K_identity = HMAC-SHA256(master, "dcmg-config/" + identity) (32 bytes)."""
+    if len(master) < 16:
+        raise ValueError(f"config master key: {len(master)} bytes, need at least 16")
+    return hmac.new(master, (KEY_LABEL + identity).encode(), hashlib.sha256).digest()
+
+
+def parse_key(text: str, what: str = "config key") -> bytes:
+    """A key written as hex (whitespace ignored); at least 16 bytes."""
+    s = "".join(text.split())
+    try:
+        key = bytes.fromhex(s)
+    except ValueError:
+        raise ValueError(f"{what}: not hexadecimal ({len(s)} characters)") from None
+    if len(key) < 16:
+        raise ValueError(f"{what}: {len(key)} bytes, need at least 16 (32 recommended)")
+    return key
+
+
+def load_key(env: dict | None = None) -> bytes | None:
+    """The key from $DCMG_CONFIG_KEY (hex) or $DCMG_CONFIG_KEY_FILE, else None."""
+    env = os.environ if env is None else env
+    if env.get(CONFIG_KEY_ENV):
+        return parse_key(env[CONFIG_KEY_ENV], f"${CONFIG_KEY_ENV}")
+    path = env.get(CONFIG_KEY_FILE_ENV)
+    if path:
+        p = Path(path)
+        if not p.is_file():
+            raise ValueError(f"${CONFIG_KEY_FILE_ENV} = {path}: no such file")
+        return parse_key(p.read_text(), f"${CONFIG_KEY_FILE_ENV} = {path}")
+    return None
+
+
+def _get(msg: Any, name: str, default=None):
+    if isinstance(msg, dict):
+        return msg.get(name, default)
+    return getattr(msg, name, default)
+
+
+def signing_bytes(msg: Any, field: str = SIG_FIELD) -> bytes:
+    """The bytes a config tag covers: the MessagePack of `msg` with its `field` emptied.
+
+    msgspec Structs are encoded as they go on the wire (field order fixed by the Struct);
+    dicts are encoded with sorted keys."""
+    import msgspec
+
+    if isinstance(msg, msgspec.Struct):
+        if field in msg.__struct_fields__:
+            msg = msgspec.structs.replace(msg, **{field: b""})
+        return msgspec.msgpack.encode(msg)
+    if isinstance(msg, dict):
+        body = {k: v for k, v in msg.items() if k != field}
+        return msgspec.msgpack.Encoder(order="sorted").encode(body)
+    raise TypeError(f"signing_bytes: a msgspec Struct or a dict, not {type(msg).__name__}")
+
+
+def tag(msg: Any, key: bytes, field: str = SIG_FIELD) -> bytes:
+    """HMAC-SHA256(key, signing_bytes(msg)) (32 bytes)."""
+    return hmac.new(key, signing_bytes(msg, field), hashlib.sha256).digest()
+
+
+def sign(msg: Any, key: bytes, field: str = SIG_FIELD):
+    """A copy of `msg` with `field` = its tag (msgspec Struct with a `sig: bytes` field, or dict)."""
+    import msgspec
+
+    t = tag(msg, key, field)
+    if isinstance(msg, msgspec.Struct):
+        if field not in msg.__struct_fields__:
+            raise TypeError(f"sign: {type(msg).__name__} has no field {field!r} for the tag")
+        return msgspec.structs.replace(msg, **{field: t})
+    if isinstance(msg, dict):
+        return {**msg, field: t}
+    raise TypeError(f"sign: a msgspec Struct or a dict, not {type(msg).__name__}")
+
+
+class Verdict(NamedTuple):
+    ok: bool
+    reason: str
+
+
+class ConfigGuard:
+    """The controller's check of each incoming config (see the module docstring).
+
+    ``ConfigGuard(expected_manager="manager", key=K_i, dg=i).accept(msg) -> (ok, reason)``
+
+    * ``manager`` must equal `expected_manager` (absent or different -> rejected);
+    * ``epoch`` must be an integer greater than the last accepted epoch (>= `min_epoch`
+      for the first one); a repeat of the accepted epoch is rejected as a duplicate (same
+      content) or as conflicting (different content);
+    * with `key`, ``sig`` must be HMAC-SHA256(key, signing_bytes(msg)) (compare_digest);
+      without a key, a config that carries a tag is accepted only if `require_signature`
+      is False (default when no key: identity and epoch only);
+    * with `dg`, the config must be addressed to that DG index.
+
+    The guard's state changes only on acceptance.  `rejected` counts rejections by kind
+    (identity, stale, duplicate, conflict, signature, dg, malformed) for status reports.
+    """
+
+    KINDS = ("identity", "stale", "duplicate", "conflict", "signature", "dg", "malformed")
+
+    def __init__(self, expected_manager: str = DEFAULT_MANAGER, key: bytes | None = None, *,
+                 dg: int | None = None, min_epoch: int = 0, require_signature: bool | None = None,
+                 field: str = SIG_FIELD):
+        if not expected_manager or not isinstance(expected_manager, str):
+            raise ValueError(f"expected_manager = {expected_manager!r}: a non-empty identity")
+        if key is not None and len(key) < 16:
+            raise ValueError(f"config key: {len(key)} bytes, need at least 16")
+        self.expected_manager = expected_manager
+        self.key = key
+        self.dg = dg
+        self.min_epoch = int(min_epoch)
+        self.require_signature = (key is not None) if require_signature is None else require_signature
+        if self.require_signature and key is None:
+            raise ValueError("require_signature=True needs a key")
+        self.field = field
+        self.epoch: int | None = None  # last accepted
+        self._digest: bytes | None = None
+        self.accepted = 0
+        self.rejected = {k: 0 for k in self.KINDS}
+
+    def _no(self, kind: str, reason: str) -> Verdict:
+        self.rejected[kind] += 1
+        return Verdict(False, reason)
+
+    def accept(self, msg: Any) -> Verdict:
+        """Check a config message (a Struct or dict with epoch, manager[, sig, dg])."""
+        try:
+            body = signing_bytes(msg, self.field)
+        except TypeError as e:
+            return self._no("malformed", str(e))
+        return self.check(_get(msg, "epoch"), _get(msg, "manager"), _get(msg, self.field),
+                          body=body, dg=_get(msg, "dg"))
+
+    def check(self, epoch: Any, manager: Any, sig: bytes | None = None, *,
+              body: bytes | None = None, dg: Any = None) -> Verdict:
+        """The same check from the values (`body`: the bytes the tag covers)."""
+        if manager is None or manager == "":
+            return self._no("identity", "config carries no manager identity "
+                                        f"(expected manager = {self.expected_manager!r})")
+        if manager != self.expected_manager:
+            return self._no("identity", f"config from manager = {manager!r}, expected "
+                                        f"{self.expected_manager!r}")
+        if isinstance(epoch, bool) or not isinstance(epoch, int):
+            return self._no("malformed", f"config epoch = {epoch!r}: not an integer")
+        if self.dg is not None and dg != self.dg:
+            return self._no("dg", f"config for dg = {dg!r}, this controller is dg {self.dg}")
+        if self.key is not None or (sig and self.require_signature):
+            if not sig:
+                return self._no("signature", f"config epoch {epoch} carries no signature "
+                                             f"({self.field!r} empty) but a key is configured")
+            if body is None:
+                return self._no("malformed", "signature check needs the signed bytes (body)")
+            want = hmac.new(self.key, body, hashlib.sha256).digest()
+            if not hmac.compare_digest(bytes(sig), want):
+                return self._no("signature", f"config epoch {epoch} from {manager!r}: "
+                                             "signature does not verify with this controller's key")
+        elif self.require_signature:
+            return self._no("signature", f"config epoch {epoch} is unsigned, a signature is required")
+        digest = hashlib.sha256(body).digest() if body is not None else None
+        if self.epoch is None:
+            if epoch < self.min_epoch:
+                return self._no("stale", f"config epoch {epoch} < minimum {self.min_epoch}")
+        elif epoch == self.epoch:
+            if digest is not None and digest == self._digest:
+                return self._no("duplicate", f"config epoch {epoch}: duplicate of the accepted one")
+            return self._no("conflict", f"config epoch {epoch}: differs from the config "
+                                        "already accepted at this epoch")
+        elif epoch < self.epoch:
+            return self._no("stale", f"stale config epoch {epoch} <= last accepted {self.epoch}")
+        self.epoch = epoch
+        self._digest = digest
+        self.accepted += 1
+        return Verdict(True, f"accepted config epoch {epoch} from {manager!r}")
+
+
+# ================================================================ Zenoh access control
+ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+                "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
+SERVICE_ROLES = ("manager", "plant", "recorder", "monitor", "launcher")
+
+
+def _keys(grid: str):
+    from services.protocol import Keys
+
+    return Keys(grid)
+
+
+def grants(grid: str, n_dg: int) -> dict[str, dict[str, list[str]]]:
+    """identity -> {zenoh message type -> key expressions} that identity may send (ingress).
+
+    The key layout is services.protocol.Keys (docs/protocol.md)."""
+    if not isinstance(n_dg, int) or n_dg < 1:
+        raise ValueError(f"n_dg = {n_dg!r}: the number of DGs must be an integer >= 1")
+    K = _keys(grid)
+    star = "*"
+    alive_all = K.alive("**")
+    common = {  # every service: read the design, watch liveliness, obey ctl, see faults
+        "query": [K.design],
+        "declare_liveliness_subscriber": [alive_all],
+        "liveliness_query": [alive_all],
+        "declare_subscriber": [K.ctl, K.faults()],
+    }
+
+    def role(extra: dict[str, list[str]]) -> dict[str, list[str]]:
+        out = {m: list(v) for m, v in common.items()}
+        for m, v in extra.items():
+            out.setdefault(m, [])
+            out[m] += [k for k in v if k not in out[m]]
+        return out
+
+    g: dict[str, dict[str, list[str]]] = {}
+    g["manager"] = role({
+        "put": [K.config(star), K.events, K.status("manager")],
+        "declare_queryable": [K.config(star), K.design, K.init],
+        "reply": [K.config(star), K.design, K.init],
+        "declare_subscriber": [K.telemetry, K.ack(star), K.status("**")],
+        "liveliness_token": [K.alive("manager")],
+    })
+    g["plant"] = role({
+        "put": [K.meas(star), K.telemetry, K.status("plant")],
+        "declare_subscriber": [K.cmd(star), K.events, K.config(star), K.ack(star)],
+        "query": [K.init],
+        "liveliness_token": [K.alive("plant")],
+    })
+    for name in ("recorder", "monitor"):
+        g[name] = role({
+            "put": [K.status(name)],
+            "declare_subscriber": [K.all],
+            "liveliness_token": [K.alive(name)],
+        })
+    g["launcher"] = role({
+        "put": [K.ctl, K.events, K.faults(), K.status("launcher")],
+        "declare_subscriber": [K.status("**"), K.ack(star), K.telemetry],
+        "liveliness_token": [K.alive("launcher")],
+    })
+    for i in range(n_dg):
+        g[controller_identity(i)] = role({
+            "put": [K.cmd(i), K.share(i), K.ack(i), K.status("controller", i)],
+            "declare_subscriber": [K.meas(i), K.share(star), K.config(i)],
+            "query": [K.config(i)],
+            "liveliness_token": [K.alive("controller", i)],
+        })
+    return g
+
+
+def acl_config(grid: str, n_dg: int, *, routers: Iterable[str] = ("router",),
+               attribute: str = "cert_common_names") -> dict:
+    """The `access_control` section of a dcmg router (Zenoh 1.x schema), default deny.
+
+    Each identity of :func:`grants` is a subject matched by `attribute`
+    (``cert_common_names`` with mutual TLS, or ``usernames`` with user/password auth);
+    its ingress rules allow exactly its grants.  `routers` (CNs of the other routers of a
+    mesh) are trusted for every message under dcmg/<grid>/** (their clients were checked by
+    their own router).  Egress of every message under dcmg/<grid>/** is allowed to every
+    subject: what a client receives is bounded by what it may subscribe to or serve."""
+    if attribute not in ("cert_common_names", "usernames"):
+        raise ValueError(f"attribute = {attribute!r}: cert_common_names or usernames")
+    K = _keys(grid)
+    rules: list[dict] = []
+    subjects: list[dict] = []
+    policies: list[dict] = []
+    for ident, per_msg in grants(grid, n_dg).items():
+        ids = []
+        for m in ALL_MESSAGES:
+            if per_msg.get(m):
+                rid = f"{ident}/{m}"
+                rules.append({"id": rid, "permission": "allow", "flows": ["ingress"],
+                              "messages": [m], "key_exprs": per_msg[m]})
+                ids.append(rid)
+        subjects.append({"id": ident, attribute: [ident]})
+        policies.append({"id": ident, "rules": ids, "subjects": [ident]})
+    routers = list(routers)
+    rules.append({"id": "egress", "permission": "allow", "flows": ["egress"],
+                  "messages": list(ALL_MESSAGES), "key_exprs": [K.all]})
+    subjects.append({"id": "any"})  # a subject without attributes matches every session
+    policies.append({"id": "egress", "rules": ["egress"], "subjects": ["any"]})
+    if routers:
+        rules.append({"id": "mesh", "permission": "allow", "flows": ["ingress"],
+                      "messages": list(ALL_MESSAGES), "key_exprs": [K.all]})
+        subjects.append({"id": "routers", "cert_common_names": routers})
+        policies.append({"id": "mesh", "rules": ["mesh"], "subjects": ["routers"]})
+    return {"enabled": True, "default_permission": "deny",
+            "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def tls_section(certs_dir: str, name: str, *, server: bool, mtls: bool = True) -> dict:
+    """transport.link.tls of Zenoh 1.x for identity `name` with files <certs_dir>/{ca,name}.pem."""
+    d = certs_dir.rstrip("/")
+    t: dict = {"root_ca_certificate": f"{d}/ca.pem",
+               "connect_certificate": f"{d}/{name}.pem", "connect_private_key": f"{d}/{name}.key"}
+    if server:
+        t["listen_certificate"] = f"{d}/{name}.pem"
+        t["listen_private_key"] = f"{d}/{name}.key"
+        t["enable_mtls"] = bool(mtls)
+    else:
+        t["enable_mtls"] = bool(mtls)
+    return t
+
+
+def router_config(grid: str, n_dg: int, *, certs_dir: str, listen: list[str],
+                  connect: list[str] | None = None, name: str = "router",
+                  routers: Iterable[str] = ("router",), acl: bool = True) -> dict:
+    """A complete router configuration (JSON-able) for ``dcmg router --config``.
+
+    Only TLS links are accepted (transport.link.protocols = ["tls"]), clients must present
+    a certificate of the CA (mutual TLS), multicast scouting is off, and the ACL is
+    :func:`acl_config`."""
+    cfg: dict = {
+        "mode": "router",
+        "listen": {"endpoints": list(listen)},
+        "connect": {"endpoints": list(connect or [])},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}},
+        "transport": {"link": {"protocols": ["tls"],
+                               "tls": tls_section(certs_dir, name, server=True)}},
+    }
+    if acl:
+        cfg["access_control"] = acl_config(grid, n_dg, routers=[r for r in routers])
+    return cfg
+
+
+def client_config(*, certs_dir: str, connect: list[str], cert: str = "client") -> dict:
+    """A client configuration for every dcmg service: Zenoh client mode (all traffic through
+    the router, so the router's ACL sees it), TLS with the certificate <certs_dir>/<cert>.pem."""
+    return {
+        "mode": "client",
+        "connect": {"endpoints": list(connect)},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"link": {"tls": tls_section(certs_dir, cert, server=False)}},
+    }
+
+
+def dumps_json5(cfg: dict, header: str) -> str:
+    """JSON (a subset of JSON5) with a // comment header, as the files in docker/zenoh/."""
+    lines = [f"// {h}" if h else "//" for h in header.strip().splitlines()]
+    return "\n".join(lines) + "\n" + json.dumps(cfg, indent=2) + "\n"
+
+
+def loads_json5(text: str) -> dict:
+    """Read the files written by :func:`dumps_json5` (leading // comment lines, then JSON)."""
+    body = "\n".join(ln for ln in text.splitlines() if not ln.lstrip().startswith("//"))
+    return json.loads(body)
+
+
+# docker/zenoh/*.json5: the deployed files are generated from these functions so that they
+# follow services.protocol.Keys; tests/services/test_deploy_static.py checks they are current.
+DEPLOY = {"grid": "paper", "n_dg": 4, "certs_dir": "/run/dcmg/tls",
+          "listen": ["tls/[::]:7447"], "connect": ["tls/router:7447"]}
+_HEADER = ("{what}\n"
+           "GENERATED by `python -m services.security write-configs docker/zenoh` from\n"
+           "services/security.py and the key layout of services/protocol.py: edit those, not this.\n"
+           "Zenoh 1.x configuration. Certificates: docker/make-certs.sh (mounted at {certs}).\n")
+
+
+def deploy_files(grid: str = DEPLOY["grid"], n_dg: int = DEPLOY["n_dg"], *, name: str = "router",
+                 routers: Iterable[str] | None = None, mesh: list[str] | None = None,
+                 connect: list[str] | None = None) -> dict[str, str]:
+    """name -> text of docker/zenoh/router.json5 and client.json5.
+
+    `name`: the CN of this router's certificate; `routers`: CNs of the routers trusted as
+    mesh neighbours (default [name]); `mesh`: endpoints of the other routers to connect to;
+    `connect`: the clients' router endpoint(s) (default tls/router:7447)."""
+    d = DEPLOY
+    router = router_config(grid, n_dg, certs_dir=d["certs_dir"], listen=d["listen"], connect=mesh,
+                           name=name, routers=list(routers) if routers else [name])
+    client = client_config(certs_dir=d["certs_dir"], connect=connect or d["connect"])
+    return {
+        "router.json5": dumps_json5(router, _HEADER.format(
+            what=f"dcmg router for grid {grid!r} ({n_dg} DGs): mutual TLS, default-deny ACL.",
+            certs=d["certs_dir"])),
+        "client.json5": dumps_json5(client, _HEADER.format(
+            what="every dcmg service: Zenoh client of the router over mutual TLS; the container "
+                 "mounts its own\ncertificate as client.pem/client.key (its CN is its identity "
+                 "in the ACL).", certs=d["certs_dir"])),
+    }
+
+
+def _main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m services.security",
+                                description="dcmg deployment security helpers")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    w = sub.add_parser("write-configs", help="write router.json5 and client.json5")
+    w.add_argument("outdir")
+    w.add_argument("--grid", default=DEPLOY["grid"])
+    w.add_argument("--n", type=int, default=DEPLOY["n_dg"], help="number of DGs")
+    w.add_argument("--name", default="router", help="CN of this router's certificate")
+    w.add_argument("--router", action="append", default=None,
+                   help="CN of a trusted router of the mesh (repeat; default: --name)")
+    w.add_argument("--mesh", action="append", default=None, metavar="ENDPOINT",
+                   help="connect this router to another router (repeat)")
+    w.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="the clients' router endpoint (default tls/router:7447)")
+    a = sub.add_parser("acl", help="print the access_control section as JSON")
+    a.add_argument("--grid", default=DEPLOY["grid"])
+    a.add_argument("--n", type=int, default=DEPLOY["n_dg"])
+    a.add_argument("--router", action="append", default=None, help="trusted router CN (repeat)")
+    k = sub.add_parser("derive-key", help="print K_i = HMAC(master, 'dcmg-config/<identity>') in hex")
+    k.add_argument("master_file")
+    k.add_argument("identity", help="e.g. controller-0")
+    ns = p.parse_args(argv)
+    try:
+        if ns.cmd == "write-configs":
+            out = Path(ns.outdir)
+            out.mkdir(parents=True, exist_ok=True)
+            files = deploy_files(ns.grid, ns.n, name=ns.name, routers=ns.router, mesh=ns.mesh,
+                                 connect=ns.connect)
+            for name, text in files.items():
+                (out / name).write_text(text)
+                print(f"wrote {out / name}")
+        elif ns.cmd == "acl":
+            print(json.dumps(acl_config(ns.grid, ns.n, routers=ns.router or ["router"]), indent=2))
+        elif ns.cmd == "derive-key":
+            master = parse_key(Path(ns.master_file).read_text(), ns.master_file)
+            print(derive_key(master, ns.identity).hex())
+    except (ValueError, OSError) as e:
+        print(f"services.security {ns.cmd}: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(_main())

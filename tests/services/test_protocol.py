@@ -1,0 +1,74 @@
+"""Protocol round trips, schema version and kind checks, malformed payloads, key builders."""
+
+import msgspec
+import pytest
+
+from dcmg_model.schema import DGTripEvent, LineEvent, LoadEvent
+from services import protocol as P
+
+V = P.SCHEMA_VERSION
+
+SAMPLES = [
+    P.Measurement(V, 7, 0.007, 2, 47.9, 13.1, 12.0, 0b10, 123456789),
+    P.Command(V, 7, 2, 48.7, -0.0012, 3, 123456789, [1]),
+    P.Share(V, 7, 2, 17.8, 3),
+    P.Config(V, 3, 2, [-2.0, -5.0, -500.0], 48.0, 48.8, 14.7, 0.8256, [P.Peer(1, 1.0), P.Peer(3, 0.5)],
+             1200, 1e-3, 3, 0.01, "robust:3", "load"),
+    P.ConfigAck(V, 2, 3, 1200, True, 1201),
+    P.Telemetry(V, 7, 0.007, [48.0] * 4, [13.0] * 4, [12.0] * 4, [1.0] * 4, [True] * 4, [False] * 4,
+                [0.2] * 4, [3.0] * 4, [100.0] * 4, 99, ["load I x1 at all DGs"], 6, [48.1] * 4,
+                [0.0] * 4),
+    P.EventMsg(V, LoadEvent(t=0.0, dg="DG2", part="P", scale=1.5), 100, "test"),
+    P.EventMsg(V, LineEvent(t=0.0, line="L2", closed=False)),
+    P.EventMsg(V, DGTripEvent(t=0.0, dg=1)),
+    P.Status(V, "controller", 2, 7, 3, {"malformed": 1}, [1], {"v": 0.1}, "x"),
+    P.Control(V, "start"),
+    P.InitialState(V, [48.0] * 16, 1, 1e-3, "robust"),
+]
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=lambda m: type(m).__name__)
+def test_round_trip(msg):
+    data = P.encode(msg)
+    assert P.decode(data, type(msg)) == msg
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=lambda m: type(m).__name__)
+def test_wrong_kind_rejected(msg):
+    data = P.encode(msg)
+    other = P.Share if not isinstance(msg, P.Share) else P.Command
+    with pytest.raises(P.ProtocolError, match=other.__name__):
+        P.decode(data, other)
+
+
+def test_schema_version_checked():
+    m = P.Share(V + 1, 1, 0, 17.0, 1)
+    with pytest.raises(P.ProtocolError, match="schema version v = 2"):
+        P.decode(P.encode(m), P.Share)
+
+
+@pytest.mark.parametrize("data", [b"", b"\xc1", b"garbage", P.encode(SAMPLES[0])[:-3],
+                                  msgspec.msgpack.encode({"v": 1, "tick": 1}),
+                                  msgspec.msgpack.encode(["meas", 1, "x"])])
+def test_malformed_rejected(data):
+    with pytest.raises(P.ProtocolError):
+        P.decode(data, P.Measurement)
+
+
+def test_bad_field_type_names_field():
+    raw = msgspec.msgpack.encode(["share", 1, 5, 0, "not a float", 1])
+    with pytest.raises(P.ProtocolError, match=r"\$\[4\]"):
+        P.decode(raw, P.Share)
+
+
+def test_keys():
+    k = P.Keys("random-N16-s0")
+    assert k.meas(3) == "dcmg/random-N16-s0/meas/3"
+    assert k.share(0) == "dcmg/random-N16-s0/share/0"
+    assert k.alive("controller", 2) == "dcmg/random-N16-s0/alive/controller/2"
+    assert k.alive("manager") == "dcmg/random-N16-s0/alive/manager"
+    assert k.all == "dcmg/random-N16-s0/**"
+    assert P.Keys("my grid*").base == "dcmg/my_grid_"
+    assert P.Keys.last_index("dcmg/g/cmd/12") == 12
+    with pytest.raises(P.ProtocolError):
+        P.Keys.last_index("dcmg/g/telemetry")
