@@ -68,8 +68,20 @@ def build_parser() -> argparse.ArgumentParser:
         for flags, kw in sc.args:
             sp.add_argument(*flags, **kw)
         sp.set_defaults(_func=sc.func, _name=sc.name)
+    _add_codesign_parsers(sub)
     _add_service_parsers(sub)
     return p
+
+
+def _add_codesign_parsers(sub) -> None:
+    """`dcmg design` and `dcmg verify` from codesign.cli_support (issue 3)."""
+    try:
+        from codesign import cli_support
+    except ImportError:
+        return
+    for name, add in (("design", cli_support.add_design_parser), ("verify", cli_support.add_verify_parser)):
+        sp = add(sub)
+        sp.set_defaults(_func=sp.get_default("func"), _name=name)
 
 
 # The Zenoh services (issue 4): each module's add_parser(subparsers) adds its subcommand

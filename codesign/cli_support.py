@@ -1,0 +1,168 @@
+"""CLI pieces for `dcmg design` and `dcmg verify` (wired into services/cli.py by the lead).
+
+    dcmg design --scenario NAME|FILE [--n N --seed S] [--formulation paper|robust]
+                [--graph soft|hard] [--structure full|pi] --out design.json [--figure topo.png]
+    dcmg verify design.json [--scenario NAME|FILE] [--no-sim] [--report report.json]
+
+`design` prints a summary table and writes design.json and a topology figure (physical lines
+and communication links); an infeasible design prints the stage that failed and the nearest
+numbers and exits 2 (never a traceback).  `verify` re-runs the independent verification
+(codesign.verify) and exits 1 if any check fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+
+def add_design_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("design", help="co-design local/global controllers and the communication topology")
+    p.add_argument("--scenario", required=True, help="built-in name (paper, random) or a TOML file")
+    p.add_argument("--n", type=int, default=None, help="number of DGs (random)")
+    p.add_argument("--seed", type=int, default=None, help="seed (random)")
+    p.add_argument("--formulation", choices=("paper", "robust"), default="robust")
+    p.add_argument("--graph", choices=("soft", "hard"), default="soft")
+    p.add_argument("--structure", choices=("full", "pi"), default=None,
+                   help="local gains: full = [k_V, k_I, k_v], pi = [k_V, 0, k_v] (default: robust full, paper pi)")
+    p.add_argument("--out", required=True, help="design.json to write")
+    p.add_argument("--figure", default=None, help="topology figure (default: <out>.topology.png)")
+    p.add_argument("--no-verify", action="store_true",
+                   help="skip the independent verification (eigenvalues, H-inf, simulation) stored in the artifact")
+    p.set_defaults(func=cmd_design)
+    return p
+
+
+def add_verify_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("verify", help="independent verification of a design.json")
+    p.add_argument("design", help="design.json")
+    p.add_argument("--scenario", default=None,
+                   help="scenario whose load sequence is simulated (default: the paper sequence on the design's grid)")
+    p.add_argument("--no-sim", action="store_true", help="skip the nonlinear simulation")
+    p.add_argument("--report", default=None, help="write the full report (JSON)")
+    p.set_defaults(func=cmd_verify)
+    return p
+
+
+def _fmt(x, nd=4):
+    if x is None:
+        return "-"
+    if isinstance(x, float):
+        return f"{x:.{nd}g}"
+    return str(x)
+
+
+def summary_table(design) -> str:
+    g = design.grid
+    rows = [f"design {g.name}: formulation {design.formulation}, graph {design.graph}, N = {g.N}, L = {g.L}",
+            f"{'DG':6s} {'k_V':>9s} {'k_I':>9s} {'k_v':>10s} {'nu':>9s} {'rho':>9s} {'V_r [V]':>9s} {'links in':>10s}"]
+    for i, (d, e) in enumerate(zip(g.dgs, design.local)):
+        lin = ",".join(g.dgs[j].name for a, j in design.global_.links if a == i)
+        rows.append(f"{d.name:6s} {e.K0[0]:9.4g} {e.K0[1]:9.4g} {e.K0[2]:10.4g} {_fmt(e.nu):>9s} {_fmt(e.rho):>9s} "
+                    f"{design.equilibrium.V_r[i]:9.4f} {lin:>10s}")
+    k = np.array(design.global_.k)
+    c = design.certificate
+    rows.append(f"links {len(design.global_.links)}, max |k_ij| = {np.abs(k).max():.4g} V per A/kW, "
+                f"gamma = {design.global_.gamma:.4g}")
+    rows.append(f"certificate: valid = {c.valid}, min eig W = {c.min_eig:.3e}, slack = {c.slack_trace}, "
+                f"{c.solver} {c.status}; time {design.timing.total_s:.2f} s (solver {design.timing.solver_s:.2f} s)")
+    v = design.verification
+    if v.hinf_norm is not None:
+        rows.append(f"verification: max Re(eig) = {v.max_real_eig:.4g} 1/s, H-inf = {v.hinf_norm:.4g} (gamma {design.global_.gamma:.4g})")
+    return "\n".join(rows)
+
+
+def topology_figure(design, path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    g = design.grid
+    pos = np.array([[d.position.x, d.position.y] for d in g.dgs])
+    fig, axs = plt.subplots(1, 2, figsize=(9, 4.2))
+    for ax, title in zip(axs, ("physical lines", f"communication ({design.graph} graph)")):
+        ax.set_title(title)
+        ax.set_aspect("equal")
+        ax.set_xlim(-0.05, 1.05)
+        ax.set_ylim(-0.05, 1.05)
+        ax.scatter(pos[:, 0], pos[:, 1], s=220, c="#cfe3ff", edgecolors="k", zorder=3)
+        for i, d in enumerate(g.dgs):
+            ax.annotate(d.name, pos[i], ha="center", va="center", fontsize=8, zorder=4)
+    for a, b in g.endpoints():
+        axs[0].plot(*pos[[a, b]].T, "k-", lw=2)
+        axs[1].plot(*pos[[a, b]].T, color="0.85", lw=1)
+    k = np.array(design.global_.k)
+    mx = np.abs(k).max() if k.size else 1.0
+    phys = {(a, b) for a, b in g.endpoints()} | {(b, a) for a, b in g.endpoints()}
+    for i, j in design.global_.links:
+        col = "tab:blue" if (i, j) in phys else "tab:red"
+        axs[1].annotate("", xy=pos[i], xytext=pos[j],
+                        arrowprops=dict(arrowstyle="->", color=col, lw=0.8 + 2.5 * abs(k[i, j]) / (mx or 1),
+                                        shrinkA=11, shrinkB=11, connectionstyle="arc3,rad=0.12"))
+    axs[1].text(0.0, -0.04, "blue: along a line, red: extra link; width ~ |k_ij|", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def cmd_design(args) -> int:
+    from dcmg_model.schema import GridError
+    from .artifact import save_design
+    from .errormodel import DesignError
+    from .formulations import Options
+    from .pipeline import Designer, resolve
+    warnings.filterwarnings("ignore", module="cvxpy")
+    try:
+        src = resolve(args.scenario, args.n, args.seed)
+        opts = Options(structure=args.structure)
+        designer = Designer(args.formulation, args.graph, opts)
+        ver = not getattr(args, "no_verify", False)
+        d = designer.design(src, verify=ver, simulate=ver)
+    except DesignError as e:
+        print(f"design failed at stage '{e.stage}': {e.reason}", file=sys.stderr)
+        for k, v in e.nearest.items():
+            print(f"  {k}: {json.dumps(v, default=float)[:300]}", file=sys.stderr)
+        return 2
+    except GridError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    save_design(d, args.out)
+    fig = args.figure or str(Path(args.out).with_suffix("")) + ".topology.png"
+    topology_figure(d, fig)
+    print(summary_table(d))
+    print(f"wrote {args.out} and {fig}")
+    return 0 if d.certificate.valid else 1
+
+
+def cmd_verify(args) -> int:
+    from dcmg_model import scenarios
+    from dcmg_model.schema import GridError, Scenario
+    from .artifact import load_design
+    from .verify import verify
+    warnings.filterwarnings("ignore", module="cvxpy")
+    try:
+        d = load_design(args.design)
+        if args.scenario:
+            sc = scenarios.get(args.scenario)
+            if sc.grid.N != d.grid.N:
+                raise GridError(f"--scenario {args.scenario!r} has N = {sc.grid.N}, the design has N = {d.grid.N}")
+            import msgspec
+            sc = msgspec.structs.replace(sc, grid=d.grid)
+        else:
+            sc = Scenario(name=d.grid.name, grid=d.grid, duration=10.0,
+                          events=scenarios.paper_load_sequence(), description="paper load sequence")
+        v, rep = verify(d, sc, simulate=not args.no_sim)
+    except GridError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    for name, ok in rep["checks"].items():
+        print(f"{'PASS' if ok else 'FAIL'}  {name}")
+    print(f"max Re(eig) = {v.max_real_eig:.4g} 1/s; H-inf (physical channels -> error states) = {v.hinf_norm:.5g}; "
+          f"gamma = {d.global_.gamma:.5g}; recomputed certificate min eig = {rep['recertify'].get('min_eig')}")
+    if args.report:
+        Path(args.report).write_text(json.dumps(rep, indent=1, default=float))
+    return 0 if rep["ok"] else 1

@@ -1,0 +1,231 @@
+"""Independent verification of a design (no use of the design's own LMI numbers).
+
+1. Linearised closed loop from the *physical ODE* (``dcmg_model.model.linearize``: Jacobian
+   of DGEQ + Eq:line + ZIP loads + the law) at every declared load state; max Re(eig) < 0.
+2. H-infinity norm from physical disturbances (w_v/C_t into dV, w_c/L_t into dI_t, w-bar/L_l
+   into dI_l) to all error states (V~, I~_t, v~, I~_l), by bisection on the Hamiltonian
+   (exact to a relative 1e-6), reported next to gamma (the channels coincide with the
+   design's, so hinf <= gamma must hold).
+3. Re-certification: a fresh network dissipation LMI (codesign.global_, analysis form) for
+   the stored K0 and k, its matrix re-evaluated in numpy, smallest eigenvalue > 0.
+4. Nonlinear simulation of the scenario (dcmg_model.simulate.simulate) with the design and
+   V_r re-chosen at every load event (as the manager will), beside the same design with
+   k = 0 and the droop baseline; the acceptance figures of issue 3 per stage.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from dcmg_model.equilibrium import operating_point
+from dcmg_model.metrics import metrics as sim_metrics
+from dcmg_model.model import DroopLaw, HierarchicalLaw, PlantState, linearize
+from dcmg_model.network import arrays
+from dcmg_model.schema import Grid, Scenario
+
+from .artifact import Design, Verification, law_from_design
+from .errormodel import DesignError, declared_load_states, tight_sector
+
+
+def physical_Bw(grid: Grid) -> np.ndarray:
+    a = arrays(grid)
+    N, L = a.N, a.n_lines
+    B = np.zeros((3 * N + L, 2 * N + L))
+    B[np.arange(N), np.arange(N)] = 1.0 / a.C_t
+    B[N + np.arange(N), N + np.arange(N)] = 1.0 / a.L_t
+    B[3 * N + np.arange(L), 2 * N + np.arange(L)] = 1.0 / a.L
+    return B
+
+
+def hinf_norm(A: np.ndarray, B: np.ndarray, C: np.ndarray, rtol: float = 1e-6) -> tuple[float, float]:
+    """||C (sI - A)^-1 B||_inf for stable A (D = 0): lower bound from a frequency sweep, then
+    bisection on the Hamiltonian H(g) = [[A, B B^T/g^2], [-C^T C, -A^T]] (g > norm iff H has
+    no eigenvalue on the imaginary axis).  Returns (norm, peak frequency [rad/s])."""
+    ev = np.linalg.eigvals(A)
+    if ev.real.max() >= 0:
+        return float("inf"), float("nan")
+    n = A.shape[0]
+    wmax = 10 * max(1.0, float(np.abs(ev).max()))
+    ws = np.concatenate([[0.0], np.geomspace(1e-3, wmax, 400), np.abs(ev.imag)])
+    best, wbest = 0.0, 0.0
+    I = np.eye(n)
+    for w in ws:
+        s = np.linalg.svd(C @ np.linalg.solve(1j * w * I - A, B), compute_uv=False)[0]
+        if s > best:
+            best, wbest = float(s), float(w)
+    lo, hi = best, 2.0 * best + 1e-12
+    BB, CC = B @ B.T, C.T @ C
+
+    def crosses(g):
+        H = np.block([[A, BB / g**2], [-CC, -A.T]])
+        e = np.linalg.eigvals(H)
+        tol = 1e-8 * max(1.0, float(np.abs(e).max()))
+        im = e[np.abs(e.real) < tol]
+        return im.size > 0, (np.abs(im.imag).max() if im.size else None)
+
+    while crosses(hi)[0]:
+        lo, hi = hi, 2 * hi
+    while hi - lo > rtol * hi:
+        mid = 0.5 * (lo + hi)
+        c, w = crosses(mid)
+        if c:
+            lo = mid
+            wbest = w if w is not None else wbest
+        else:
+            hi = mid
+    return float(hi), float(wbest)
+
+
+def _state_for(grid: Grid, loads) -> PlantState:
+    st = PlantState.nominal(grid)
+    st.loads = loads.copy()
+    return st
+
+
+def linear_checks(design: Design, scenario: Scenario | None = None) -> dict:
+    """Eigenvalues and H-inf norm of the physical linearisation at every declared state."""
+    grid = design.grid
+    src = scenario if scenario is not None else grid
+    states = declared_load_states(src)
+    Bw = physical_Bw(grid)
+    n = Bw.shape[0]
+    out = []
+    for s in states:
+        law = HierarchicalLaw.from_operating_point(grid, design.K0, design.k, s.op)
+        A = linearize(grid, s.op, law, _state_for(grid, s.loads))
+        mx = float(np.linalg.eigvals(A).real.max())
+        h, w = hinf_norm(A, Bw, np.eye(n)) if mx < 0 else (float("inf"), float("nan"))
+        out.append({"t": s.t, "max_real_eig": mx, "hinf": h, "peak_rad_s": w})
+    return {"states": out, "max_real_eig": max(o["max_real_eig"] for o in out),
+            "hinf_norm": max(o["hinf"] for o in out)}
+
+
+def recertify(design: Design, scenario: Scenario | None = None) -> dict:
+    """A fresh analysis LMI (network dissipation with block-diagonal storage) for the stored gains."""
+    from .formulations import Options, Problem, Robust
+    from .errormodel import NetworkedModel
+    from .global_ import RobustData, RobustGlobal
+    from .lmi import min_eig
+    grid = design.grid
+    src = scenario if scenario is not None else grid
+    states = declared_load_states(src)
+    sector = tight_sector(grid, states)
+    m = NetworkedModel.of(grid, sector.Y_A)
+    G = RobustGlobal(m, [])
+    K0 = design.K0
+    c0 = np.column_stack([np.zeros(m.N), m.L_t / 2, np.zeros(m.N)])
+    d = RobustData(m, sector, K0, c0, [], k_fixed=design.k, free_I_column=True)
+    gam = float(design.global_.gamma) if np.isfinite(design.global_.gamma) else 100.0
+    for gb in (gam / 3.0, 30.0, gam, 300.0):  # the scaling only conditions the problem
+        r = G._run("analysis", d, max(gb, 1.0))
+        if r["x"] is not None and r["status"] == "optimal":
+            break
+    if r["x"] is None:
+        return {"valid": False, "status": r["status"], "min_eig": None, "gamma": None}
+    W = -r["T"].evaluate(r["x"], r["D"])
+    Pm = min(min_eig(t.evaluate(r["x"])) for t in r["Ps"])
+    V = G.lay_a.vars
+    return {"valid": bool(min_eig(W) > 0 and Pm > 0 and r["status"] == "optimal"), "status": r["status"],
+            "min_eig": min_eig(W), "P_min_eig": Pm, "gamma": float(np.sqrt(r["x"][V["g2"]][0]))}
+
+
+def _redesign(grid, state):
+    return operating_point(grid, state.loads, state.closed, state.active)
+
+
+def _transient_dev(res) -> list[float]:
+    """Per stage: max_i,t |V_i(t) - V_i(end of stage)| [V] (the transient part of the deviation)."""
+    out = []
+    for st in res.stages:
+        sel = (res.t >= st["t0"] - 1e-12) & (res.t <= st["t1"] + 1e-12)
+        V = res.V[sel]
+        out.append(float(np.abs(V - V[-1]).max()) if V.size else 0.0)
+    return out
+
+
+def _sel(res, st):
+    return (res.t >= st["t0"] - 1e-12) & (res.t < st["t1"] - 1e-12) if st["t1"] < res.t[-1] else (res.t >= st["t0"] - 1e-12)
+
+
+def simulation_checks(design: Design, scenario: Scenario) -> dict:
+    """Nonlinear runs: design, design with k = 0, droop; the acceptance figures per stage."""
+    from dcmg_model.simulate import simulate
+    grid = design.grid
+    sc = scenario
+    t0 = time.perf_counter()
+    runs = {}
+    laws = {"design": law_from_design(design),
+            "k0": HierarchicalLaw(grid, design.K0, np.zeros_like(design.k),
+                                  np.array(design.equilibrium.V_r), np.array(design.equilibrium.u_s),
+                                  np.array(design.equilibrium.I_t)),
+            "droop": DroopLaw(grid)}
+    for name, law in laws.items():
+        res = simulate(sc, law, redesign=_redesign if name != "droop" else None)
+        runs[name] = (res, sim_metrics(res))
+    md, mk, mr = runs["design"][1], runs["k0"][1], runs["droop"][1]
+    td, tr = _transient_dev(runs["design"][0]), _transient_dev(runs["droop"][0])
+    nominal = [i for i, st in enumerate(runs["design"][0].stages)]
+    from dcmg_model.equilibrium import Loads
+    nom = Loads.nominal(grid)
+    # the stage(s) at the nominal load: replay the load state of each stage
+    from .errormodel import _apply_load_event
+    from dcmg_model.schema import LoadEvent
+    cur = nom.copy()
+    st_loads = []
+    groups = sorted({e.t for e in sc.events})
+    for t in groups:
+        for e in sc.events:
+            if e.t == t and isinstance(e, LoadEvent):
+                cur = _apply_load_event(grid, nom, cur, e)
+        st_loads.append(cur.copy())
+    stage_nominal = [np.allclose(l.Y, nom.Y) and np.allclose(l.I, nom.I) and np.allclose(l.P, nom.P)
+                     for l in st_loads]
+    stages = []
+    for k, (sd, sk, sr) in enumerate(zip(md["stages"], mk["stages"], mr["stages"])):
+        stages.append({
+            "index": k, "t0": sd["t0"], "event": sd["event"],
+            "end_error_rel": sd["end_error_rel"],
+            "max_dev_V": sd["max_dev_V"], "max_dev_V_droop": sr["max_dev_V"],
+            "transient_dev_V": td[k], "transient_dev_V_droop": tr[k],
+            "spread_integral": sd["sharing_spread_integral"], "spread_integral_k0": sk["sharing_spread_integral"],
+            "spread_end": sd["sharing_spread_end"],
+            "nominal_load": bool(stage_nominal[k]) if k < len(stage_nominal) else False,
+            "u_max": float(runs["design"][0].u[_sel(runs["design"][0], sd)].max()),
+            "u_min": float(runs["design"][0].u[_sel(runs["design"][0], sd)].min()),
+        })
+    ev = [s for s in stages if s["index"] > 0]
+    checks = {
+        "within_1pct_end_of_every_stage": all(s["end_error_rel"] <= 0.01 for s in stages),
+        "smaller_transient_than_droop_every_event": all(s["transient_dev_V"] < s["transient_dev_V_droop"] for s in ev),
+        "smaller_max_dev_than_droop_every_event": all(s["max_dev_V"] < s["max_dev_V_droop"] for s in ev),
+        "spread_le_1pct_at_nominal": all(s["spread_end"] <= 0.01 for s in stages if s["nominal_load"]) and
+        any(s["nominal_load"] for s in stages),
+        "consensus_earns_links_every_event": all(s["spread_integral"] < s["spread_integral_k0"] for s in ev),
+    }
+    return {"stages": stages, "checks": checks, "wall_s": time.perf_counter() - t0,
+            "window_ok": md["summary"]["window_ok"]}
+
+
+def verify(design: Design, scenario: Scenario | None = None, simulate: bool = True) -> tuple[Verification, dict]:
+    """Run every check; returns (Verification for the artifact, report with pass/fail per check)."""
+    rep = {"checks": {}}
+    lin = linear_checks(design, scenario)
+    rep["linear"] = lin
+    rep["checks"]["stable_every_state"] = lin["max_real_eig"] < 0
+    rep["checks"]["hinf_le_gamma"] = bool(lin["hinf_norm"] <= design.global_.gamma * (1 + 1e-6))
+    rc = recertify(design, scenario)
+    rep["recertify"] = rc
+    rep["checks"]["certificate_recomputed_valid"] = bool(rc["valid"])
+    rep["checks"]["certificate_stored_valid"] = bool(design.certificate.valid and design.certificate.min_eig > 0
+                                                     and design.certificate.slack_trace == 0.0)
+    sim = {}
+    if simulate and scenario is not None:
+        s = simulation_checks(design, scenario)
+        rep["sim"] = s
+        rep["checks"].update(s["checks"])
+        sim = {"checks": s["checks"], "stages": s["stages"], "wall_s": s["wall_s"]}
+    v = Verification(max_real_eig=lin["max_real_eig"], hinf_norm=lin["hinf_norm"], sim=sim)
+    rep["ok"] = all(bool(x) for x in rep["checks"].values())
+    return v, rep
