@@ -130,6 +130,7 @@ def cmd_design(args) -> int:
     except GridError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     save_design(d, args.out)
     fig = args.figure or str(Path(args.out).with_suffix("")) + ".topology.png"
     topology_figure(d, fig)
