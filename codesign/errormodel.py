@@ -63,6 +63,20 @@ def _apply_load_event(grid: Grid, nominal: Loads, cur: Loads, ev: LoadEvent) -> 
     return new
 
 
+def _timeline_loads(scenario: Scenario):
+    """(t, Loads) after the load events at each event time of the scenario (t = 0 first)."""
+    grid = scenario.grid
+    nominal = Loads.nominal(grid)
+    cur = nominal.copy()
+    events = sorted(scenario.events, key=lambda e: e.t)
+    times = sorted({e.t for e in events if isinstance(e, LoadEvent)} | {0.0})
+    for t in times:
+        for ev in events:
+            if isinstance(ev, LoadEvent) and ev.t == t:
+                cur = _apply_load_event(grid, nominal, cur, ev)
+        yield t, cur.copy()
+
+
 def declared_load_states(scenario: Scenario | Grid, include_nominal: bool = True) -> list[LoadState]:
     """The distinct load states a scenario declares (t = 0 state, then after every load event),
     plus the grid's nominal ZIP load (the design's nominal operating point), each with its
@@ -74,14 +88,7 @@ def declared_load_states(scenario: Scenario | Grid, include_nominal: bool = True
     if include_nominal:
         seq.append((-1.0, nominal.copy()))
     if isinstance(scenario, Scenario):
-        cur = nominal.copy()
-        events = sorted(scenario.events, key=lambda e: e.t)
-        times = sorted({e.t for e in events if isinstance(e, LoadEvent)} | {0.0})
-        for t in times:
-            for ev in events:
-                if isinstance(ev, LoadEvent) and ev.t == t:
-                    cur = _apply_load_event(grid, nominal, cur, ev)
-            seq.append((t, cur.copy()))
+        seq.extend(_timeline_loads(scenario))
     out: list[LoadState] = []
     seen: list[Loads] = []
     for t, ld in seq:
@@ -244,16 +251,8 @@ def load_events(scenario, states: list[LoadState]) -> list[tuple[LoadState, Load
         return None
 
     if isinstance(scenario, Scenario):
-        grid = scenario.grid
-        nominal = Loads.nominal(grid)
-        cur = nominal.copy()
         seq = []
-        events = sorted(scenario.events, key=lambda e: e.t)
-        times = sorted({e.t for e in events if isinstance(e, LoadEvent)} | {0.0})
-        for t in times:
-            for ev in events:
-                if isinstance(ev, LoadEvent) and ev.t == t:
-                    cur = _apply_load_event(grid, nominal, cur, ev)
+        for _, cur in _timeline_loads(scenario):
             s = find(cur)
             if s is not None and (not seq or s is not seq[-1]):
                 seq.append(s)
