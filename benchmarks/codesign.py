@@ -70,10 +70,19 @@ def main(argv=None):
     warnings.filterwarnings("ignore")
     out = {"machine_note": "2 shared cores; times are wall-clock", "results": []}
     for N in a.sizes:
-        out["results"].append(one(N, -1 if N == 4 else 1, a.repeat if N <= 32 else a.repeat_large))
+        t0 = time.perf_counter()
+        try:
+            out["results"].append(one(N, -1 if N == 4 else 1, a.repeat if N <= 32 else a.repeat_large))
+        except Exception as e:  # a failed design is a result: record the stage and the time spent
+            out["results"].append({"N": N, "failed": True, "reason": str(e)[:300],
+                                   "elapsed_s": time.perf_counter() - t0})
+            print(N, "FAILED", str(e)[:200], flush=True)
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         Path(a.out).write_text(json.dumps(out, indent=1))
     for r in out["results"]:
+        if r.get("failed"):
+            print(f"N={r['N']:3d} failed after {r['elapsed_s']:.0f} s: {r['reason']}")
+            continue
         print(f"N={r['N']:3d} L={r['L']:3d} first {r['median_first_total_s']:.2f} s (solver {r['median_first_solver_s']:.2f}, "
               f"build {r['median_first_build_s']:.2f}); re-solve {r['median_resolve_total_s']:.2f} s "
               f"(solver {r['median_resolve_solver_s']:.2f}, build {r['median_resolve_build_s']:.2f}); "
