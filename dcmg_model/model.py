@@ -143,8 +143,8 @@ def apply_event(grid: Grid, state: PlantState, event) -> str:
         return f"line {grid.lines[l].name} {'closed' if event.closed else 'opened'}"
     if isinstance(event, DGTripEvent):
         i = grid.dg_index(event.dg)
-        state.tripped[i] = True
-        return f"DG {grid.dgs[i].name} tripped"
+        state.tripped[i] = not event.reclose
+        return f"DG {grid.dgs[i].name} {'reclosed (joined)' if event.reclose else 'tripped'}"
     raise GridError(f"unknown event type {type(event).__name__}")
 
 

@@ -141,10 +141,12 @@ class LineEvent(msgspec.Struct, tag="line", tag_field="kind", forbid_unknown_fie
 
 
 class DGTripEvent(msgspec.Struct, tag="dg_trip", tag_field="kind", forbid_unknown_fields=True):
-    """Trip a DG: its converter current is forced to zero (breaker opens), its load stays."""
+    """Trip a DG: its converter current is forced to zero (breaker opens), its load stays.
+    reclose = true closes the breaker again: the DG (re)joins (plug-and-play, docs/drills.md)."""
 
     t: float
     dg: Union[int, str]
+    reclose: bool = False
 
 
 Event = Union[LoadEvent, LineEvent, DGTripEvent]

@@ -32,6 +32,7 @@ import time
 
 import numpy as np
 
+from . import faults as F
 from . import protocol as P
 from .runtime import Service, common_args, log, scenario_from_args, zenoh_kw
 
@@ -66,6 +67,12 @@ class Controller(Service):
         self.wait_since = 0.0
         self.epoch = 0
         self.dead: set[int] = set()  # peers whose liveliness token went away
+        # fault injection (services/faults.py): the receive-side filter of the share path;
+        # seen_tick[j]: newest tick of j's share that arrived, delivered or not (lockstep
+        # does not wait for a share that a fault removed)
+        self.faults = F.FaultFilter(dg, self.N)
+        self.seen_tick = np.full(self.N, -1, np.int64)
+        self._prev_ctrl = None  # the law before a switch (bumpless transfer, _try_compute)
 
     # ------------------------------------------------------------ setup
     def setup(self):
@@ -81,6 +88,13 @@ class Controller(Service):
         self.pub_ack = self.session.declare_publisher(k.ack(i), express=True, congestion_control=_block())
         self.subscribe(k.config(i), P.Config, self.on_config)
         self.subscribe(k.meas(i), P.Measurement, self.on_meas)
+        self.subscribe(F.set_key(k), F.FaultSet, self.on_faults)
+        try:  # the fault set in force (a drill answers; nothing when no one injects faults)
+            for reply in self.session.get(F.state_key(k), timeout=0.3):
+                if reply.ok is not None:
+                    self.on_faults(P.decode(reply.ok.payload.to_bytes(), F.FaultSet), None)
+        except Exception as e:  # noqa: BLE001
+            log(self.name, f"fault state query: {e}")
         # the current config from the manager (also after a restart)
         t0 = time.monotonic()
         while not self.stop.is_set() and self.config is None and not self.pending:
@@ -136,7 +150,17 @@ class Controller(Service):
                 counters["malformed.share"] += 1
                 return
             counters[f"rx.share.{j}"] += 1
-            self.on_share(msg)
+            with self.lock:  # one hold: a compute must not see seen_tick before the share
+                if msg.tick > self.seen_tick[j]:
+                    self.seen_tick[j] = msg.tick
+                deliver = self.faults.on_share(j, msg.tick, msg)
+                if not deliver:
+                    counters[f"fault.share.{j}"] += 1
+                    # lockstep: the removed share no longer holds up tick k
+                    if self.last_meas is not None and self.last_meas.tick > self.done_tick:
+                        self._try_compute(final=False)
+                for m in deliver:
+                    self.on_share(m)
         return on_share
 
     def _declare_peers(self, js):
@@ -159,9 +183,16 @@ class Controller(Service):
             for j in drop:
                 self.shares[j] = np.nan
                 self.share_tick[j] = -1
+                self.seen_tick[j] = -1
         for s in subs:
             s.undeclare()
             self.counters["unsubscribe"] += 1
+
+    def on_faults(self, msg, sample):
+        with self.lock:
+            if self.faults.update(msg):
+                self.counters["fault_sets"] += 1
+                log(self.name, f"fault set rev {msg.revision}: {len(msg.faults)} fault(s)")
 
     def _ack(self, cfg: P.Config, active: bool, tick: int):
         self.pub_ack.put(P.encode(P.ConfigAck(P.SCHEMA_VERSION, self.dg, cfg.epoch,
@@ -225,6 +256,8 @@ class Controller(Service):
         switched = None
         while self.pending and (self.pending[0].activation_tick <= tick or self.config is None):
             cfg = self.pending.pop(0)
+            if self.ctrl is not None and self._prev_ctrl is None:
+                self._prev_ctrl = self.ctrl  # bumpless transfer at the next command
             self.ctrl = self._make_law(cfg)
             self.config = cfg
             self.epoch = cfg.epoch
@@ -266,6 +299,8 @@ class Controller(Service):
                     # misses this step) and count it.
                     self.counters["meas_skipped_late"] += 1
                     return
+            for held in self.faults.due(msg.tick):  # delayed shares now due (faults.py)
+                self.on_share(held)
             self._activate_due(msg.tick)
             if msg.tripped_mask != self.tripped_mask:
                 self.tripped_mask = msg.tripped_mask
@@ -298,7 +333,7 @@ class Controller(Service):
         cfg = self.config
         if not final:
             for p in cfg.peers:
-                if (self.share_tick[p.j] < k and not (self.tripped_mask >> p.j) & 1
+                if (max(self.share_tick[p.j], self.seen_tick[p.j]) < k and not (self.tripped_mask >> p.j) & 1
                         and p.j not in self.dead):
                     return  # lockstep: wait for this peer's share of tick k
         stale = []
@@ -313,6 +348,23 @@ class Controller(Service):
             self.counters["stale_terms"] += len(stale)
         if stale != self.stale_now:
             self.stale_now = stale
+            # report a change of the stale set at once (detection tick = k), not only at 2 Hz
+            self.defer(self.publish_status, self.status_msg(k, self.epoch, stale_peers=list(stale),
+                                                            text="stale change"))
+        if self._prev_ctrl is not None:
+            # bumpless transfer (docs/drills.md): at the switch the integrator v_i is
+            # re-initialised so that the new law's u_i equals the old law's for this same
+            # measurement; the new reference is then reached through the closed loop
+            # instead of as a step of u (a changed I_t_ref alone can step u by tens of V)
+            old, self._prev_ctrl = self._prev_ctrl, None
+            i, law = self.dg, self.ctrl.law
+            sh_old = np.where(np.isfinite(shares), shares, m.I_t / float(law.P_n[i]))  # a peer
+            u_old = old.law.u_local(i, m.V, m.I_t, old.v, sh_old)  # no longer heard: term dropped
+            u_new = law.u_local(i, m.V, m.I_t, self.ctrl.v, shares)
+            k_v = law.u_local(i, m.V, m.I_t, self.ctrl.v + 1.0, shares) - u_new
+            if abs(k_v) > 1e-12 and math.isfinite(u_old) and math.isfinite(u_new):
+                self.ctrl.v = self.ctrl.v + (u_old - u_new) / k_v
+                self.counters["bumpless"] += 1
         xi = self.ctrl.v
         u = self.ctrl.step(m.V, m.I_t, shares)
         cmd = P.encode(P.Command(P.SCHEMA_VERSION, k, self.dg, float(u), float(xi), self.epoch,

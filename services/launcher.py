@@ -87,6 +87,8 @@ class Supervisor:
 
     def __init__(self, log_dir: Path, env: dict | None = None):
         self.children: list[Child] = []
+        self.retired: list[Child] = []  # killed on purpose (drills), no longer supervised
+        self.restarts: list[dict] = []
         self.log_dir = log_dir
         log_dir.mkdir(parents=True, exist_ok=True)
         self.env = dict(os.environ if env is None else env)
@@ -98,6 +100,51 @@ class Supervisor:
     def spawn(self, name: str, argv: list[str]) -> Child:
         c = Child(name, argv, self.log_dir / f"{name.replace('/', '-')}.log", self.env)
         self.children.append(c)
+        return c
+
+    def get(self, name: str) -> Child:
+        for c in self.children:
+            if c.name == name:
+                return c
+        raise KeyError(f"no child named {name!r} (children: {[c.name for c in self.children]})")
+
+    def kill(self, name: str, sig: int = signal.SIGKILL, wait: float = 10.0) -> Child:
+        """Kill child `name` (a crash: SIGKILL by default) and wait for it; it is no longer
+        supervised (not counted as failed)."""
+        c = self.get(name)
+        c.stopped_by_us = True
+        if c.proc.poll() is None:
+            try:
+                os.killpg(c.proc.pid, sig)
+            except (ProcessLookupError, PermissionError):
+                c.proc.send_signal(sig)
+        c.proc.wait(wait)
+        c.close()
+        self.children.remove(c)
+        self.retired.append(c)
+        return c
+
+    def restart(self, name: str, extra: list[str] = ()) -> Child:
+        """(Re)start child `name` with its original arguments (killing it first if it still
+        runs).  Its --mesh becomes every other child's endpoint: the children that had
+        connected to it lost that link when it died, so the new process links to all."""
+        try:
+            old = self.get(name)
+            self.kill(name)
+        except KeyError:
+            old = next(c for c in reversed(self.retired) if c.name == name)
+        argv = list(old.argv)
+        if "--mesh" in argv:
+            eps = []
+            for c in self.children:
+                if "--listen" in c.argv:
+                    eps.append(c.argv[c.argv.index("--listen") + 1])
+            argv[argv.index("--mesh") + 1] = ",".join(eps)
+        argv += [a for a in extra if a not in argv]
+        n = sum(1 for c in self.retired if c.name == name)
+        c = Child(name, argv, self.log_dir / f"{name.replace('/', '-')}.restart{n}.log", self.env)
+        self.children.append(c)
+        self.restarts.append({"name": name, "pid": c.pid, "t": time.monotonic()})
         return c
 
     def failed(self) -> list[Child]:
@@ -129,7 +176,9 @@ def child_argv(module: str, args: list[str]) -> list[str]:
     return [sys.executable, "-m", f"services.{module}", *args]
 
 
-def run_up(ns) -> int:
+def run_up(ns, hook=None) -> int:
+    """hook (drills): an object with .started(session, sup, keys) called once the run has
+    started and .poll(session, sup) called about every 20 ms while it runs."""
     from dcmg_model.schema import GridError
 
     from .manager import initial_design
@@ -247,7 +296,11 @@ def run_up(ns) -> int:
             t_start = time.monotonic()
             nxt = 0.0
             reported: set[str] = set()
+            if hook is not None:
+                hook.started(s, sup, keys)
             while not stop.is_set():
+                if hook is not None:
+                    hook.poll(s, sup)
                 now = time.monotonic()
                 if plant_status.get("text") in (None, "waiting") and now >= nxt:
                     s.put(keys.ctl, P.encode(P.Control(P.SCHEMA_VERSION, "start")))
@@ -290,7 +343,8 @@ def run_up(ns) -> int:
     wall = time.perf_counter() - wall0
     run = {"scenario": sc.name, "mode": ns.mode, "duration_s": sc.duration, "wall_s": wall,
            "signal": got_signal[0] if got_signal else None,
-           "children": {c.name: c.poll() for c in sup.children}}
+           "children": {c.name: c.poll() for c in sup.children},
+           "restarts": [{k: v for k, v in r.items() if k != "t"} for r in sup.restarts]}
     stats_path = out / "plant_stats.json"
     if stats_path.exists():
         run["plant"] = json.loads(stats_path.read_text())

@@ -40,6 +40,8 @@ from . import protocol as P
 from .runtime import Service, common_args, log, scenario_from_args, zenoh_kw
 
 DESIGN_SCHEMA = "dcmg.design/1"
+LOST_AFTER_TICKS = 10  # a link reported stale this many plant ticks in a row is lost
+STATE_FILE = "manager_state.json"  # in --out: the state a restarted manager resumes from
 
 
 # ---------------------------------------------------------------- design documents
@@ -165,7 +167,8 @@ class Manager(Service):
     def __init__(self, scenario, design: dict, *, period: float = 1e-3, margin: int = 50,
                  threshold: float = 0.05, redesign_initial: bool = False, auto_redesign: bool = True,
                  stale_ticks: int = 3, connect: str | None = None, redesign_fn=None,
-                 out: str | None = None, listen: str | None = None, mesh=(), mesh_size=None):
+                 out: str | None = None, listen: str | None = None, mesh=(), mesh_size=None,
+                 resume: bool = False):
         super().__init__(scenario.grid.name, None, connect, listen=listen, mesh=mesh, mesh_size=mesh_size)
         self.scenario = scenario
         self.grid = scenario.grid
@@ -185,13 +188,15 @@ class Manager(Service):
         self.live: set[int] = set()
         self.lost_links: set[tuple[int, int]] = set()
         self.suspect: set[tuple[int, int]] = set()
+        self.stale_since: dict[tuple[int, int], int] = {}  # link -> first tick reported stale
+        self.stale_reports: dict[tuple[int, int], int] = {}  # link -> reports naming it in a row
         self.acks: dict[int, dict] = {}
         self.reconfigs: list[dict] = []
         self.history: list[dict] = []
         from dcmg_model.model import PlantState, steady_state
 
         st = PlantState.initial(scenario)
-        if redesign_initial:
+        if redesign_initial and not (resume and out and (Path(out) / STATE_FILE).exists()):
             design = self.redesign_fn(self.grid, st, design)
         self.design = design
         self.ref_state = st.copy()  # the plant state the design in force was made for
@@ -204,6 +209,9 @@ class Manager(Service):
         self.history.append({"epoch": 1, "activation_tick": 0, "reason": "initial",
                              "V_r": design["equilibrium"]["V_r"]})
         self.seen_ctl: set[int] = set()
+        self.resumed = False
+        if resume and out and (Path(out) / STATE_FILE).exists():
+            self._resume(Path(out) / STATE_FILE)
         from dcmg_model.network import arrays as grid_arrays
 
         self._nominal = grid_arrays(self.grid)
@@ -214,6 +222,56 @@ class Manager(Service):
                 self.redesign_fn(self.grid, st.copy(), design)
             except Exception:  # noqa: BLE001 - a failing warm-up is reported when it matters
                 pass
+
+    # ------------------------------------------------------------ saved state (restart)
+    def _save_state(self):
+        """manager_state.json in --out: what a restarted manager needs to take over (the
+        design and epoch in force, its activation tick, lost links, the reference state)."""
+        if not self.out:
+            return
+        with self.lock:
+            c0 = next(iter(self.configs.values()))
+            doc = {"epoch": self.epoch, "activation_tick": c0.activation_tick, "reason": c0.reason,
+                   "design": self.design, "lost_links": sorted(map(list, self.lost_links)),
+                   "ref": {"Y": self.ref_state.loads.Y.tolist(), "I": self.ref_state.loads.I.tolist(),
+                           "P": self.ref_state.loads.P.tolist(), "closed": self.ref_state.closed.tolist(),
+                           "tripped": self.ref_state.tripped.tolist()},
+                   "history": self.history, "reconfigs": [{k: v for k, v in r.items() if k != "t_trigger"}
+                                                          for r in self.reconfigs],
+                   "peers": {c.dg: [p.j for p in c.peers] for c in self.configs.values()}}
+        d = Path(self.out)
+        d.mkdir(parents=True, exist_ok=True)
+        tmp = d / (STATE_FILE + ".tmp")
+        tmp.write_text(json.dumps(doc))
+        tmp.replace(d / STATE_FILE)
+
+    def _resume(self, path):
+        doc = json.loads(Path(path).read_text())
+        self.design = doc["design"]
+        self.epoch = int(doc["epoch"])
+        self.lost_links = {tuple(l) for l in doc.get("lost_links", [])}
+        r = doc["ref"]
+        st = self.ref_state
+        st.loads.Y[:] = r["Y"]
+        st.loads.I[:] = r["I"]
+        st.loads.P[:] = r["P"]
+        st.closed[:] = r["closed"]
+        st.tripped[:] = r["tripped"]
+        self.plant_state = st.copy()
+        peers = {int(i): set(js) for i, js in doc.get("peers", {}).items()}
+        K0, k, *_ = design_arrays(self.design)
+        absent = {j for j in range(self.N)
+                  if any(k[i, j] != 0.0 and j not in peers.get(i, set()) for i in range(self.N) if i != j)}
+        absent = {j for j in absent if all(j not in v for v in peers.values())}
+        self.configs = self._configs(self.design, self.epoch, int(doc["activation_tick"]),
+                                     doc.get("reason", "resumed"), absent=absent)
+        self.history = doc.get("history", self.history)
+        self.reconfigs = doc.get("reconfigs", [])
+        for rc in self.reconfigs:
+            rc.setdefault("t_trigger", 0.0)
+        self.resumed = True
+        self.counters["resumed"] += 1
+        log(self.name, f"resumed from {path}: epoch {self.epoch}, lost links {sorted(self.lost_links)}")
 
     def _configs(self, d, epoch, activation, reason, v0=None, absent=()):
         K0, k, V_r, u_s, I_t = design_arrays(d)
@@ -253,6 +311,7 @@ class Manager(Service):
         self.worker.start()
         for c in self.configs.values():
             self.pub_cfg[c.dg].put(P.encode(c))
+        self._save_state()
         self.declare_alive()
 
     def on_query_design(self, query):
@@ -311,7 +370,7 @@ class Manager(Service):
             return f"line {self.grid.lines[l].name} {'closed' if st.closed[l] else 'opened'}"
         if not np.array_equal(st.tripped, ref.tripped):
             i = int(np.nonzero(st.tripped != ref.tripped)[0][0])
-            return f"DG {self.grid.dgs[i].name} tripped"
+            return f"DG {self.grid.dgs[i].name} {'tripped' if st.tripped[i] else 'joined'}"
         a = self._nominal
         for f, nom in (("Y", a.Y), ("I", a.I), ("P", a.P)):
             d = np.abs(getattr(st.loads, f) - getattr(ref.loads, f))
@@ -357,11 +416,20 @@ class Manager(Service):
             return
         with self.lock:
             now_stale = {(msg.dg, j) for j in msg.stale_peers if 0 <= j < self.N}
-            # a link is lost when two consecutive reports of its listener name it stale
-            # (one report can be a passing hiccup of a busy machine)
-            mine = {l for l in self.suspect if l[0] == msg.dg}
-            confirmed = now_stale & mine
-            self.suspect = (self.suspect - mine) | now_stale
+            # a link is lost when its listener has reported it stale continuously for at
+            # least LOST_AFTER_TICKS plant ticks (judged on the reports' ticks, not on wall
+            # time: a passing burst of lost samples, e.g. 4 in a row at 10 % loss, is not a
+            # lost link, however slowly a busy machine runs the ticks)
+            # (or named in two reports at the same tick: the ticks are not advancing)
+            since, nrep = self.stale_since, self.stale_reports
+            for l in [l for l in since if l[0] == msg.dg and l not in now_stale]:
+                del since[l]
+                nrep.pop(l, None)
+            for l in now_stale:
+                since.setdefault(l, msg.tick)
+                nrep[l] = nrep.get(l, 0) + 1
+            confirmed = {l for l in now_stale if msg.tick - since[l] >= LOST_AFTER_TICKS
+                         or (nrep[l] >= 2 and msg.tick == since[l])}
             new = confirmed - self.lost_links
             if new and self.auto and msg.tick > 0:
                 self.lost_links |= new
@@ -426,12 +494,18 @@ class Manager(Service):
                 dgs = sorted(self.live) if self.live else list(range(self.N))
                 self.reconfigs.append({"epoch": self.epoch, "reason": reason, "activation_tick": a,
                                        "t_trigger": t_trig, "solve_s": solve_s, "dgs": dgs,
+                                       "certified": bool((new.get("certificate") or {}).get("valid")),
+                                       "lost_links": sorted(map(list, lost)), "absent": sorted(absent),
                                        "all_active_s": None, "tick_trigger": getattr(self, "_tick_trigger", None)})
                 self.history.append({"epoch": self.epoch, "activation_tick": a, "reason": reason,
                                      "V_r": new["equilibrium"]["V_r"]})
                 cfgs = list(self.configs.values())
             for c in cfgs:
                 self.pub_cfg[c.dg].put(P.encode(c))
+            try:
+                self._save_state()
+            except OSError as e:
+                log(self.name, f"could not save the state: {e}")
             self.counters["redesigns"] += 1
             log(self.name, f"epoch {self.epoch} after '{reason}': solved in {solve_s * 1e3:.0f} ms, "
                            f"active at tick {a}")
@@ -470,6 +544,8 @@ def _args(p):
                    help="re-choose the operating point for the initial load state")
     p.add_argument("--no-redesign", action="store_true", help="never re-design (fixed design)")
     p.add_argument("--out", default=None, help="write manager.json and the last design.json here")
+    p.add_argument("--resume", action="store_true",
+                   help=f"take over from {STATE_FILE} in --out if it exists (a restarted manager)")
 
 
 def add_parser(subparsers):
@@ -509,7 +585,8 @@ def run(ns) -> int:
     d = initial_design(sc, ns.design)
     return Manager(sc, d, period=ns.period, margin=ns.margin, threshold=ns.threshold,
                    redesign_initial=ns.redesign_initial, auto_redesign=not ns.no_redesign,
-                   stale_ticks=ns.stale_ticks, **zenoh_kw(ns), out=ns.out).run()
+                   stale_ticks=ns.stale_ticks, **zenoh_kw(ns), out=ns.out,
+                   resume=getattr(ns, "resume", False)).run()
 
 
 if __name__ == "__main__":

@@ -23,7 +23,7 @@ ctl                          Control             launcher -> all (start / stop)
 design                       (queryable)         manager: replies with design.json bytes
 init                         (queryable)         manager: InitialState for the plant
 alive/<role>[/<i>]           (liveliness token)  every process
-faults/**                    reserved for fault injection (drills)
+faults/set, faults/state     FaultSet            fault injection (services/faults.py, drills)
 ===========================  ==================  ============================================
 
 Units: V [V], I_t, I_load, I_l [A], shares s = I_t/P_n [A/kW], t [s], stamps [ns]
@@ -115,11 +115,9 @@ class Config(msgspec.Struct, tag="config", **_S):
     v0: float | None = None  # [V s] initial integrator state (first config of a run only)
     design_id: str = ""
     reason: str = ""
-    manager: str = "manager"  # identity of the issuing manager (services/security.py checks it)
-    sig: bytes = b""  # HMAC tag over the message with sig emptied (services/security.py)
-    # config authenticity (services/security.py, ConfigGuard): the manager's identity and an
-    # HMAC-SHA256 tag over the message with sig = b"" (empty when no key is configured)
-    manager: str = ""
+    # config authenticity (services/security.py, ConfigGuard): the identity of the issuing
+    # manager and an HMAC-SHA256 tag over the message with sig = b"" (empty when no key is set)
+    manager: str = "manager"
     sig: bytes = b""
 
 

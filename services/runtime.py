@@ -20,7 +20,10 @@ from .zsession import peer_config
 
 import faulthandler
 
-faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 <pid>`: thread stacks
+try:
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 <pid>`: thread stacks
+except (OSError, ValueError, AttributeError):  # stderr without a file descriptor (pytest capture)
+    pass
 
 
 def log(role: str, msg: str) -> None:
