@@ -34,6 +34,7 @@ import numpy as np
 
 from . import faults as F
 from . import protocol as P
+from . import security
 from .runtime import Service, common_args, log, scenario_from_args, zenoh_kw
 
 
@@ -71,6 +72,9 @@ class Controller(Service):
         # seen_tick[j]: newest tick of j's share that arrived, delivered or not (lockstep
         # does not wait for a share that a fault removed)
         self.faults = F.FaultFilter(dg, self.N)
+        # config authenticity (services/security.py): only the manager's identity, an epoch
+        # newer than the last accepted one and, when a key is configured, a valid HMAC tag
+        self.guard = security.ConfigGuard(security.expected_manager(), security.load_key(), dg=dg)
         self.seen_tick = np.full(self.N, -1, np.int64)
         self._prev_ctrl = None  # the law before a switch (bumpless transfer, _try_compute)
 
@@ -213,6 +217,11 @@ class Controller(Service):
             known = {c.epoch for c in self.pending} | ({self.config.epoch} if self.config else set())
             if msg.epoch in known or (self.config is not None and msg.epoch < self.config.epoch):
                 self.counters["config_duplicates"] += 1
+                return
+            ok, why = self.guard.accept(msg)
+            if not ok:
+                self.counters["config_rejected"] += 1
+                log(self.name, f"config epoch {msg.epoch} from {msg.manager!r} rejected: {why}")
                 return
             self.pending.append(msg)
             self.pending.sort(key=lambda c: (c.activation_tick, c.epoch))

@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from . import protocol as P
+from . import security
 from .runtime import Service, common_args, log, scenario_from_args, zenoh_kw
 
 DESIGN_SCHEMA = "dcmg.design/1"
@@ -286,7 +287,12 @@ class Manager(Service):
                               float(u_s[i]), float(I_t[i]), float(P_n[i]), peers, int(activation),
                               self.h, self.stale_ticks,
                               None if v0 is None else float(v0[i]),
-                              f"{d.get('formulation', '')}:{epoch}", reason)
+                              f"{d.get('formulation', '')}:{epoch}", reason,
+                              manager=security.expected_manager())
+        master = security.load_key()  # the manager holds the master key; controller i holds K_i
+        if master is not None:
+            out = {i: security.sign(c, security.derive_key(master, security.controller_identity(i)))
+                   for i, c in out.items()}
         return out
 
     # ------------------------------------------------------------ setup

@@ -56,6 +56,12 @@ DEFAULT_MANAGER = "manager"
 SIG_FIELD = "sig"
 
 
+def expected_manager(env: dict | None = None) -> str:
+    """The manager's identity: $DCMG_MANAGER_ID, else "manager" (the certificate CN in docker/)."""
+    env = os.environ if env is None else env
+    return env.get("DCMG_MANAGER_ID") or DEFAULT_MANAGER
+
+
 def controller_identity(i: int) -> str:
     """The identity (certificate CN, key label) of the controller of DG index i."""
     if not isinstance(i, int) or i < 0:

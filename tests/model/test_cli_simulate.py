@@ -1,6 +1,5 @@
 """`dcmg simulate`: outputs, clear one-line errors with exit code 2, the subcommand registry."""
 
-import importlib.util
 import json
 import os
 import subprocess
@@ -70,13 +69,12 @@ def test_bad_input_one_line_exit_2(tmp_path, capsys, case):
     assert len(err.strip().splitlines()) == 1
 
 
-def test_design_without_codesign_artifact(tmp_path, capsys):
-    if importlib.util.find_spec("codesign.artifact") is not None:
-        pytest.skip("codesign.artifact exists: the design path is tested with the co-design")
+def test_malformed_design_file_is_a_clear_error(tmp_path, capsys):
     d = tmp_path / "design.json"
     d.write_text("{}")
     rc, _, err = _run(capsys, "simulate", "--design", str(d), "--out", str(tmp_path / "o"), "--quiet")
-    assert rc == 2 and "codesign.artifact.load_design" in err
+    assert rc == 2 and str(d) in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
 
 
 def test_random_scenario_and_zoh(tmp_path, capsys):
