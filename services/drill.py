@@ -585,7 +585,7 @@ def _jd(o):
 
 # ---------------------------------------------------------------- CLI
 def _args(p):
-    p.add_argument("drill", help=f"built-in drill name or drill TOML file")
+    p.add_argument("drill", nargs="?", default=None, help="built-in drill name or drill TOML file")
     p.add_argument("--out", default=None, help="output directory (default out/drill/<name>)")
     p.add_argument("--mode", choices=["lockstep", "realtime"], default=None, help="override the drill's mode")
     p.add_argument("--listen", default=None, help="the launcher's endpoint (default: a free loopback port)")
@@ -648,6 +648,10 @@ def run(ns) -> int:
         for n in builtin_names():
             print(n)
         return 0
+    if ns.drill is None:
+        print("dcmg drill: error: give a drill name or file (--list shows the built-in ones)",
+              file=sys.stderr)
+        return 2
     try:
         d = load_drill(ns.drill)
         if ns.mode:
