@@ -33,7 +33,7 @@ import struct
 
 import msgspec
 
-SCHEMA_VERSION = 1
+from .protocol import SCHEMA_VERSION  # one wire schema version for every message
 KINDS = ("drop", "loss", "delay", "isolate")
 
 
@@ -88,19 +88,11 @@ def encode(fs: FaultSet) -> bytes:
     return msgspec.msgpack.encode(fs)
 
 
-_DEC = msgspec.msgpack.Decoder(FaultSet)
-
-
 def decode(data: bytes) -> FaultSet:
-    from .protocol import ProtocolError
+    """A FaultSet from the wire (ProtocolError naming the problem, as every message)."""
+    from .protocol import decode as _decode
 
-    try:
-        fs = _DEC.decode(data)
-    except (msgspec.DecodeError, msgspec.ValidationError) as e:
-        raise ProtocolError(f"bad FaultSet payload ({len(data)} bytes): {e}") from None
-    if fs.v != SCHEMA_VERSION:
-        raise ProtocolError(f"FaultSet: schema version v = {fs.v}, expected {SCHEMA_VERSION}")
-    return fs
+    return _decode(data, FaultSet)
 
 
 def _u01(seed: int, i: int, j: int, tick: int, salt: int = 0) -> float:
