@@ -24,7 +24,6 @@ I/O worker: the control path (callbacks) never waits on them.
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import threading
@@ -35,7 +34,7 @@ import numpy as np
 from . import faults as F
 from . import protocol as P
 from . import security
-from .runtime import Service, common_args, log, scenario_from_args, zenoh_kw
+from .runtime import Service, common_args, log, scenario_from_args, zenoh_kw, service_cli
 
 
 class Controller(Service):
@@ -418,24 +417,15 @@ def _args(p):
                    help="lockstep: wait at most this long for a peer's share [s]")
 
 
-def add_parser(subparsers):
-    p = subparsers.add_parser("controller", help="the controller of one DG (a Zenoh service)")
-    _args(p)
-    p.set_defaults(_func=run)
-    return p
-
-
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="dcmg controller", description=__doc__.split("\n")[0])
-    _args(p)
-    ns = p.parse_args(argv)
-    return run(ns)
 
 
 def run(ns) -> int:
     """Run with parsed arguments (`dcmg controller` calls this)."""
     sc = scenario_from_args(ns)
     return Controller(sc, ns.dg, mode=ns.mode, **zenoh_kw(ns), peer_timeout=ns.peer_timeout).run()
+
+
+add_parser, main = service_cli('controller', 'the controller of one DG (a Zenoh service)', __doc__, _args, run)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,6 @@ PR_SET_PDEATHSIG so that they die if the launcher is killed outright.  Exit code
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
@@ -30,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from . import protocol as P
-from .runtime import log, set_pdeathsig
+from .runtime import log, set_pdeathsig, service_cli
 from .zsession import DEFAULT_ENDPOINT, open_session, router_config
 
 ROLE = "launcher"
@@ -482,18 +481,6 @@ def _args(p):
     p.add_argument("--wall-timeout", type=float, default=None, help="[s] abort the run after this")
 
 
-def add_parser(subparsers):
-    p = subparsers.add_parser("up", help="run the whole multi-process system on one host")
-    _args(p)
-    p.set_defaults(_func=run)
-    return p
-
-
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="dcmg up", description=__doc__.split("\n")[0])
-    _args(p)
-    ns = p.parse_args(argv)
-    return run(ns)
 
 
 def run(ns) -> int:
@@ -503,6 +490,9 @@ def run(ns) -> int:
     except (ValueError, OSError) as e:
         print(f"dcmg up: error: {e}", file=sys.stderr)
         return 2
+
+
+add_parser, main = service_cli('up', 'run the whole multi-process system on one host', __doc__, _args, run)
 
 
 if __name__ == "__main__":

@@ -25,7 +25,6 @@ The time from the trigger to the last 'active' ack is reported (status value
 
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 import math
@@ -38,7 +37,7 @@ import numpy as np
 
 from . import protocol as P
 from . import security
-from .runtime import Service, common_args, log, scenario_from_args, zenoh_kw
+from .runtime import Service, common_args, log, scenario_from_args, zenoh_kw, service_cli
 
 DESIGN_SCHEMA = "dcmg.design/1"
 LOST_AFTER_TICKS = 10  # a link reported stale this many plant ticks in a row is lost
@@ -554,12 +553,6 @@ def _args(p):
                    help=f"take over from {STATE_FILE} in --out if it exists (a restarted manager)")
 
 
-def add_parser(subparsers):
-    p = subparsers.add_parser("manager", help="topology manager (a Zenoh service)")
-    _args(p)
-    p.set_defaults(_func=run)
-    return p
-
 
 def initial_design(scenario, path: str | None) -> dict:
     if path:
@@ -578,12 +571,6 @@ def initial_design(scenario, path: str | None) -> dict:
     return d if isinstance(d, dict) else msgspec.to_builtins(d)
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="dcmg manager", description=__doc__.split("\n")[0])
-    _args(p)
-    ns = p.parse_args(argv)
-    return run(ns)
-
 
 def run(ns) -> int:
     """Run with parsed arguments (`dcmg manager` calls this)."""
@@ -593,6 +580,9 @@ def run(ns) -> int:
                    redesign_initial=ns.redesign_initial, auto_redesign=not ns.no_redesign,
                    stale_ticks=ns.stale_ticks, **zenoh_kw(ns), out=ns.out,
                    resume=getattr(ns, "resume", False)).run()
+
+
+add_parser, main = service_cli('manager', 'topology manager (a Zenoh service)', __doc__, _args, run)
 
 
 if __name__ == "__main__":

@@ -10,13 +10,12 @@ Attaches as a zenoh client of the launcher's router unless --mesh is given.
 
 from __future__ import annotations
 
-import argparse
 import sys
 import threading
 import time
 
 from . import protocol as P
-from .runtime import Service, common_args, scenario_from_args, zenoh_kw
+from .runtime import Service, common_args, scenario_from_args, zenoh_kw, service_cli
 
 
 class Monitor(Service):
@@ -122,24 +121,15 @@ def _args(p):
     p.add_argument("--wait", type=float, default=2.0, help="with --once: wait this long first [s]")
 
 
-def add_parser(subparsers):
-    p = subparsers.add_parser("monitor", help="live terminal view of a running system")
-    _args(p)
-    p.set_defaults(_func=run)
-    return p
-
-
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="dcmg monitor", description=__doc__.split("\n")[0])
-    _args(p)
-    ns = p.parse_args(argv)
-    return run(ns)
 
 
 def run(ns) -> int:
     """Run with parsed arguments (`dcmg monitor` calls this)."""
     sc = scenario_from_args(ns)
     return Monitor(sc.grid, every=ns.every, once=ns.once, wait=ns.wait, **zenoh_kw(ns)).run()
+
+
+add_parser, main = service_cli('monitor', 'live terminal view of a running system', __doc__, _args, run)
 
 
 if __name__ == "__main__":

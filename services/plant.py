@@ -26,7 +26,6 @@ received from that controller (zero-order hold) and counts the tick.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -37,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from . import protocol as P
-from .runtime import Service, common_args, log, scenario_from_args, zenoh_kw
+from .runtime import Service, common_args, log, scenario_from_args, zenoh_kw, service_cli
 
 
 class Plant(Service):
@@ -473,13 +472,6 @@ def _pct(a: np.ndarray) -> dict:
             "max": float(a.max()), "mean": float(a.mean())}
 
 
-def add_parser(subparsers):
-    p = subparsers.add_parser("plant", help="plant emulator (a Zenoh service)",
-                              description=__doc__.split("\n")[0])
-    _args(p)
-    p.set_defaults(_func=run)
-    return p
-
 
 def _args(p):
     common_args(p)
@@ -493,12 +485,6 @@ def _args(p):
     p.add_argument("--telemetry-every", type=int, default=1, help="telemetry every n ticks")
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="dcmg plant", description=__doc__.split("\n")[0])
-    _args(p)
-    ns = p.parse_args(argv)
-    return run(ns)
-
 
 def run(ns) -> int:
     """Run with parsed arguments (`dcmg plant` calls this)."""
@@ -506,6 +492,9 @@ def run(ns) -> int:
     return Plant(sc, mode=ns.mode, period=ns.period, duration=ns.duration, substeps=ns.substeps,
                  timeout=ns.timeout, **zenoh_kw(ns), wait_start=not ns.no_wait_start,
                  stats_out=ns.stats_out, telemetry_every=ns.telemetry_every).run()
+
+
+add_parser, main = service_cli('plant', 'plant emulator (a Zenoh service)', __doc__, _args, run)
 
 
 if __name__ == "__main__":

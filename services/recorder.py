@@ -13,7 +13,6 @@ sample delivery.  Output (in --out):
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import threading
@@ -21,7 +20,7 @@ import time
 from pathlib import Path
 
 from . import protocol as P
-from .runtime import Service, common_args, log, scenario_from_args, zenoh_kw
+from .runtime import Service, common_args, log, scenario_from_args, zenoh_kw, service_cli
 
 KINDS = {"meas": P.Measurement, "cmd": P.Command, "share": P.Share, "config": P.Config,
          "ack": P.ConfigAck, "telemetry": P.Telemetry, "events": P.EventMsg, "status": P.Status,
@@ -142,24 +141,15 @@ def _args(p):
                         f"e.g. {ESSENTIAL} (meas, share and cmd are implied by telemetry)")
 
 
-def add_parser(subparsers):
-    p = subparsers.add_parser("recorder", help="record every stream of a running system")
-    _args(p)
-    p.set_defaults(_func=run)
-    return p
-
-
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="dcmg recorder", description=__doc__.split("\n")[0])
-    _args(p)
-    ns = p.parse_args(argv)
-    return run(ns)
 
 
 def run(ns) -> int:
     """Run with parsed arguments (`dcmg recorder` calls this)."""
     sc = scenario_from_args(ns)
     return Recorder(sc.grid.name, ns.out, **zenoh_kw(ns), streams=ns.streams).run()
+
+
+add_parser, main = service_cli('recorder', 'record every stream of a running system', __doc__, _args, run)
 
 
 if __name__ == "__main__":

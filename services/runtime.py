@@ -224,6 +224,28 @@ class Service:
         return 0
 
 
+def service_cli(name: str, help: str, doc: str, args, run):
+    """The two entry points of a service module: ``add_parser(subparsers)`` (the ``dcmg NAME``
+    subcommand, whose ``_func`` is `run`) and ``main(argv)`` (``python -m services.NAME``);
+    `args(parser)` adds the arguments to either parser."""
+    import argparse
+
+    description = doc.split("\n")[0]
+
+    def add_parser(subparsers):
+        p = subparsers.add_parser(name, help=help, description=description)
+        args(p)
+        p.set_defaults(_func=run)
+        return p
+
+    def main(argv=None) -> int:
+        p = argparse.ArgumentParser(prog=f"dcmg {name}", description=description)
+        args(p)
+        return run(p.parse_args(argv))
+
+    return add_parser, main
+
+
 def common_args(p, dg: bool = False) -> None:
     from .zsession import add_zenoh_args
 
