@@ -76,21 +76,32 @@ class Service:
         self._io_thread.start()
         return self.session
 
-    def close(self):
-        try:
-            if self.token is not None:
-                self.token.undeclare()
-        except Exception:  # noqa: BLE001
-            pass
+    def close(self, timeout: float = 5.0):
+        """Undeclare the liveliness token and close the session, bounded by `timeout`: the
+        service's results are already written (finish()), and a transport teardown that hangs
+        while its peers close at the same moment must not keep the process alive until the
+        launcher's SIGKILL; it is logged (with the thread stacks) instead."""
         self._io.put(None)
         if self._io_thread is not None:
             self._io_thread.join(timeout=2.0)
-        if self.session is not None:
-            try:
-                self.session.close()
-            except Exception:  # noqa: BLE001
-                pass
-            self.session = None
+        token, session = self.token, self.session
+        self.token = self.session = None
+
+        def teardown():
+            for fn in ((token.undeclare if token is not None else None),
+                       (session.close if session is not None else None)):
+                if fn is not None:
+                    try:
+                        fn()
+                    except Exception:  # noqa: BLE001
+                        pass
+
+        t = threading.Thread(target=teardown, name="zenoh-close", daemon=True)
+        t.start()
+        t.join(timeout)
+        if t.is_alive():
+            log(self.name, f"zenoh session close did not return in {timeout} s; exiting without it")
+            faulthandler.dump_traceback(all_threads=True)
 
     def wait_mesh(self, timeout: float = 30.0) -> None:
         """Until linked to every --mesh endpoint (the peers it must reach directly)."""
