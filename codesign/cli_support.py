@@ -143,6 +143,7 @@ def cmd_verify(args) -> int:
     from dcmg_model import scenarios
     from dcmg_model.schema import GridError, Scenario
     from .artifact import load_design
+    from .solve import blas_threads
     from .verify import verify
     warnings.filterwarnings("ignore", module="cvxpy")
     try:
@@ -156,7 +157,8 @@ def cmd_verify(args) -> int:
         else:
             sc = Scenario(name=d.grid.name, grid=d.grid, duration=10.0,
                           events=scenarios.paper_load_sequence(), description="paper load sequence")
-        v, rep = verify(d, sc, simulate=not args.no_sim)
+        with blas_threads(1):  # small matrices: OpenBLAS threads only contend (codesign.solve)
+            v, rep = verify(d, sc, simulate=not args.no_sim)
     except GridError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

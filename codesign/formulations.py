@@ -7,7 +7,8 @@ numbers.  Both are re-usable objects: the cvxpy problems are built on the first 
 later calls with the same topology only refill Parameters (DPP).
 
 * ``robust`` (default structure 'full', K0 = [k_V, k_I, k_v]): local gains by a direct search
-  (pole placement candidates, each certified by the local LMI of :mod:`codesign.local`);
+  (pole placement candidates, each certified by the local LMI of :mod:`codesign.local`,
+  chosen by the decay rate of the networked closed loop, Options.decay_rate);
   global stage :class:`codesign.global_.RobustGlobal` (network dissipation inequality with
   structured block-diagonal storage, alternating analysis/synthesis, then link pruning and a
   final analysis that certifies exactly the delivered k).
@@ -28,12 +29,14 @@ from dcmg_model.network import arrays
 from dcmg_model.schema import Grid
 
 from .errormodel import DesignError, LoadState, NetworkedModel, Sector
-from .global_ import (LINK_TOL, RobustData, RobustGlobal, ShapeSDP, allowed_pairs, comm_costs, robust_terms,
+from .global_ import (LINK_TOL, IfofpDPP, RobustData, RobustGlobal, ShapeSDP, allowed_pairs, check_forbidden,
+                      comm_costs, robust_terms,
                       storage_terms,
                       transient_costs)
 from .lines import line_indices
 from .lmi import min_eig
-from .local import LocalLMI, gain_ok, pole_placement
+from .solve import FAST
+from .local import LocalLMI, choose_gains, gain_ok, network_decay, pole_placement
 
 
 @dataclass
@@ -45,11 +48,21 @@ class Options:
     kmax: float = 2.0  # bound on |k_ij| [V per A/kW]
     soft_factor: float = 4.0  # cost factor of a non-physical link (soft graph)
     link_tol: float = LINK_TOL
+    forbidden_links: tuple = ()  # ((i, j), ...): DG i may not listen to DG j (0-based; lost links)
     n_bisect: int = 1  # bisection steps on the consensus magnitude after a shrink (robust)
     n_shrink: int = 3  # certification attempts, the magnitude divided by 4 after each failure
     n_scan: int = 7  # magnitudes tried in the consensus line search (robust)
-    omegas: tuple = (150.0, 200.0, 250.0, 300.0)  # local pole-placement candidates [rad/s]
-    zetas: tuple = (0.7, 1.0)
+    # local pole-placement candidates (robust, codesign.local.choose_gains): each DG's roots at
+    # -alpha omega, -zeta omega +/- j omega sqrt(1 - zeta^2); omega [rad/s], zeta, alpha [-]
+    omegas: tuple = (150.0, 200.0, 250.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
+    zetas: tuple = (0.2, 0.3, 0.5, 0.7, 1.0)
+    alphas: tuple = (0.1, 0.3, 1.0)
+    gain_family: str = "matched"  # 'matched' (per unit of rating, local.matched_placement) | 'per_dg'
+    # required decay rate [1/s] of the linearised networked closed loop at every declared load
+    # state: max Re eig <= -decay_rate, with the local gains alone and with the consensus
+    # (robust; None or 0: no requirement).  Bounded by the lines: no gains of this law beat
+    # min_l R_l/L_l (about 1.7 1/s on the benchmark), see codesign.local.network_decay.
+    decay_rate: float | None = 0.25
     p_dg: float = 0.1  # paper: p_i
     p_line: float = 0.01  # paper: p-bar_l
 
@@ -113,45 +126,31 @@ class Robust:
 
     # ---------------- local stage
     def local(self, p: Problem):
+        """Local stage: K0 by codesign.local.choose_gains -- pole-placement candidates within
+        the converter headroom (gain_ok) and with the local certificate (Th:Local_CPL), chosen
+        by the decay of the networked closed loop (p.options.decay_rate [1/s]) and, among
+        those that meet it, the smallest local L2 gain."""
         m = p.model
-        structure = p.options.structure or "full"
-        key = structure
-        loc = self._local.setdefault(key, LocalLMI())
+        o = p.options
+        structure = o.structure or "full"
+        loc = self._local.setdefault(structure, LocalLMI())
         nom = Loads.nominal(p.grid)
         G = nom.Y - nom.P / p.grid.V_ref**2
         us_lo, us_hi, V_dc, dV, dI = _headroom_inputs(p)
-        best = None
-        tried = []
-        cands = [(om, ze) for om in p.options.omegas for ze in p.options.zetas]
         if structure == "pi":
-            cands = [(om, ze) for om in (20.0, 40.0, 60.0, 100.0) for ze in (0.3, 0.7)]
+            pats = [(om, ze, 1.0) for om in (20.0, 40.0, 60.0, 100.0) for ze in (0.3, 0.7)]
+        else:
+            pats = [(om, ze, al) for om in o.omegas for ze in o.zetas for al in o.alphas]
+        if o.decay_rate is not None and not (np.isfinite(o.decay_rate) and o.decay_rate >= 0):
+            raise ValueError(f"Options.decay_rate = {o.decay_rate!r} 1/s: expected a finite number >= 0 or None")
+
+        def bound_ok(K0):
+            return gain_ok(K0, us_lo, V_dc, dV, dI, share=1.0) & gain_ok(K0, V_dc - us_hi, V_dc, dV, dI, share=1.0)
+
         t0 = time.perf_counter()
-        for om, ze in cands:
-            K0 = pole_placement(m, G, om, ze, structure)
-            ok = gain_ok(K0, us_lo, V_dc, dV, dI, share=1.0) & gain_ok(K0, V_dc - us_hi, V_dc, dV, dI, share=1.0)
-            if not ok.all():
-                tried.append({"omega": om, "zeta": ze, "reason": "gain bound"})
-                continue
-            res = []
-            for i in range(m.N):
-                r = loc.solve(m.A_hat_i(i, K0[i]), m.C_t[i], m.L_t[i], p.sector.a[i], p.sector.b[i])
-                if r is None or r["max_eig_F"] >= 0:
-                    res = None
-                    break
-                res.append(r)
-            if res is None:
-                tried.append({"omega": om, "zeta": ze, "reason": "no local certificate"})
-                continue
-            score = max(r["gamma"] for r in res)
-            tried.append({"omega": om, "zeta": ze, "gamma_local_max": score})
-            if best is None or score < best[0]:
-                best = (score, om, ze, K0, res)
-        if best is None:
-            raise DesignError("local", f"no gain candidate ({structure}) passes the gain bound and the local "
-                              "LMI certificate", {"candidates": tried})
-        _, om, ze, K0, res = best
-        return {"K0": K0, "local": res, "omega": om, "zeta": ze, "tried": tried,
-                "time_s": time.perf_counter() - t0}
+        r = choose_gains(m, G, p.states, p.sector, pats, structure, bound_ok, o.decay_rate, loc, o.gain_family)
+        r["time_s"] = time.perf_counter() - t0
+        return r
 
     # ---------------- re-design after a load change (parameter-only)
     def recertify(self, p: Problem, prev: "Solution", force_solve: bool = True) -> Solution:
@@ -161,13 +160,15 @@ class Robust:
         t_all = time.perf_counter()
         m = p.model
         o = p.options
-        key = (m.N, m.nL, tuple(map(tuple, p.grid.endpoints())), o.graph)
+        key = (m.N, m.nL, tuple(map(tuple, p.grid.endpoints())), o.graph, check_forbidden(m.N, o.forbidden_links))
         if key not in self._global:
             raise DesignError("re-design", "no cached problem for this topology: run a full design first")
         G, _ = self._global[key]
         K0, k = prev.K0, prev.k
         c0 = np.column_stack([np.zeros(m.N), m.L_t / 2, np.zeros(m.N)])
-        d = RobustData(m, p.sector, K0, c0, [], w_share=0.0, k_fixed=k, free_I_column=True)
+        pat = prev.extra.get("k_pattern")
+        d = RobustData(m, p.sector, K0, c0, [], w_share=0.0, k_fixed=k, free_I_column=True,
+                       k_pattern=None if pat is None else np.asarray(pat, bool))
         gb = prev.extra.get("gamma_base", 10.0 * prev.gamma)
         V = G.lay_a.vars
         xprev = prev.extra.get("x_cert")
@@ -187,7 +188,19 @@ class Robust:
                                 check=check, timing={"local_s": 0.0, "solver_s": 0.0, "compile_s": 0.0, "n_solves": 0,
                                                      "total_s": time.perf_counter() - t_all},
                                 extra={**prev.extra, "P_min_eig": pm, "recertified": "previous storage (no solve)"})
-        r = G._run("analysis", d, gb)
+        n_solves, solve_s, compile_s = 0, 0.0, 0.0
+        for st in (FAST, None):  # the cheap attempt first; validity is decided below in numpy
+            r = G._run("analysis", d, gb, settings=st)
+            n_solves += 1
+            solve_s += r.get("solve_s", 0.0)
+            compile_s += r.get("compile_s", 0.0)
+            if r["x"] is None or r["status"] not in ("optimal", "optimal_inaccurate"):
+                continue
+            T, D, xv = r["T"], r["D"], r["x"]
+            w = min_eig(-T.evaluate(xv, D))
+            pm = min(min_eig(t.evaluate(xv)) for t in r["Ps"])
+            if w > 0 and pm > 0:
+                break
         if r["x"] is None:
             raise DesignError("re-design (certificate)", f"status {r['status']}")
         T, D, xv = r["T"], r["D"], r["x"]
@@ -196,8 +209,8 @@ class Robust:
         if not (w > 0 and pm > 0):
             raise DesignError("re-design (certificate)", f"the gains are not certified for the new loads: "
                               f"min eig W = {w:.3e}, min eig P = {pm:.3e}", {"W_min_eig": w})
-        timing = {"local_s": 0.0, "solver_s": r.get("solve_s", 0.0), "compile_s": r.get("compile_s", 0.0),
-                  "n_solves": 1, "total_s": time.perf_counter() - t_all}
+        timing = {"local_s": 0.0, "solver_s": solve_s, "compile_s": compile_s,
+                  "n_solves": n_solves, "total_s": time.perf_counter() - t_all}
 
         def check(T=T, D=D, xv=xv, Ps=r["Ps"]):
             return min_eig(-T.evaluate(xv, D)), min(min_eig(t.evaluate(xv)) for t in Ps)
@@ -208,16 +221,19 @@ class Robust:
                         extra={**prev.extra, "P_min_eig": pm, "recertified": True, "x_cert": xv})
 
     # ---------------- global stage
-    def solve(self, p: Problem, events=None) -> Solution:
+    def solve(self, p: Problem, events=None, loc=None) -> Solution:
         """events: load events (pairs of LoadStates) the transient objective uses (default:
-        those of the problem, see codesign.errormodel.load_events)."""
+        those of the problem, see codesign.errormodel.load_events).  loc: a local stage result
+        to keep (same keys as :meth:`local`; e.g. codesign.pipeline.local_of_K0), else the
+        local stage is run.  Links in p.options.forbidden_links are never used."""
         t_all = time.perf_counter()
         m = p.model
         o = p.options
-        loc = self.local(p)
+        loc = self.local(p) if loc is None else loc
         K0 = loc["K0"]
-        pairs = allowed_pairs(m.N, p.grid.endpoints(), o.graph)
-        key = (m.N, m.nL, tuple(map(tuple, p.grid.endpoints())), o.graph)
+        fb = check_forbidden(m.N, o.forbidden_links)
+        pairs = allowed_pairs(m.N, p.grid.endpoints(), o.graph, fb)
+        key = (m.N, m.nL, tuple(map(tuple, p.grid.endpoints())), o.graph, fb)
         if key not in self._global:
             self._global[key] = (RobustGlobal(m, pairs), ShapeSDP(m.N, pairs))
         G, shape = self._global[key]
@@ -230,10 +246,14 @@ class Robust:
             """Certificate for fixed gains: valid iff the re-evaluated W (numpy) is positive
             definite and every P_i > 0 -- the solver's status is recorded, not trusted.  A
             failed or inaccurate solve is retried with another conditioning scale."""
-            d = RobustData(m, p.sector, K0, c0, [], w_share=0.0, k_fixed=k, free_I_column=True)
+            # the LMI's structure is the support of k (every kappa * Wsh shares one; k = 0 is
+            # block-sparse along the lines): one DPP problem per support, refilled per kappa
+            d = RobustData(m, p.sector, K0, c0, [], w_share=0.0, k_fixed=k, free_I_column=True,
+                           k_pattern=k != 0)
             r = None
-            for gb in (gamma_base, 10 * gamma_base, gamma_base / 10):
-                r = G._run("analysis", d, gb)
+            attempts = ((gamma_base, FAST), (gamma_base, None), (10 * gamma_base, None), (gamma_base / 10, None))
+            for gb, st in attempts:
+                r = G._run("analysis", d, gb, settings=st)
                 timing["solver_s"] += r.get("solve_s", 0.0)
                 timing["compile_s"] += r.get("compile_s", 0.0)
                 timing["n_solves"] += 1
@@ -245,6 +265,10 @@ class Robust:
                     ok = r["W_min"] > 0 and Pm > 0
                 if ok:
                     return True, r
+                if st is FAST:  # the cheap attempt decides only a clean infeasibility; else the defaults
+                    if r["status"] == "infeasible":
+                        break
+                    continue
                 if not r["status"].startswith("solver_error") and (r["status"] != "optimal_inaccurate" or m.N > 12):
                     break  # a genuine answer (retries of an inaccurate solve only for small grids)
             return False, r
@@ -270,11 +294,21 @@ class Robust:
         deg = Wsh.sum(axis=1).max() if Wsh.any() else 1.0
         kap_max = min(o.kmax, 0.25 * head / (deg * 0.2 * I_s))  # |u_G| <= 1/4 headroom at 20 % disagreement
         scan = []
+        # decay requirement (Options.decay_rate [1/s], codesign.local.choose_gains): the consensus
+        # may not make the networked loop slower than it, nor than the local gains alone where
+        # those do not meet it
+        sig_loc = loc.get("decay")
+        if sig_loc is None:
+            sig_loc = float(network_decay(m, K0, p.states, p.sector.Y_A).min())
+        sig_floor = min(float(o.decay_rate or 0.0), float(sig_loc))
 
         def evaluate(kap):
             costs, mx = transient_costs(m, K0, kap * Wsh, evs, p.sector.Y_A)
             if mx >= 0 or not costs:
                 scan.append({"kappa": float(kap), "stable": False})
+                return None
+            if mx > -sig_floor:
+                scan.append({"kappa": float(kap), "max_real_eig": mx, "slower_than_required": True})
                 return None
             rs = [c[0] / b_[0] for c, b_ in zip(costs, base) if b_[0] > 0]
             rv = [c[1] / b_[1] for c, b_ in zip(costs, base) if b_[1] > 0]
@@ -299,7 +333,7 @@ class Robust:
                         best = (J, kap)
         timing["scan_s"] = time.perf_counter() - t0
         kap = best[1]
-        hist = {"scan": scan, "kappa": kap, "kappa_max": kap_max}
+        hist = {"scan": scan, "kappa": kap, "kappa_max": kap_max, "decay_floor": sig_floor}
         r_fin, k = None, np.zeros((m.N, m.N))
         if kap != 0.0:
             hi = None
@@ -335,7 +369,9 @@ class Robust:
         W = -T.evaluate(xv, D)
         gamma = float(np.sqrt(xv[V["g2"]][0]))
         nu_l, rho_l, _ = line_indices(m.R, m.L)
-        nu, rho = analysis_indices(m, K0, p.sector)
+        if getattr(self, "_ifofp", None) is None:
+            self._ifofp = IfofpDPP()  # built once per formulation object (DPP), memo of exact inputs
+        nu, rho = analysis_indices(m, K0, p.sector, self._ifofp)
         timing["total_s"] = time.perf_counter() - t_all
 
         def check(T=T, D=D, xv=xv, Ps=r_fin["Ps"]):
@@ -345,22 +381,27 @@ class Robust:
                         links=_links(k, o.link_tol), W_min_eig=min_eig(W), slack_trace=0.0,
                         status=r_fin["status"], check=check, timing=timing,
                         extra={"P_min_eig": r_fin["P_min"], "history": hist, "shape": Wsh.tolist(),
-                               "gamma_base": gamma_base, "x_cert": xv,
+                               "gamma_base": gamma_base, "x_cert": xv, "k_pattern": k != 0,
                                "local": {"omega": loc["omega"], "zeta": loc["zeta"], "tried": loc["tried"],
-                                         "gamma_local": [r["gamma"] for r in loc["local"]]},
+                                         "gamma_local": [r["gamma"] for r in loc["local"]],
+                                         **{f: loc[f] for f in ("alpha", "family", "decay", "decay_states",
+                                                                "decay_required", "decay_met", "line_limit")
+                                            if f in loc}},
                                "structure": p.options.structure or "full"})
 
 
-def analysis_indices(m: NetworkedModel, K0: np.ndarray, sector: Sector):
+def analysis_indices(m: NetworkedModel, K0: np.ndarray, sector: Sector, solver=None):
     """Scalar IF-OFP indices (nu_i, rho_i) of each DG error subsystem u~ -> x~ (paper's
     input convention: u~ enters x~' directly), for the report: the largest rho_i with
     nu_i = -max(|nu|) chosen so the local IF-OFP LMI (Th:Local_CPL analysis form, with the
-    4x4 S-procedure) is feasible.  Computed by :func:`codesign.paper.ifofp_indices`."""
-    from .paper import ifofp_indices
+    4x4 S-procedure) is feasible.  The LMI of :func:`codesign.paper.ifofp_indices`, as one DPP
+    problem re-solved per DG (:func:`codesign.global_.ifofp_indices_dpp`)."""
+    from .global_ import IfofpDPP
+    solver = solver or IfofpDPP()
     nu = np.zeros(m.N)
     rho = np.zeros(m.N)
     for i in range(m.N):
-        nu[i], rho[i] = ifofp_indices(m.A_hat_i(i, K0[i]), m.C_t[i], sector.a[i], sector.b[i])
+        nu[i], rho[i] = solver(m.A_hat_i(i, K0[i]), m.C_t[i], sector.a[i], sector.b[i])
     return nu, rho
 
 

@@ -34,17 +34,35 @@ from .solve import solve
 LINK_TOL = 1e-3  # a link exists where |k_ij| > LINK_TOL * max|k|
 
 
-def allowed_pairs(N: int, endpoints: list[tuple[int, int]], graph: str) -> list[tuple[int, int]]:
+def check_forbidden(N: int, forbidden) -> tuple[tuple[int, int], ...]:
+    """Normalise forbidden links ((i, j): DG i may not listen to DG j, 0-based) to a sorted
+    tuple of int pairs; a pair out of range or with i == j is an error naming the value."""
+    out = set()
+    for pr in forbidden or ():
+        try:
+            i, j = (int(v) for v in pr)
+        except (TypeError, ValueError):
+            raise ValueError(f"forbidden_links: {pr!r} is not a pair (i, j) of DG indices") from None
+        if not (0 <= i < N and 0 <= j < N) or i == j:
+            raise ValueError(f"forbidden_links: ({i}, {j}) must be two different DG indices in 0..{N - 1}")
+        out.add((i, j))
+    return tuple(sorted(out))
+
+
+def allowed_pairs(N: int, endpoints: list[tuple[int, int]], graph: str,
+                  forbidden=()) -> list[tuple[int, int]]:
     """Ordered pairs (i, j), i != j, that may carry a link j -> i: every pair (soft) or the
-    physical neighbours only (hard)."""
+    physical neighbours only (hard), minus the forbidden pairs ((i, j): DG i may not listen
+    to DG j; a lost communication link)."""
+    fb = set(check_forbidden(N, forbidden))
     if graph == "hard":
         nb = set()
         for a, b in endpoints:
             nb.add((a, b))
             nb.add((b, a))
-        return sorted(nb)
+        return sorted(nb - fb)
     if graph == "soft":
-        return [(i, j) for i in range(N) for j in range(N) if i != j]
+        return [(i, j) for i in range(N) for j in range(N) if i != j and (i, j) not in fb]
     raise ValueError(f"graph = {graph!r}: expected 'soft' or 'hard'")
 
 
@@ -74,6 +92,22 @@ class RobustData:
     k_fixed: np.ndarray | None = None  # (N, N) consensus gains held fixed (analysis step)
     free_I_column: bool = False  # P_i e2 free too (only without consensus: analysis)
     w_share: float = 0.0  # weight of the current-sharing disagreement output [1/(A/kW)]
+    # (N, N) bool: where k_fixed may be non-zero (the structure of the LMI; default k_fixed != 0).
+    # Entries of the consensus term outside it are structurally absent, so the LMI stays as
+    # sparse as the communication graph (chordal decomposition); k_fixed must vanish outside it.
+    k_pattern: np.ndarray | None = None
+
+    def pattern(self) -> np.ndarray | None:
+        if self.k_fixed is None:
+            return None
+        k = np.asarray(self.k_fixed, float)
+        pat = (k != 0) if self.k_pattern is None else np.asarray(self.k_pattern, bool).copy()
+        np.fill_diagonal(pat, False)
+        off = ~pat & (k != 0)
+        np.fill_diagonal(off, False)
+        if off.any():
+            raise ValueError(f"k_fixed is non-zero outside k_pattern at {np.argwhere(off)[:3].tolist()}")
+        return pat
 
 
 @dataclass
@@ -114,6 +148,7 @@ def robust_terms(d: RobustData, lay: RobustLayout) -> SymTerms:
     vp, v11, v13, v33 = (lay.vars[k].start for k in ("p", "d11", "d13", "d33"))
     v12, v23 = lay.vars["d12"].start, lay.vars["d23"].start
     vpl, vq, vtau, vg2 = (lay.vars[k].start for k in ("pl", "q", "tau", "g2"))
+    pat = d.pattern()
     lines_at = [[] for _ in range(N)]
     for l in range(nL):
         for i in np.nonzero(m.B[:, l])[0]:
@@ -140,10 +175,10 @@ def robust_terms(d: RobustData, lay: RobustLayout) -> SymTerms:
                 (lay.iwc(i), 1.0 / L)],
             2: [(lay.iV(i), 1.0)],
         }
-        if d.k_fixed is not None:  # u_G = K_I I~ with the gains held fixed
+        if d.k_fixed is not None:  # u_G = K_I I~ with the gains held fixed (only the pattern's links)
             KIrow = consensus_matrix(d.k_fixed, m.P_n)[i] / L
             Arow[1] = [(col, a + (KIrow[i] if col == lay.iI(i) else 0.0)) for col, a in Arow[1]]
-            Arow[1] += [(lay.iI(j), KIrow[j]) for j in range(N) if j != i]
+            Arow[1] += [(lay.iI(j), KIrow[j]) for j in np.nonzero(pat[i])[0]]
         for r in range(3):
             for mm in range(3):
                 for var, coef in Pfull(r, mm):
@@ -221,7 +256,7 @@ class RobustGlobal:
         self.eps = eps
         self.lay_a = RobustLayout(self.N, self.nL, 0)
         self.lay_s = RobustLayout(self.N, self.nL, len(self.pairs))
-        self._pa = None
+        self._pa = {}  # analysis problems by consensus pattern (LMI structure)
         self._ps = None
         self.n_builds = 0
 
@@ -280,15 +315,23 @@ class RobustGlobal:
         DP = [1.0 / np.array([WV[i], WI[i], Wi[i]]) for i in range(N)]
         return D, vs, DP
 
-    def _run(self, which: str, d: RobustData, gamma_base: float, cost=None, kmax=None):
+    def _run(self, which: str, d: RobustData, gamma_base: float, cost=None, kmax=None, settings=None,
+             time_limit=None):
+        """One solve of the analysis/synthesis problem (built on first use per LMI structure).
+        settings: extra Clarabel settings (e.g. codesign.solve.FAST); time_limit [s] per attempt."""
         lay = self.lay_a if which == "analysis" else self.lay_s
         T = robust_terms(d, lay)
         Ps = [storage_terms(d, lay, i) for i in range(self.N)]
-        store = self._pa if which == "analysis" else self._ps
+        if which == "analysis":
+            pat = d.pattern()
+            pkey = None if pat is None else np.packbits(pat).tobytes()
+            store = self._pa.get(pkey)
+        else:
+            store = self._ps
         if store is None:
             store = self._build(T, Ps, lay, which == "synthesis")
             if which == "analysis":
-                self._pa = store
+                self._pa[pkey] = store
             else:
                 self._ps = store
         D, vs, DP = self.physical_scaling(d, lay, gamma_base)
@@ -302,7 +345,10 @@ class RobustGlobal:
             store["par"]["cost"].value = np.asarray(cost, float) * vs[V["q"]] / vs[V["g2"]][0]
             store["par"]["kmax"].value = np.asarray(kmax, float) * vs[V["p"]][rows] / vs[V["q"]]
         prob = store["prob"]
-        status = solve(prob)
+        kw = dict(settings or {})
+        if time_limit is not None:
+            kw["time_limit"] = float(time_limit)
+        status = solve(prob, **kw)
         if status.startswith("solver_error"):
             return {"status": status, "x": None, "T": T, "D": D, "lay": lay, "Ps": Ps}
         xv = None if store["x"].value is None else store["x"].value * vs
@@ -327,30 +373,57 @@ class ShapeSDP:
         min sum_{i<j} c_ij w_ij  s.t.  Lap(w) + 11^T/N >= I  (algebraic connectivity >= 1),
         w_ij = w_ji >= 0, w_ij = 0 outside the allowed pairs (hard graph: physical lines).
 
-    A DPP problem (costs are Parameters).  Returns the symmetric weight matrix (max 1)."""
+    A DPP problem (costs are Parameters).  Returns the symmetric weight matrix (max 1).
+    The shape is symmetric, so an edge {i, j} is a candidate only if both (i, j) and (j, i)
+    are allowed: a forbidden (i, j) removes the link in both directions.  If the allowed
+    graph falls apart (forbidden links, a DG with every link forbidden), the connectivity
+    constraint is imposed on each of its connected components with two or more DGs
+    (Lap_c + 11^T/n_c >= I_c), so the others keep a consensus."""
 
     def __init__(self, N: int, pairs):
-        und = sorted({(min(i, j), max(i, j)) for i, j in pairs})
+        import scipy.sparse as sp
+        from scipy.sparse.csgraph import connected_components
+        ps = set(pairs)
+        und = sorted({(min(i, j), max(i, j)) for i, j in ps if (j, i) in ps})
         self.N, self.und = N, und
+        if not und:  # no candidate edge (all forbidden): no consensus
+            self.prob = None
+            return
         self.w = cp.Variable(len(und), nonneg=True)
         self.c = cp.Parameter(len(und), nonneg=True)
-        rows, cols, vals = [], [], []
-        for t, (i, j) in enumerate(und):
-            for (r, c_, v) in ((i, i, 1.0), (j, j, 1.0), (i, j, -1.0), (j, i, -1.0)):
-                rows.append(r * N + c_)
-                cols.append(t)
-                vals.append(v)
-        import scipy.sparse as sp
-        S = sp.csc_matrix((vals, (rows, cols)), shape=(N * N, len(und)))
-        Lap = cp.reshape(S @ self.w, (N, N), order="C")
-        self.prob = cp.Problem(cp.Minimize(self.c @ self.w),
-                               [Lap + np.ones((N, N)) / N >> np.eye(N), self.w <= 1e3])
+        ii = np.array([i for i, _ in und])
+        jj = np.array([j for _, j in und])
+        A = sp.coo_matrix((np.ones(len(und)), (ii, jj)), shape=(N, N))
+        ncomp, lab = connected_components(A, directed=False)
+        cons = [self.w <= 1e3]
+        self.components = []
+        for cidx in range(ncomp):
+            nodes = np.nonzero(lab == cidx)[0]
+            n = len(nodes)
+            if n < 2:
+                continue
+            self.components.append(nodes.tolist())
+            loc = {int(v): t for t, v in enumerate(nodes)}
+            rows, cols, vals = [], [], []
+            for t, (i, j) in enumerate(und):
+                if i in loc and j in loc:
+                    a, b = loc[i], loc[j]
+                    for (r, c_, v) in ((a, a, 1.0), (b, b, 1.0), (a, b, -1.0), (b, a, -1.0)):
+                        rows.append(r * n + c_)
+                        cols.append(t)
+                        vals.append(v)
+            S = sp.csc_matrix((vals, (rows, cols)), shape=(n * n, len(und)))
+            Lap = cp.reshape(S @ self.w, (n, n), order="C")
+            cons.append(Lap + np.ones((n, n)) / n >> np.eye(n))
+        self.prob = cp.Problem(cp.Minimize(self.c @ self.w), cons)
 
     def solve(self, cost_und: np.ndarray) -> np.ndarray:
+        W = np.zeros((self.N, self.N))
+        if self.prob is None:
+            return W
         self.c.value = np.asarray(cost_und, float)
         solve(self.prob)
-        W = np.zeros((self.N, self.N))
-        if self.w.value is None:
+        if self.w.value is None:  # e.g. the allowed graph is disconnected: no consensus
             return W
         for t, (i, j) in enumerate(self.und):
             W[i, j] = W[j, i] = max(float(self.w.value[t]), 0.0)
@@ -375,17 +448,87 @@ def transient_costs(model: NetworkedModel, K0, k, events, Y_A, C_share=None):
     out = []
     mx = -np.inf
     from .errormodel import linear_slope
+    trsyl = sl.get_lapack_funcs("trsyl", (np.zeros((1, 1)),))
     for s0, s1 in events:
         A = model.closed_loop(K0, k, linear_slope(s1.loads, s1.op.V_r, Y_A))
-        ev = np.linalg.eigvals(A)
-        mx = max(mx, float(ev.real.max()))
-        if ev.real.max() >= 0:
+        # one real Schur form A = Z T Z^T serves both the eigenvalues and the Lyapunov equation
+        # (the Bartels-Stewart steps of scipy's solve_continuous_lyapunov, without a second
+        # Schur/eigenvalue computation): in the standardised form a 2x2 block of a complex pair
+        # has both diagonal entries equal to the pair's real part, so max Re eig = max diag T
+        T, Z = sl.schur(A, output="real")
+        ev_max = float(np.max(np.diag(T)))
+        mx = max(mx, ev_max)
+        if ev_max >= 0:
             out.append((np.inf, np.inf))
             continue
         # exact initial error of the event when V_r, u_s, I_t are re-chosen at it (the manager):
         # the state is at the old equilibrium, the integrator at 0, the law at the new point
         e0 = np.concatenate([s0.op.V_r - s1.op.V_r, s0.op.I_t - s1.op.I_t, np.zeros(N),
                              s0.op.I_line - s1.op.I_line])
-        Y = sl.solve_continuous_lyapunov(A, -np.outer(e0, e0))  # int e e^T dt
-        out.append((float(np.trace(Cs @ Y @ Cs.T)), float(np.trace(Cv @ Y @ Cv.T))))
+        f = Z.T @ e0
+        y, scale, info = trsyl(T, T, -np.outer(f, f), tranb="T")  # T y + y T^T = -f f^T
+        y = y * scale  # Y = int e e^T dt = Z y Z^T
+        CsZ, CvZ = Cs @ Z, Cv @ Z
+        out.append((float(np.einsum("ij,jk,ik->", CsZ, y, CsZ)), float(np.einsum("ij,jk,ik->", CvZ, y, CvZ))))
     return out, mx
+
+
+# ------------------------------------------------------------------ reported IF-OFP indices (DPP)
+class IfofpDPP:
+    """:func:`codesign.paper.ifofp_indices` (without nu_floor) as one DPP problem: built once,
+    re-solved per DG with Ah, a/C, b/C as Parameters (no canonicalisation per DG).  The same
+    LMI (IF-OFP dissipation with the 4x4 S-procedure, errata 4): maximise rho + nu s.t.
+
+        [[He(P Ah) + rho I - tau aa bb e1 e1^T, P e1 + tau cc e1, P - I/2],
+         [*, -tau, 0], [*, 0, nu I]] <= 0,  P >= 1e-9 I, rho <= 1e3, nu >= -1e3."""
+
+    def __init__(self):
+        import threading
+        self.lock = threading.Lock()
+        self.memo = {}
+        self.Ah = cp.Parameter((3, 3), name="Ah")
+        self.ab = cp.Parameter(name="aabb")
+        self.cc = cp.Parameter(name="cc")
+        self.P = P = cp.Variable((3, 3), symmetric=True)
+        self.tau = tau = cp.Variable(nonneg=True)
+        self.nu = nu = cp.Variable()
+        self.rho = rho = cp.Variable()
+        e1 = np.array([[1.0], [0.0], [0.0]])
+        E11 = e1 @ e1.T
+        I3 = np.eye(3)
+        PA = P @ self.Ah
+        top = PA + PA.T + rho * I3 - self.ab * tau * E11
+        col = P @ e1 + self.cc * tau * e1
+        M = cp.bmat([[top, col, P - 0.5 * I3],
+                     [col.T, -tau * np.ones((1, 1)), np.zeros((1, 3))],
+                     [P - 0.5 * I3, np.zeros((3, 1)), nu * I3]])
+        self.prob = cp.Problem(cp.Maximize(rho + nu),
+                               [0.5 * (M + M.T) << 0, P >> 1e-9 * I3, rho <= 1e3, nu >= -1e3])
+
+    def __call__(self, Ah: np.ndarray, C: float, a: float, b: float) -> tuple[float, float]:
+        Ah = np.asarray(Ah, float)
+        key = (Ah.tobytes(), float(C), float(a), float(b))  # exact inputs -> the same LMI, same answer
+        with self.lock:
+            if key in self.memo:
+                return self.memo[key]
+            out = self._solve(Ah, C, a, b)
+            if len(self.memo) > 4096:
+                self.memo.clear()
+            self.memo[key] = out
+            return out
+
+    def _solve(self, Ah, C, a, b):
+        aa, bb = a / C, b / C
+        self.Ah.value = np.asarray(Ah, float)
+        self.ab.value = float(aa * bb)
+        self.cc.value = float(0.5 * (aa + bb))
+        st = solve(self.prob)
+        if st.startswith("solver_error") or st not in ("optimal", "optimal_inaccurate") or self.rho.value is None:
+            return float("nan"), float("nan")
+        return float(self.nu.value), float(self.rho.value)
+
+
+def ifofp_indices_dpp(Ah: np.ndarray, C: float, a: float, b: float, solver: "IfofpDPP | None" = None):
+    """(nu, rho) of :class:`IfofpDPP` (solver: the instance to use -- each Robust formulation
+    object keeps its own, so the problem is built once per Designer; None: a new one)."""
+    return (solver or IfofpDPP())(Ah, C, a, b)

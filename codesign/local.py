@@ -5,6 +5,9 @@ DG on its load (``structure='full'``: K0 = [k_V, k_I, k_v]) or of the paper's st
 (``structure='pi'``: K0 = [k_V, 0, k_v]), each candidate checked by an LMI certificate of
 the DG with its load nonlinearity in the sector (S-procedure on [x~_i; phi_i], errata 4).
 Gain bounds keep u inside [0, V_dc] over the voltage window (see :func:`gain_ok`).
+Among the candidates, :func:`choose_gains` keeps the one that makes the *networked* closed
+loop decay at least at the required rate (Options.decay_rate [1/s], :func:`network_decay`)
+with the smallest local L2 gain; the lines bound what any gains can reach (:func:`line_limit`).
 
 The local LMI (robust) for DG i, in xi = [V~, I~_t, v~, phi, w_v, w_c]:
 
@@ -31,16 +34,23 @@ from .lmi import ParamLMI, SymTerms, VarIndex, diag_scaling, min_eig
 
 # ------------------------------------------------------------------ gains
 def pole_placement(m: NetworkedModel, G: np.ndarray, omega: float, zeta: float,
-                   structure: str = "full") -> np.ndarray:
-    """K0 per DG placing the roots of DG i on conductance G_i [S] at -omega,
-    -zeta omega +/- j omega sqrt(1 - zeta^2) (full), or for 'pi' (k_I = 0) the best
-    two-parameter match: k_V, k_v from the s^1 and s^0 coefficients only (the s^2
-    coefficient, the damping, cannot be moved without k_I: sum of the local poles
-    = -(R_t/L_t + G/C_t))."""
+                   structure: str = "full", alpha: float = 1.0) -> np.ndarray:
+    """K0 per DG placing the roots of DG i on conductance G_i [S] at -alpha omega,
+    -zeta omega +/- j omega sqrt(1 - zeta^2) (full; alpha = 1 is the classic pattern, zeta > 1
+    gives a real pair), or for 'pi' (k_I = 0) the best two-parameter match: k_V, k_v from the
+    s^1 and s^0 coefficients only (the s^2 coefficient, the damping, cannot be moved without
+    k_I: sum of the local poles = -(R_t/L_t + G/C_t)).
+
+    The DG alone, u = K0 x~, has the characteristic polynomial
+        L_t C_t s^3 + (L_t G + C_t (R_t - k_I)) s^2 + ((R_t - k_I) G + 1 - k_V) s - k_v,
+    matched to L_t C_t (s + alpha omega)(s^2 + 2 zeta omega s + omega^2)."""
+    if not (omega > 0 and zeta > 0 and alpha > 0):
+        raise ValueError(f"pole pattern omega = {omega!r} rad/s, zeta = {zeta!r}, alpha = {alpha!r}: "
+                         "all must be positive")
     LC = m.L_t * m.C_t
-    c2 = omega + 2 * zeta * omega
-    c1 = omega**2 + 2 * zeta * omega**2
-    c0 = omega**3
+    c2 = alpha * omega + 2 * zeta * omega
+    c1 = omega**2 + 2 * zeta * alpha * omega**2
+    c0 = alpha * omega**3
     if structure == "full":
         k_I = m.R_t + (m.L_t * G - LC * c2) / m.C_t
     elif structure == "pi":
@@ -50,6 +60,69 @@ def pole_placement(m: NetworkedModel, G: np.ndarray, omega: float, zeta: float,
     k_V = 1.0 + (m.R_t - k_I) * G - LC * c1
     k_v = -LC * c0
     return np.column_stack([k_V, k_I, k_v])
+
+
+def matched_placement(m: NetworkedModel, G: np.ndarray, omega: float, zeta: float,
+                      structure: str = "full", alpha: float = 1.0) -> np.ndarray:
+    """K0 matched in per unit of rating (the default family of the robust local stage).
+
+    The pole pattern (omega [rad/s], zeta, alpha; see :func:`pole_placement`) is placed for the
+    fleet's mean DG (mean L_t, C_t, R_t, G) and applied to every DG per unit of its rating P_n:
+    the same k_V [V/V] and k_v [V/(V s)], and the virtual resistance r_i = R_t,i - k_I,i
+    = r_mean P_mean / P_n,i [ohm] (structure 'full'; 'pi' keeps k_I = 0).
+
+    Why: above the integrators' corner the DG's output impedance is about r_i / (1 - k_V), so
+    equal r_i P_n,i make a load change shared in proportion to the ratings while it happens;
+    and when the manager re-chooses V_r the new currents are proportional to P_n, so the
+    bumpless transfer of every controller (its integrator re-initialised by
+    (u_old - u_new)/k_v, docs/drills.md) moves every integrator alike -- a common-mode offset
+    that does not excite the slow modes of currents circulating between DGs.  Gains placed per
+    DG on its own L_t, C_t differ by the spread of the filters (+-20 %), and that difference is
+    what the slow modes see (measured on the paper-loads drill: sharing 20.7 % -> about 4 %
+    1 s after the re-design with the same slowest eigenvalue)."""
+    N = m.N
+    one = lambda x: np.full(N, float(np.mean(x)))
+    ref = NetworkedModel(m.grid, one(m.C_t), one(m.L_t), one(m.R_t), one(m.P_n), m.R, m.L, m.B, m.Y_A)
+    K = pole_placement(ref, one(G), omega, zeta, structure, alpha)
+    if structure == "full":
+        r = float(ref.R_t[0] - K[0, 1])
+        K[:, 1] = m.R_t - r * float(np.mean(m.P_n)) / m.P_n
+    return K
+
+
+# ------------------------------------------------------------------ network-aware decay
+def network_decay(m: NetworkedModel, K0: np.ndarray, states, Y_A: np.ndarray,
+                  k: np.ndarray | None = None) -> np.ndarray:
+    """Decay rate [1/s] of the linearised *networked* closed loop at each load state:
+    sigma_s = -max Re eig(A_s), A_s = m.closed_loop(K0, k, slope_s) (diag(A^_i) + consensus +
+    lines, the linearised load slope of state s; the same matrix as the physical Jacobian,
+    tests/codesign/test_verify.py).  k = None: the local gains alone (k = 0).
+
+    Why the network and not the DG alone: a DG's own poles (pole placement, hundreds of
+    rad/s) say nothing about the slow modes of the grid.  Those are the circulating currents
+    between DGs: with the DG voltages held by the integrators, a line current can only
+    follow its new value with the line's own time constant L_l/R_l, and the virtual
+    resistance r = R_t - k_I that damps the DG's LC filter slows it further.  A reduced model
+    (filters quasi-static, one line-Laplacian mode lambda of B B^T, uniform lines) gives
+        g L_l s^2 + (r lambda + g R_l + kappa L_l) s + kappa R_l = 0,  g = 1 - k_V, kappa = -k_v,
+    whose slow root is about -kappa R_l / (r lambda + kappa L_l + g R_l): never faster than
+    -R_l/L_l for r >= 0 (see :func:`line_limit`), and close to it only if kappa/r >> lambda/L_l."""
+    from .errormodel import linear_slope
+    kk = np.zeros((m.N, m.N)) if k is None else np.asarray(k, float)
+    out = []
+    for s in states:
+        A = m.closed_loop(K0, kk, linear_slope(s.loads, s.op.V_r, Y_A))
+        out.append(-float(np.linalg.eigvals(A).real.max()))
+    return np.array(out)
+
+
+def line_limit(m: NetworkedModel) -> float:
+    """min_l R_l/L_l [1/s]: the decay no local gains of the law's structure can beat on a grid
+    whose lines are inductive (see :func:`network_decay`): with V held at V_r the line
+    currents relax at their own R_l/L_l; currents circulating in a loop of lines (B c = 0)
+    are not reached by any DG at all and decay at about sum R_l / sum L_l of the loop.
+    Reported beside the achieved decay; inf for a grid without lines."""
+    return float(np.min(m.R / m.L)) if m.nL else float("inf")
 
 
 def gain_ok(K0: np.ndarray, u_s: np.ndarray, V_dc: np.ndarray, dV: float, dI: np.ndarray,
@@ -159,3 +232,118 @@ class LocalResult:
     rho: np.ndarray
     candidate: dict
     solver_s: float = 0.0
+
+
+# ------------------------------------------------------------------ choice of K0 (robust)
+def _local_hinf_lower(m: NetworkedModel, i: int, K0_i, slope: float) -> float:
+    """A lower bound of DG i's local L2 gain from (w_v, w_c) to x~_i (the local LMI's gamma_i):
+    the H-inf norm, sampled on a frequency grid, of the DG linearised at a slope inside the
+    sector (one member of the family the certificate covers); inf if that linearisation is
+    unstable.  numpy only (a few hundred 3x2 SVDs)."""
+    A = m.A_hat_i(i, K0_i, slope)
+    ev = np.linalg.eigvals(A)
+    if ev.real.max() >= 0:
+        return float("inf")
+    B = np.array([[1.0 / m.C_t[i], 0.0], [0.0, 1.0 / m.L_t[i]], [0.0, 0.0]])
+    w = np.concatenate([[0.0], np.geomspace(1e-2, 10 * np.abs(ev).max(), 240), np.abs(ev.imag)])
+    M = 1j * w[:, None, None] * np.eye(3)[None] - A[None]
+    H = np.linalg.solve(M, np.broadcast_to(B, (w.size, 3, 2)))
+    return float(np.linalg.svd(H, compute_uv=False)[:, 0].max())
+
+
+def choose_gains(m: NetworkedModel, G: np.ndarray, states, sector: Sector, patterns, structure: str,
+                 bound_ok, decay_rate: float | None, lmi: LocalLMI, family: str = "matched") -> dict:
+    """Choose K0 among pole-placement candidates by a network-aware criterion.
+
+    patterns: (omega [rad/s], zeta, alpha) triples; family 'matched' (:func:`matched_placement`,
+    the default) or 'per_dg' (:func:`pole_placement` on each DG's own filter); bound_ok(K0) ->
+    bool per DG (the converter headroom, :func:`gain_ok`); states: the declared load states
+    (states[0] the nominal one); decay_rate [1/s] the required decay of the networked closed
+    loop with the local gains alone (None or 0: no requirement).
+
+    1. every candidate must pass the gain bound;
+    2. its decay sigma (:func:`network_decay`, k = 0) is computed at the nominal state (one
+       eigenvalue computation per candidate);
+    3. among those with sigma >= decay_rate the one with the smallest max_i gamma_i of the
+       local certificate (Th:Local_CPL, :class:`LocalLMI`) is kept -- the requirement is met
+       with the most robust local loop -- provided sigma >= decay_rate holds at *every*
+       declared state (checked for the kept candidate; else the next one);
+    4. if none qualifies, the certified candidate with the largest decay is kept and the
+       shortfall is recorded (``decay_met`` False): a design is still made and certified, the
+       requirement is reported as not met, never silently dropped.
+
+    Returns {K0, local (per-DG LMI results), omega, zeta, alpha, tried, decay (min over the
+    states, 1/s), decay_states, decay_required, decay_met, line_limit}; raises DesignError
+    (stage 'local') if no candidate passes the gain bound and the certificate."""
+    from .errormodel import DesignError
+    req = float(decay_rate) if decay_rate else 0.0
+    place = {"matched": matched_placement, "per_dg": pole_placement}.get(family)
+    if place is None:
+        raise ValueError(f"gain family = {family!r}: expected 'matched' or 'per_dg'")
+    tried, cands = [], []
+    for om, ze, al in patterns:
+        K0 = place(m, G, om, ze, structure, al)
+        ent = {"omega": float(om), "zeta": float(ze), "alpha": float(al)}
+        if not np.all(bound_ok(K0)):
+            tried.append({**ent, "reason": "gain bound"})
+            continue
+        sig = float(network_decay(m, K0, states[:1], sector.Y_A)[0])
+        if not sig > 0:
+            tried.append({**ent, "reason": "networked loop unstable (k = 0)", "decay": sig})
+            continue
+        ent["decay_nominal"] = sig
+        cands.append((ent, K0))
+        tried.append(ent)
+
+    def certify(K0, bound=np.inf):
+        res = []
+        for i in range(m.N):
+            r = lmi.solve(m.A_hat_i(i, K0[i]), m.C_t[i], m.L_t[i], sector.a[i], sector.b[i])
+            if r is None or r["max_eig_F"] >= 0:
+                return None, "no local certificate"
+            if r["gamma"] >= bound:
+                return None, "local gain above the best so far"
+            res.append(r)
+        return res, None
+
+    # 3. the requirement met at every state: smallest local L2 gain.  Candidates in the order of
+    #    a lower bound of their local gain (the linear H-inf norm at the mid-sector slope, which
+    #    the certified gamma can only exceed), so that the best is certified early and a
+    #    candidate whose bound already exceeds the best certified gain needs no LMI at all
+    fast = [c for c in cands if c[0]["decay_nominal"] >= req]
+    for ent, K0 in fast:
+        ent["gamma_lower"] = max(_local_hinf_lower(m, i, K0[i], 0.5 * (sector.a[i] + sector.b[i])) for i in range(m.N))
+    fast.sort(key=lambda c: c[0]["gamma_lower"])
+    chosen, best = None, np.inf
+    for ent, K0 in fast:
+        if ent["gamma_lower"] >= best:
+            ent["reason"] = "local gain above the best so far"
+            continue
+        sig = network_decay(m, K0, states, sector.Y_A) if len(states) > 1 else np.array([ent["decay_nominal"]])
+        ent["decay_min"] = float(sig.min())
+        if sig.min() < req:
+            ent["reason"] = "decay below the requirement at a declared state"
+            continue
+        res, why = certify(K0, best)
+        if res is None:
+            ent["reason"] = why
+            continue
+        ent["gamma_local_max"] = best = max(r["gamma"] for r in res)
+        chosen = (ent, K0, res, sig)
+    # 4. not met: the fastest certified candidate
+    if chosen is None:
+        for ent, K0 in sorted(cands, key=lambda c: -c[0]["decay_nominal"]):
+            res, why = certify(K0)
+            if res is None:
+                ent["reason"] = why
+                continue
+            ent["gamma_local_max"] = max(r["gamma"] for r in res)
+            chosen = (ent, K0, res, network_decay(m, K0, states, sector.Y_A))
+            break
+    if chosen is None:
+        raise DesignError("local", f"no gain candidate ({structure}) passes the gain bound and the local "
+                          "LMI certificate", {"candidates": tried})
+    ent, K0, res, sig = chosen
+    return {"K0": K0, "local": res, "omega": ent["omega"], "zeta": ent["zeta"], "alpha": ent["alpha"],
+            "family": family, "tried": tried, "decay": float(sig.min()), "decay_states": sig.tolist(), "decay_required": req,
+            "decay_met": bool(sig.min() >= req), "line_limit": line_limit(m)}

@@ -218,8 +218,8 @@ class Paper:
                                   f"{r['status']})", {"dg": i, "K0": K0[i].tolist()})
         t_loc = time.perf_counter() - t0
         nu_l, rho_l, _ = line_indices(m.R, m.L)
-        pairs = allowed_pairs(m.N, p.grid.endpoints(), o.graph)
-        key = (m.N, m.nL, tuple(map(tuple, p.grid.endpoints())), o.graph)
+        pairs = allowed_pairs(m.N, p.grid.endpoints(), o.graph, getattr(o, "forbidden_links", ()))
+        key = (m.N, m.nL, tuple(map(tuple, p.grid.endpoints())), o.graph, tuple(pairs))
         Wb = self._cache.get(key) or PaperW(m.N, m.nL, pairs)
         self._cache[key] = Wb
         T = Wb.terms(m, nu, rho, rho_l)

@@ -1,7 +1,9 @@
 """Independent verification of a design (no use of the design's own LMI numbers).
 
 1. Linearised closed loop from the *physical ODE* (``dcmg_model.model.linearize``: Jacobian
-   of DGEQ + Eq:line + ZIP loads + the law) at every declared load state; max Re(eig) < 0.
+   of DGEQ + Eq:line + ZIP loads + the law) at every declared load state; max Re(eig) < 0;
+   its decay rate -max Re(eig) [1/s] is reported beside the lines' bound min_l R_l/L_l and,
+   if asked (``decay_rate``), checked against the design requirement.
 2. H-infinity norm from physical disturbances (w_v/C_t into dV, w_c/L_t into dI_t, w-bar/L_l
    into dI_l) to all error states (V~, I~_t, v~, I~_l), by bisection on the Hamiltonian
    (exact to a relative 1e-6), reported next to gamma (the channels coincide with the
@@ -97,8 +99,13 @@ def linear_checks(design: Design, scenario: Scenario | None = None) -> dict:
         A = linearize(grid, s.op, law, _state_for(grid, s.loads))
         mx = float(np.linalg.eigvals(A).real.max())
         h, w = hinf_norm(A, Bw, np.eye(n)) if mx < 0 else (float("inf"), float("nan"))
-        out.append({"t": s.t, "max_real_eig": mx, "hinf": h, "peak_rad_s": w})
-    return {"states": out, "max_real_eig": max(o["max_real_eig"] for o in out),
+        out.append({"t": s.t, "max_real_eig": mx, "decay_1_s": -mx, "hinf": h, "peak_rad_s": w})
+    a = arrays(grid)
+    mx_all = max(o["max_real_eig"] for o in out)
+    # decay [1/s] = -max Re eig over the declared states, beside the bound set by the lines
+    # (min_l R_l/L_l: no gains of the law's structure make the loop faster; codesign.local.line_limit)
+    return {"states": out, "max_real_eig": mx_all, "decay_1_s": -mx_all,
+            "line_limit_1_s": float(np.min(a.R / a.L)) if a.n_lines else float("inf"),
             "hinf_norm": max(o["hinf"] for o in out)}
 
 
@@ -208,12 +215,20 @@ def simulation_checks(design: Design, scenario: Scenario) -> dict:
             "window_ok": md["summary"]["window_ok"]}
 
 
-def verify(design: Design, scenario: Scenario | None = None, simulate: bool = True) -> tuple[Verification, dict]:
-    """Run every check; returns (Verification for the artifact, report with pass/fail per check)."""
+def verify(design: Design, scenario: Scenario | None = None, simulate: bool = True,
+           decay_rate: float | None = None) -> tuple[Verification, dict]:
+    """Run every check; returns (Verification for the artifact, report with pass/fail per check).
+
+    decay_rate [1/s]: if given (> 0), also check that the linearised physical closed loop decays
+    at least this fast at every declared state (max Re eig <= -decay_rate; the requirement of
+    codesign.formulations.Options.decay_rate).  The achieved decay is reported in any case
+    (report["linear"]["decay_1_s"], beside the lines' bound "line_limit_1_s")."""
     rep = {"checks": {}}
     lin = linear_checks(design, scenario)
     rep["linear"] = lin
     rep["checks"]["stable_every_state"] = lin["max_real_eig"] < 0
+    if decay_rate:
+        rep["checks"]["decay_rate_met"] = bool(lin["decay_1_s"] >= float(decay_rate))
     rep["checks"]["hinf_le_gamma"] = bool(lin["hinf_norm"] <= design.global_.gamma * (1 + 1e-6))
     rc = recertify(design, scenario)
     rep["recertify"] = rc
