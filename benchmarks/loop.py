@@ -3,18 +3,24 @@
 In one run, on this machine:
 
 1. raw zenoh-python ping-pong: two processes in the services' own topology (a router
-   in this process, two peers linked directly as `dcmg up` links its children),
-   64-byte payloads, one round trip per millisecond for `--pingpong` seconds;
-   p50/p99/max round-trip time;
+   in this process, two peers linked directly as `dcmg up` links its children, the
+   services' zenoh runtime settings), 64-byte payloads, one round trip per millisecond
+   for `--pingpong` seconds; p50/p99/max round-trip time; once at normal priority and
+   once with both processes under SCHED_FIFO `--rt-priority` (as the realtime run);
 2. lockstep ticks per second of `dcmg up` for the `paper` scenario (N = 4) and a
    random grid with N = 16 (the whole system: plant, N controllers, manager,
    recorder), with the time from a load step to the new configs being active at
    every DG (the manager's trigger-to-last-ack time);
 3. realtime at 1 kHz for `--duration` seconds (default 60) of the `paper` grid with
-   its load sequence: measurement-to-command latency p50/p99/max (plant clock,
-   publication of a measurement to the arrival of the command of that tick),
-   deadline misses (commands not in by the next tick), and the ratio of the p99
-   latency to the ping-pong p99.
+   its load sequence, plant and controllers under SCHED_FIFO priority `--rt-priority`
+   (`dcmg up --rt-priority`; 0: normal scheduling): measurement-to-command latency
+   p50/p99/max (plant clock, publication of a measurement to the arrival of the command
+   of that tick), deadline misses (commands not in by the next tick), and the ratio of
+   the p99 latency to the ping-pong p99 under the same scheduling; then the same at
+   normal priority (`--normal-duration` s) and at 500 Hz (`--slow-duration` s).
+
+Every figure is stored with the load average of the machine before and after its run
+(the machine is shared: compare within one run).
 
 Writes benchmarks/results/loop.json.  Usage::
 
@@ -48,7 +54,11 @@ PING = textwrap.dedent("""
     import sys, time, threading, json
     import numpy as np
     from services.zsession import open_session, peer_config
+    import os
     role, router, me, other, seconds = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], float(sys.argv[5])
+    prio = int(sys.argv[6]) if len(sys.argv) > 6 else 0
+    if prio:  # before the session: zenoh's threads inherit it (as the services do)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
     with open_session(peer_config(router, me, [other])) as s:
         t_end = time.monotonic() + 30
         while len(list(s.info.peers_zid())) < 1 and time.monotonic() < t_end:
@@ -92,20 +102,26 @@ def env() -> dict:
     return e
 
 
-def pingpong(seconds: float) -> dict:
+def load() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def pingpong(seconds: float, prio: int = 0) -> dict:
     from services.zsession import open_session, router_config
 
     router = f"tcp/127.0.0.1:{free_port()}"
     a, b = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    load0 = load()
     with open_session(router_config(router)):
-        echo = subprocess.Popen([sys.executable, "-c", PING, "echo", router, a, b, "0"], cwd=ROOT,
+        echo = subprocess.Popen([sys.executable, "-c", PING, "echo", router, a, b, "0", str(prio)], cwd=ROOT,
                                 env=env(), stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         try:
             assert echo.stdout.readline().strip() == "ready"
-            out = subprocess.run([sys.executable, "-c", PING, "ping", router, b, a, str(seconds)],
+            out = subprocess.run([sys.executable, "-c", PING, "ping", router, b, a, str(seconds), str(prio)],
                                  cwd=ROOT, env=env(), capture_output=True, text=True,
                                  timeout=seconds + 60)
             res = json.loads(out.stdout.strip().splitlines()[-1])
+            res.update({"rt_priority": prio, "load_before": load0, "load_after": load()})
         finally:
             try:
                 echo.stdin.write("\n")
@@ -152,6 +168,7 @@ def up(tmp: Path, name: str, scenario_args: list[str], mode: str, duration: floa
            "--mode", mode, "--duration", str(duration), "--out", str(out), "--listen", ep,
            "--record", "essential", *extra]
     t0 = time.perf_counter()
+    load0 = load()
     p = subprocess.run(cmd, cwd=ROOT, env=env(), capture_output=True, text=True, timeout=duration * 20 + 300)
     wall = time.perf_counter() - t0
     if p.returncode != 0:
@@ -172,11 +189,18 @@ def up(tmp: Path, name: str, scenario_args: list[str], mode: str, duration: floa
         "late_commands": plant["late_commands"], "step_overruns": plant["step_overruns"],
         "timeouts": plant["timeouts"], "latency_us": plant["latency_us"],
         "slip_s": plant.get("slip_s"), "period_s": plant["period_s"],
-        "recorded_ticks": rec["telemetry_ticks"], "reconfigs": len(man.get("reconfigs", [])),
+        "rt_priority": plant.get("rt_priority", 0),
+        "recorded_ticks": rec["telemetry_ticks"],
+        # the recorder's completeness checks of the batched streams (docs/protocol.md)
+        "recorded": {"trace": rec.get("trace"),
+                     "logs": {d: {k: v for k, v in lg.items() if k in ("commands", "shares", "missing_logs", "final")}
+                              for d, lg in (rec.get("logs") or {}).items()}},
+        "reconfigs": len(man.get("reconfigs", [])),
         "reconfig_active_s": {"max": max(reconf) if reconf else None,
                               "load_steps_max": max(load_reconf) if load_reconf else None,
                               "all": reconf},
         "launcher_wall_s": wall,
+        "load_before": load0, "load_after": load(),
     }
 
 
@@ -185,6 +209,11 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=60.0, help="realtime run [s] (default 60)")
     ap.add_argument("--lockstep-duration", type=float, default=10.0, help="lockstep N = 4 [s] of plant time")
     ap.add_argument("--lockstep-duration-16", type=float, default=3.0, help="lockstep N = 16 [s] of plant time")
+    ap.add_argument("--rt-priority", type=int, default=10,
+                    help="SCHED_FIFO priority of plant and controllers in the realtime runs and of the "
+                         "ping-pong it is compared with (0: normal scheduling)")
+    ap.add_argument("--normal-duration", type=float, default=20.0,
+                    help="an extra realtime run at normal priority [s]; 0 to skip")
     ap.add_argument("--slow-duration", type=float, default=20.0,
                     help="an extra realtime run at 500 Hz (2 ms period) [s]; 0 to skip")
     ap.add_argument("--pingpong", type=float, default=20.0, help="ping-pong [s] at 1 kHz")
@@ -193,15 +222,23 @@ def main(argv=None) -> int:
     ns = ap.parse_args(argv)
     if ns.quick:
         ns.duration, ns.lockstep_duration, ns.pingpong = 3.0, 2.0, 3.0
-        ns.lockstep_duration_16, ns.slow_duration = 1.0, 0.0
+        ns.lockstep_duration_16, ns.slow_duration, ns.normal_duration = 1.0, 0.0, 0.0
+    prio = ns.rt_priority
+    rt = ["--rt-priority", str(prio)] if prio else []
     res = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                        "platform": platform.platform()},
-           "started": time.strftime("%Y-%m-%d %H:%M:%S")}
+           "started": time.strftime("%Y-%m-%d %H:%M:%S"), "load_at_start": load()}
     with tempfile.TemporaryDirectory(prefix="dcmg-loop-") as d:
         tmp = Path(d)
         print("ping-pong ...", flush=True)
         res["pingpong_rtt_us"] = pp = pingpong(ns.pingpong)
-        print(f"  RTT p50 {pp['p50']:.0f} us, p99 {pp['p99']:.0f} us, max {pp['max']:.0f} us", flush=True)
+        print(f"  RTT p50 {pp['p50']:.0f} us, p99 {pp['p99']:.0f} us, max {pp['max']:.0f} us "
+              f"(load {pp['load_before']})", flush=True)
+        pp_rt = pp
+        if prio:
+            res["pingpong_rtt_us_rt"] = pp_rt = pingpong(ns.pingpong, prio)
+            print(f"  SCHED_FIFO {prio}: RTT p50 {pp_rt['p50']:.0f} us, p99 {pp_rt['p99']:.0f} us, "
+                  f"max {pp_rt['max']:.0f} us", flush=True)
         res["lockstep"] = {}
         for name, sargs, dur in (("N4", ["--scenario", "paper"], ns.lockstep_duration),
                                  ("N16", ["--scenario", "random", "--n", "16", "--seed", "0"],
@@ -210,23 +247,26 @@ def main(argv=None) -> int:
             r = up(tmp, f"lockstep-{name}", sargs, "lockstep", dur)
             res["lockstep"][name] = r
             print(f"  {r['ticks_per_s']:.0f} ticks/s ({r['ticks']} ticks), load-step reconfig "
-                  f"active at all DGs in {r['reconfig_active_s']['load_steps_max']} s", flush=True)
-        print(f"realtime 1 kHz, {ns.duration:g} s ...", flush=True)
-        r = up(tmp, "realtime-N4", ["--scenario", "paper"], "realtime", ns.duration)
-        r["p99_over_pingpong_p99"] = r["latency_us"]["p99"] / pp["p99"]
-        res["realtime"] = r
-        print(f"  latency p50 {r['latency_us']['p50']:.0f} us, p99 {r['latency_us']['p99']:.0f} us, "
-              f"max {r['latency_us']['max']:.0f} us; misses {r['deadline_misses']} "
-              f"({100 * r['deadline_miss_rate']:.3f} %); p99 / ping-pong p99 = "
-              f"{r['p99_over_pingpong_p99']:.2f}; plant overruns {r['step_overruns']}", flush=True)
+                  f"active at all DGs in {r['reconfig_active_s']['load_steps_max']} s "
+                  f"(load {r['load_before']})", flush=True)
+
+        def realtime(key, label, dur, extra, ref):
+            print(f"realtime {label}, {dur:g} s ...", flush=True)
+            r = up(tmp, f"realtime-{key}", ["--scenario", "paper"], "realtime", dur, extra)
+            r["pingpong_p99_us"] = ref["p99"]
+            r["p99_over_pingpong_p99"] = r["latency_us"]["p99"] / ref["p99"]
+            res[key] = r
+            print(f"  latency p50 {r['latency_us']['p50']:.0f} us, p99 {r['latency_us']['p99']:.0f} us, "
+                  f"max {r['latency_us']['max']:.0f} us; misses {r['deadline_misses']} "
+                  f"({100 * r['deadline_miss_rate']:.3f} %); p99 / ping-pong p99 = "
+                  f"{r['p99_over_pingpong_p99']:.2f}; plant overruns {r['step_overruns']} "
+                  f"(load {r['load_before']})", flush=True)
+
+        realtime("realtime", f"1 kHz (SCHED_FIFO {prio})" if prio else "1 kHz", ns.duration, rt, pp_rt)
+        if prio and ns.normal_duration > 0:
+            realtime("realtime_normal_priority", "1 kHz, normal priority", ns.normal_duration, [], pp)
         if ns.slow_duration > 0:
-            print(f"realtime 500 Hz (2 ms), {ns.slow_duration:g} s ...", flush=True)
-            r2 = up(tmp, "realtime-N4-500Hz", ["--scenario", "paper"], "realtime", ns.slow_duration,
-                    ["--period", "0.002"])
-            r2["p99_over_pingpong_p99"] = r2["latency_us"]["p99"] / pp["p99"]
-            res["realtime_500Hz"] = r2
-            print(f"  latency p50 {r2['latency_us']['p50']:.0f} us, p99 {r2['latency_us']['p99']:.0f} us; "
-                  f"misses {r2['deadline_misses']} ({100 * r2['deadline_miss_rate']:.3f} %)", flush=True)
+            realtime("realtime_500Hz", "500 Hz (2 ms)", ns.slow_duration, ["--period", "0.002", *rt], pp_rt)
     acc = {
         "lockstep_N4_ticks_per_s >= 1000": res["lockstep"]["N4"]["ticks_per_s"] >= 1000,
         "realtime_deadline_misses <= 0.1 %": res["realtime"]["deadline_miss_rate"] <= 1e-3,
@@ -236,6 +276,7 @@ def main(argv=None) -> int:
             for x in (res["lockstep"]["N4"], res["realtime"])),
     }
     res["acceptance"] = acc
+    res["load_at_end"] = load()
     Path(ns.out).parent.mkdir(parents=True, exist_ok=True)
     Path(ns.out).write_text(json.dumps(res, indent=2))
     print(json.dumps(acc, indent=2))

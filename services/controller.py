@@ -9,7 +9,11 @@ of the peers its config names, and publishes the command.
 * lockstep: u_i of tick k uses the peers' shares of tick k; it waits for them
   (they come a hop behind the measurement) up to `--peer-timeout` seconds.
 * realtime: u_i is computed as soon as the measurement arrives, with the newest
-  share of every peer.
+  share of every peer, and published before the share.
+
+The peers' shares wait in a ring buffer per peer subscriber on the zenoh side; the
+measurement's thread takes them (docs/protocol.md, "The control path").  What the
+controller publishes also goes to the recorder in ControllerLog batches.
 
 Stale peer: a peer whose newest share is more than `stale_ticks` ticks old (none
 within k ticks) has its term dropped from u_i (as if k_ij = 0 for that tick); the
@@ -24,6 +28,13 @@ I/O worker: the control path (callbacks) never waits on them.
 
 from __future__ import annotations
 
+import os
+
+# one BLAS thread: OpenBLAS worker threads spin after every call, even for the plant's
+# 12 x 20 products, and took ~5 % of the plant's CPU on 2 cores (measured); set before
+# numpy is first imported (`python -m services.<name>`)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import math
 import sys
 import threading
@@ -34,14 +45,16 @@ import numpy as np
 from . import faults as F
 from . import protocol as P
 from . import security
-from .runtime import Service, common_args, log, scenario_from_args, zenoh_kw, service_cli
+from .runtime import (Service, add_rt_args, common_args, log, scenario_from_args, service_cli,
+                      set_rt_priority, zenoh_kw)
 
 
 class Controller(Service):
     role = "controller"
 
     def __init__(self, scenario, dg: int, mode: str = "lockstep", connect: str | None = None,
-                 peer_timeout: float = 0.5, listen: str | None = None, mesh=(), mesh_size=None):
+                 peer_timeout: float = 0.5, listen: str | None = None, mesh=(), mesh_size=None,
+                 log_every: int = 50):
         super().__init__(scenario.grid.name, dg, connect, listen=listen, mesh=mesh, mesh_size=mesh_size)
         grid = scenario.grid
         if not 0 <= dg < grid.N:
@@ -49,14 +62,20 @@ class Controller(Service):
         self.grid = grid
         self.N = grid.N
         self.mode = mode
+        self.switch_interval = 0.0005  # Service.run: the GIL within 0.5 ms (default 5 ms)
         self.peer_timeout = peer_timeout
         self.lock = threading.RLock()
         self.config: P.Config | None = None  # active
         self.pending: list[P.Config] = []  # received, not yet active (sorted by activation tick)
         self.ctrl = None  # DiscreteController
         self.peer_subs: dict[int, object] = {}  # j -> subscriber
-        self.shares = np.full(self.N, np.nan)
-        self.share_tick = np.full(self.N, -1, np.int64)
+        self._rings: dict[int, tuple] = {}  # j -> (ring-buffer subscriber, its handler)
+        self._blocked_on: int | None = None  # lockstep: the peer whose ring a wait blocks on
+        self._built: dict[int, tuple] = {}  # epoch -> (DiscreteController, _LocalLaw, tripped mask)
+        # per-peer state of the control path, plain Python lists (indexed by DG): the newest
+        # delivered share s_j and its tick, and (below) the newest tick seen at all
+        self.shares: list[float] = [math.nan] * self.N
+        self.share_tick: list[int] = [-1] * self.N
         self.last_meas: P.Measurement | None = None
         self.done_tick = -1
         self.last_cmd: bytes | None = None
@@ -74,8 +93,16 @@ class Controller(Service):
         # config authenticity (services/security.py): only the manager's identity, an epoch
         # newer than the last accepted one and, when a key is configured, a valid HMAC tag
         self.guard = security.ConfigGuard(security.expected_manager(), security.load_key(), dg=dg)
-        self.seen_tick = np.full(self.N, -1, np.int64)
+        self.seen_tick: list[int] = [-1] * self.N
+        self.fast: _LocalLaw | None = None  # the plain-float form of self.ctrl (control path)
+        self.peer_js: list[int] = []  # the peers of the config in force
         self._prev_ctrl = None  # the law before a switch (bumpless transfer, _try_compute)
+        # the shares and commands published, sent to the recorder as a ControllerLog every
+        # `log_every` commands (docs/protocol.md: the recorder gets one sample, not 2 per tick)
+        self.log_every = max(1, int(log_every))
+        self._log_shares: list = []
+        self._log_cmds: list = []
+        self._log_seq = 0
 
     # ------------------------------------------------------------ setup
     def setup(self):
@@ -89,6 +116,7 @@ class Controller(Service):
         self.pub_share = self.session.declare_publisher(k.share(i), express=True,
                                                         congestion_control=_block())
         self.pub_ack = self.session.declare_publisher(k.ack(i), express=True, congestion_control=_block())
+        self.pub_log = self.session.declare_publisher(k.log(i), congestion_control=_block())
         self.subscribe(k.config(i), P.Config, self.on_config)
         self.subscribe(k.meas(i), P.Measurement, self.on_meas)
         self.subscribe(F.set_key(k), F.FaultSet, self.on_faults)
@@ -122,6 +150,8 @@ class Controller(Service):
             if self.stop.is_set():
                 return
         self.declare_alive()
+        # warm-up of the log's route (see Plant.setup): an empty log with seq -1
+        self._put_log(P.ControllerLog(P.SCHEMA_VERSION, self.dg, -1, [], [], False))
 
     def on_liveliness(self, sample):
         import zenoh
@@ -130,37 +160,46 @@ class Controller(Service):
             j = P.Keys.last_index(sample.key_expr)
         except P.ProtocolError:
             return
+        blocked = None
         with self.lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self.dead.discard(j)
             else:
                 self.dead.add(j)  # lockstep: do not wait for a peer that is gone
                 self.counters["peer_left"] += 1
-                if self.last_meas is not None and self.last_meas.tick > self.done_tick:
-                    self._try_compute(final=False)
+                blocked = self._blocked_on
+        if blocked == j:
+            self._wake(j)
 
     # ------------------------------------------------------------ config
     def _peer_cb(self, j):
         counters = self.counters
+        decode, Share, isfinite = P.decode, P.Share, math.isfinite
+        rx_key, fault_key = f"rx.share.{j}", f"fault.share.{j}"
+        lock, seen, faults = self.lock, self.seen_tick, self.faults
 
         def on_share(sample):
             try:
-                msg = P.decode(sample.payload.to_bytes(), P.Share)
-                if msg.dg != j or not math.isfinite(msg.s):
+                data = sample.payload.to_bytes()
+                if not data and sample.attachment is not None and sample.attachment.to_bytes() == WAKE:
+                    return  # the local wake-up of a wait (_wake), not a share
+                msg = decode(data, Share)
+                if msg.dg != j or not isfinite(msg.s):
                     raise P.ProtocolError(f"share on share/{j} names DG {msg.dg}, s = {msg.s!r}")
             except Exception:  # noqa: BLE001
                 counters["malformed"] += 1
                 counters["malformed.share"] += 1
                 return
-            counters[f"rx.share.{j}"] += 1
-            with self.lock:  # one hold: a compute must not see seen_tick before the share
-                if msg.tick > self.seen_tick[j]:
-                    self.seen_tick[j] = msg.tick
-                deliver = self.faults.on_share(j, msg.tick, msg)
+            counters[rx_key] += 1
+            with lock:  # one hold: a compute must not see seen_tick before the share
+                if msg.tick > seen[j]:
+                    seen[j] = msg.tick
+                deliver = faults.on_share(j, msg.tick, msg)
                 if not deliver:
-                    counters[f"fault.share.{j}"] += 1
+                    counters[fault_key] += 1
                     # lockstep: the removed share no longer holds up tick k
-                    if self.last_meas is not None and self.last_meas.tick > self.done_tick:
+                    m = self.last_meas
+                    if m is not None and m.tick > self.done_tick:
                         self._try_compute(final=False)
                 for m in deliver:
                     self.on_share(m)
@@ -171,20 +210,39 @@ class Controller(Service):
             with self.lock:
                 if j in self.peer_subs:
                     continue
-            sub = self.session.declare_subscriber(self.keys.share(j), self._peer_cb(j))
+            # the shares wait in a ring buffer on the zenoh side and the control path (the
+            # measurement's thread) takes them there: realtime at the measurement (the newest
+            # share of each peer), lockstep until the shares of tick k are in (_await_peers);
+            # no Python thread wakes up for a share that is not waited for
+            import zenoh
+
+            cb = self._peer_cb(j)
+            sub = self.session.declare_subscriber(self.keys.share(j), zenoh.handlers.RingChannel(SHARE_RING))
             with self.lock:
                 if j in self.peer_subs:  # raced
                     sub.undeclare()
                 else:
                     self.peer_subs[j] = sub
+                    self._rings[j] = (sub, cb)
                     self.counters["subscribe"] += 1
+
+    def _drain_shares(self):
+        """Process the shares that arrived since the last look (lock held)."""
+        for sub, cb in self._rings.values():
+            while True:
+                smp = sub.try_recv()
+                if smp is None:
+                    break
+                cb(smp)
 
     def _undeclare_peers(self, keep):
         with self.lock:
             drop = [j for j in self.peer_subs if j not in keep]
             subs = [self.peer_subs.pop(j) for j in drop]
             for j in drop:
-                self.shares[j] = np.nan
+                self._rings.pop(j, None)
+            for j in drop:
+                self.shares[j] = math.nan
                 self.share_tick[j] = -1
                 self.seen_tick[j] = -1
         for s in subs:
@@ -229,6 +287,7 @@ class Controller(Service):
         js = [p.j for p in msg.peers]
 
         def prepare():
+            self._prebuild(msg)
             self._declare_peers(js)
             self._ack(msg, False, self.done_tick)
             self.prepared.set()
@@ -236,7 +295,21 @@ class Controller(Service):
         self.defer(prepare)
         self.counters["configs"] += 1
 
-    def _make_law(self, cfg: P.Config):
+    def _prebuild(self, cfg: P.Config) -> None:
+        """Build the law of `cfg` on the I/O worker when it arrives (HierarchicalLaw takes
+        ~15 ms to build: at the activation tick that would be a missed deadline); the
+        activation then only sets the integrator state (and rebuilds if a DG tripped since)."""
+        with self.lock:
+            mask = self.tripped_mask
+        try:
+            dc = self._make_law(cfg, mask=mask, v0=0.0)
+            fast = _LocalLaw(dc)
+        except Exception:  # noqa: BLE001 - built again at the activation, which reports the error
+            return
+        with self.lock:
+            self._built[cfg.epoch] = (dc, fast, mask)
+
+    def _make_law(self, cfg: P.Config, mask: int | None = None, v0: float | None = None):
         from dcmg_model.model import HierarchicalLaw
         from dcmg_model.simulate import DiscreteController
 
@@ -252,11 +325,17 @@ class Controller(Service):
         law = HierarchicalLaw(self.grid, K0, k, V_r, u_s, I_ref)
         if abs(law.P_n[i] - cfg.P_n) > 1e-9 * max(1.0, abs(cfg.P_n)):
             raise P.ProtocolError(f"config P_n = {cfg.P_n} differs from the grid's {law.P_n[i]}")
-        active = np.array([not (self.tripped_mask >> j) & 1 for j in range(N)], bool)
+        mask = self.tripped_mask if mask is None else mask
+        active = np.array([not (mask >> j) & 1 for j in range(N)], bool)
         if not active.all():
             law.set_active(active)
-        v0 = self.ctrl.v if self.ctrl is not None else (cfg.v0 or 0.0)
+        if v0 is None:
+            v0 = self.ctrl.v if self.ctrl is not None else (cfg.v0 or 0.0)
         return DiscreteController(law, cfg.period, index=i, v0=v0)
+
+    def _set_fast(self):
+        """The plain-float form of self.ctrl (after a switch or an active-set change)."""
+        self.fast = _LocalLaw(self.ctrl)
 
     def _activate_due(self, tick: int):
         """Switch to every pending config whose activation tick is <= tick (lock held); a
@@ -266,8 +345,16 @@ class Controller(Service):
             cfg = self.pending.pop(0)
             if self.ctrl is not None and self._prev_ctrl is None:
                 self._prev_ctrl = self.ctrl  # bumpless transfer at the next command
-            self.ctrl = self._make_law(cfg)
+            built = self._built.pop(cfg.epoch, None)
+            if built is not None and built[2] == self.tripped_mask:
+                dc, fast, _ = built
+                dc.v = self.ctrl.v if self.ctrl is not None else (cfg.v0 or 0.0)
+                self.ctrl, self.fast = dc, fast
+            else:  # not built yet (a config in force at a restart) or the active set changed
+                self.ctrl = self._make_law(cfg)
+                self._set_fast()
             self.config = cfg
+            self.peer_js = [p.j for p in cfg.peers]
             self.epoch = cfg.epoch
             switched = cfg
             if cfg.activation_tick < tick:
@@ -307,6 +394,8 @@ class Controller(Service):
                     # misses this step) and count it.
                     self.counters["meas_skipped_late"] += 1
                     return
+            if self._rings:
+                self._drain_shares()
             for held in self.faults.due(msg.tick):  # delayed shares now due (faults.py)
                 self.on_share(held)
             self._activate_due(msg.tick)
@@ -314,13 +403,78 @@ class Controller(Service):
                 self.tripped_mask = msg.tripped_mask
                 active = np.array([not (msg.tripped_mask >> j) & 1 for j in range(self.N)], bool)
                 self.ctrl.law.set_active(active)
+                self._set_fast()
             self.last_meas = msg
-            P_n = float(self.ctrl.law.P_n[self.dg])
-            share = P.encode(P.Share(P.SCHEMA_VERSION, msg.tick, self.dg, msg.I_t / P_n, self.epoch))
+            sh = P.Share(P.SCHEMA_VERSION, msg.tick, self.dg, msg.I_t / self.fast.P_n, self.epoch)
+            self._log_shares.append(sh)
+            share = P.encode(sh)
             self.last_share = share
-            self.pub_share.put(share)
+            if self.mode == "realtime":
+                # the command first (its deadline is the next tick); the peers take this share
+                # as the newest one when it is there, as they do any share
+                self._try_compute(final=True)
+                self.pub_share.put(share)
+                return
+            self.pub_share.put(share)  # lockstep: the peers wait for it to compute tick k
             self.wait_since = time.monotonic()
-            self._try_compute(final=self.mode == "realtime")
+            self._try_compute(final=False)
+            if self.done_tick >= msg.tick:
+                return
+        self._await_peers(msg.tick)
+
+    def _await_peers(self, k: int) -> None:
+        """Lockstep: take the peers' shares from their ring buffers until u(k) is computed
+        (by on_share -> _try_compute once every awaited share of tick k is in), blocking on
+        the first one missing without holding the lock; a peer that is gone, tripped or
+        whose share a fault removed is not waited for; after peer_timeout, u(k) is computed
+        without the missing peers (the watchdog wakes this wait, see _wake)."""
+        while not self.stop.is_set():
+            with self.lock:
+                m = self.last_meas
+                if m is None or m.tick != k or self.done_tick >= k:
+                    return
+                self._drain_shares()
+                if self.done_tick >= k:
+                    return
+                if time.monotonic() - self.wait_since > self.peer_timeout:
+                    self.counters["peer_timeouts"] += 1
+                    self._try_compute(final=True)
+                    return
+                j = self._awaited(k)
+                if j is None:
+                    self._try_compute(final=False)
+                    if self.done_tick < k:  # nothing awaited: compute with what is there
+                        self._try_compute(final=True)
+                    return
+                ring = self._rings.get(j)
+                self._blocked_on = j if ring is not None else None
+            if ring is None:  # its subscriber is being declared (I/O worker)
+                time.sleep(0.001)
+                continue
+            try:
+                smp = ring[0].recv()  # the GIL is released while it waits
+            except Exception:  # noqa: BLE001 - the subscriber went away (reconfiguration, stop)
+                smp = None
+            with self.lock:
+                self._blocked_on = None
+                if smp is not None:
+                    ring[1](smp)
+
+    def _awaited(self, k: int):
+        """The first peer whose share of tick k lockstep still waits for (lock held)."""
+        share_tick, seen, tmask, dead = self.share_tick, self.seen_tick, self.tripped_mask, self.dead
+        for j in self.peer_js:
+            if share_tick[j] < k and seen[j] < k and not (tmask >> j) & 1 and j not in dead:
+                return j
+        return None
+
+    def _wake(self, j: int) -> None:
+        """Wake a wait blocked on peer j's ring buffer: an empty sample with the WAKE
+        attachment, delivered to this session only (never on the wire)."""
+        import zenoh
+
+        self.session.put(self.keys.share(j), b"", attachment=WAKE,
+                         allowed_destination=zenoh.Locality.SESSION_LOCAL)
 
     def on_share(self, msg: P.Share):
         with self.lock:
@@ -330,29 +484,31 @@ class Controller(Service):
                 return
             self.shares[j] = msg.s
             self.share_tick[j] = msg.tick
-            if self.last_meas is not None and self.last_meas.tick > self.done_tick:
+            m = self.last_meas
+            if m is not None and m.tick > self.done_tick:
                 self._try_compute(final=False)
 
     def _try_compute(self, final: bool):
         """Compute u for the measurement held if the peers' shares are in (lock held).
-        final: compute now with what is there, dropping stale peers."""
+        final: compute now with what is there, dropping stale peers.  The per-tick path:
+        plain floats and lists (services/controller._LocalLaw), no numpy."""
         m = self.last_meas
         k = m.tick
-        cfg = self.config
+        share_tick = self.share_tick
+        peers = self.peer_js
         if not final:
-            for p in cfg.peers:
-                if (max(self.share_tick[p.j], self.seen_tick[p.j]) < k and not (self.tripped_mask >> p.j) & 1
-                        and p.j not in self.dead):
+            seen, tmask, dead = self.seen_tick, self.tripped_mask, self.dead
+            for j in peers:
+                if (share_tick[j] < k and seen[j] < k and not (tmask >> j) & 1
+                        and j not in dead):
                     return  # lockstep: wait for this peer's share of tick k
         stale = []
-        shares = self.shares
-        for p in cfg.peers:
-            if self.share_tick[p.j] < k - cfg.stale_ticks or self.share_tick[p.j] < 0:
-                stale.append(p.j)
+        k_stale = k - self.config.stale_ticks
+        for j in peers:
+            t = share_tick[j]
+            if t < k_stale or t < 0:
+                stale.append(j)
         if stale:
-            shares = shares.copy()
-            own = m.I_t / float(self.ctrl.law.P_n[self.dg])
-            shares[stale] = own  # the term k_ij (s_i - s_j) of a stale peer is dropped
             self.counters["stale_terms"] += len(stale)
         if stale != self.stale_now:
             self.stale_now = stale
@@ -360,40 +516,77 @@ class Controller(Service):
             self.defer(self.publish_status, self.status_msg(k, self.epoch, stale_peers=list(stale),
                                                             text="stale change"))
         if self._prev_ctrl is not None:
-            # bumpless transfer (docs/drills.md): at the switch the integrator v_i is
-            # re-initialised so that the new law's u_i equals the old law's for this same
-            # measurement; the new reference is then reached through the closed loop
-            # instead of as a step of u (a changed I_t_ref alone can step u by tens of V)
-            old, self._prev_ctrl = self._prev_ctrl, None
-            i, law = self.dg, self.ctrl.law
-            sh_old = np.where(np.isfinite(shares), shares, m.I_t / float(law.P_n[i]))  # a peer
-            u_old = old.law.u_local(i, m.V, m.I_t, old.v, sh_old)  # no longer heard: term dropped
-            u_new = law.u_local(i, m.V, m.I_t, self.ctrl.v, shares)
-            k_v = law.u_local(i, m.V, m.I_t, self.ctrl.v + 1.0, shares) - u_new
-            if abs(k_v) > 1e-12 and math.isfinite(u_old) and math.isfinite(u_new):
-                self.ctrl.v = self.ctrl.v + (u_old - u_new) / k_v
-                self.counters["bumpless"] += 1
-        xi = self.ctrl.v
-        u = self.ctrl.step(m.V, m.I_t, shares)
-        cmd = P.encode(P.Command(P.SCHEMA_VERSION, k, self.dg, float(u), float(xi), self.epoch,
-                                 m.stamp, stale))
+            self._bumpless(m, stale)
+        ctrl = self.ctrl
+        xi = ctrl.v
+        # u_i(k) (Eq:Controller, Eq:ControllerG; the term k_ij (s_i - s_j) of a stale peer is
+        # dropped), then v_i(k+1) = v_i(k) + h (V_i - V_r,i) (forward Euler, Eq:error)
+        u, ctrl.v = self.fast.step(m.V, m.I_t, xi, self.shares, stale)
+        c = P.Command(P.SCHEMA_VERSION, k, self.dg, u, xi, self.epoch, m.stamp, stale)
+        cmd = P.encode(c)
         self.pub_cmd.put(cmd)
         self.last_cmd = cmd
         self.done_tick = k
         self.counters["commands"] += 1
+        log_cmds = self._log_cmds
+        log_cmds.append(c)
+        # (50 shares and commands are ~3 kB: well below a zenoh batch, 64 KiB, which the
+        # low-latency transport cannot fragment; LOG_MAX caps a long --log-every)
+        if len(log_cmds) >= min(self.log_every, LOG_MAX):
+            self.defer(self._put_log, self._take_log(False))
+
+    def _take_log(self, final: bool) -> P.ControllerLog:
+        """The ControllerLog of what was published since the last one (lock held)."""
+        msg = P.ControllerLog(P.SCHEMA_VERSION, self.dg, self._log_seq, self._log_shares,
+                              self._log_cmds, final)
+        self._log_seq += 1
+        self._log_shares, self._log_cmds = [], []
+        return msg
+
+    def _put_log(self, msg: P.ControllerLog) -> None:
+        self.pub_log.put(P.encode(msg))
+
+    def finish(self):
+        """The last ControllerLog (the recorder stops after every other process)."""
+        if getattr(self, "pub_log", None) is None:
+            return
+        with self.lock:
+            msg = self._take_log(True)
+        self._put_log(msg)
+
+    def _bumpless(self, m, stale):
+        """Bumpless transfer (docs/drills.md): at the switch the integrator v_i is
+        re-initialised so that the new law's u_i equals the old law's for this same
+        measurement; the new reference is then reached through the closed loop instead of
+        as a step of u (a changed I_t_ref alone can step u by tens of V)."""
+        old, self._prev_ctrl = self._prev_ctrl, None
+        i, law = self.dg, self.ctrl.law
+        own = m.I_t / float(law.P_n[i])
+        shares = np.array(self.shares, float)
+        if stale:
+            shares[stale] = own  # the term k_ij (s_i - s_j) of a stale peer is dropped
+        sh_old = np.where(np.isfinite(shares), shares, own)  # a peer no longer heard: term dropped
+        u_old = old.law.u_local(i, m.V, m.I_t, old.v, sh_old)
+        u_new = law.u_local(i, m.V, m.I_t, self.ctrl.v, shares)
+        k_v = law.u_local(i, m.V, m.I_t, self.ctrl.v + 1.0, shares) - u_new
+        if abs(k_v) > 1e-12 and math.isfinite(u_old) and math.isfinite(u_new):
+            self.ctrl.v = self.ctrl.v + (u_old - u_new) / k_v
+            self.counters["bumpless"] += 1
 
     def _watchdog(self):
         """Lockstep: a tick whose peer shares do not come within peer_timeout is computed
-        with the stale peers' terms dropped."""
+        with the missing peers' terms dropped (by _await_peers, which this wakes)."""
         while not self.stop.is_set():
-            time.sleep(0.005)
+            time.sleep(0.02)  # peer_timeout is 0.5 s: a coarse watch is enough
             with self.lock:
-                m = self.last_meas
-                if m is None or m.tick <= self.done_tick:
-                    continue
-                if time.monotonic() - self.wait_since > self.peer_timeout:
-                    self.counters["peer_timeouts"] += 1
-                    self._try_compute(final=True)
+                j = self._blocked_on
+                late = (j is not None and time.monotonic() - self.wait_since > self.peer_timeout)
+            if late:
+                self._wake(j)
+        with self.lock:
+            j = self._blocked_on
+        if j is not None:  # stopping: let a blocked wait end
+            self._wake(j)
 
     def loop_once(self):
         with self.lock:
@@ -401,6 +594,72 @@ class Controller(Service):
                                   values={"v": float(self.ctrl.v) if self.ctrl is not None else 0.0},
                                   text=",".join(str(j) for j in sorted(self.peer_subs)))
         self.publish_status(msg)
+
+
+SHARE_RING = 64  # shares kept per peer between two looks of the control path (newest kept)
+WAKE = b"dcmg/wake"  # attachment of the local sample that wakes a blocked wait (_wake)
+LOG_MAX = 200  # commands per ControllerLog at most (~12 kB with their shares and stale lists)
+
+
+class _LocalLaw:
+    """DiscreteController(law, h, index=i).step of one DG in plain floats (the per-tick path;
+    numpy on scalars costs ~15 us a tick).  The same arithmetic as HierarchicalLaw.u_local /
+    dv_local (Eq:Controller, Eq:ControllerG, forward-Euler Eq:error); checked against
+    DiscreteController.step on a probe when built.  Should they ever differ (a law this
+    does not know), it steps through DiscreteController itself (`exact`)."""
+
+    __slots__ = ("kV", "kI", "kv", "u_s", "V_r", "I_ref", "P_n", "a_i", "h", "w", "exact", "N", "i")
+
+    def __init__(self, dc):
+        law, i = dc.law, dc.index
+        self.exact, self.N, self.i = None, law.N, i
+        self.P_n = float(law.P_n[i])
+        try:
+            K = law.K0[i]
+            self.kV, self.kI, self.kv = float(K[0]), float(K[1]), float(K[2])
+            self.u_s, self.V_r = float(law.u_s[i]), float(law.V_r[i])
+            self.I_ref = float(law.I_t_ref[i])
+            a = np.asarray(law._a, float)  # 1 in service, 0 tripped (HierarchicalLaw.set_active)
+            self.a_i, self.h = float(a[i]), float(dc.h)
+            row = law.k[i] * a * a[i]
+            self.w = [(int(j), float(row[j])) for j in np.nonzero(row)[0]]  # (j, k_ij) in order
+            ok = self._check(dc)
+        except (AttributeError, IndexError, TypeError, ValueError):
+            ok = False
+        if not ok:
+            self.exact = dc
+            log("controller", f"DG {i}: the float path does not match DiscreteController.step; "
+                              "stepping it instead")
+
+    def step(self, V: float, I_t: float, v: float, shares, skip=()) -> tuple[float, float]:
+        """(u_i, v_i of the next tick); shares[j] = s_j; the peers in `skip` are dropped."""
+        s_i = I_t / self.P_n
+        if self.exact is not None:
+            dc = self.exact
+            sh = np.array([s_i if j in skip else x for j, x in enumerate(shares)], float)
+            dc.v = v
+            u = float(dc.step(V, I_t, sh))
+            return u, dc.v
+        u_g = 0.0
+        for j, w in self.w:
+            if j not in skip:
+                u_g += w * (s_i - shares[j])
+        u = self.u_s + self.kV * (V - self.V_r) + self.kI * (I_t - self.I_ref) + self.kv * v + u_g
+        return u, v + self.h * ((V - self.V_r) * self.a_i)
+
+    def _check(self, dc) -> bool:
+        N = dc.law.N
+        V, I_t, v = self.V_r * 1.003 + 0.01, self.I_ref * 0.97 + 0.1, 0.0123
+        sh = [I_t / self.P_n * (1.0 + 0.01 * (j + 1)) for j in range(N)]
+        v_saved = dc.v
+        try:
+            dc.v = v
+            u_ref = float(dc.step(V, I_t, np.array(sh)))
+            v_ref = float(dc.v)
+        finally:
+            dc.v = v_saved
+        u, v1 = self.step(V, I_t, v, sh)
+        return abs(u - u_ref) <= 1e-9 * max(1.0, abs(u_ref)) and abs(v1 - v_ref) <= 1e-12 * max(1.0, abs(v_ref))
 
 
 def _block():
@@ -415,6 +674,9 @@ def _args(p):
     p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
     p.add_argument("--peer-timeout", type=float, default=0.5,
                    help="lockstep: wait at most this long for a peer's share [s]")
+    p.add_argument("--log-every", type=int, default=50,
+                   help="commands per ControllerLog sample to the recorder")
+    add_rt_args(p)
 
 
 
@@ -422,7 +684,11 @@ def _args(p):
 def run(ns) -> int:
     """Run with parsed arguments (`dcmg controller` calls this)."""
     sc = scenario_from_args(ns)
-    return Controller(sc, ns.dg, mode=ns.mode, **zenoh_kw(ns), peer_timeout=ns.peer_timeout).run()
+    if ns.rt_priority and ns.mode != "realtime":
+        raise SystemExit("dcmg controller: --rt-priority is for --mode realtime only")
+    set_rt_priority(ns.rt_priority, f"controller/{ns.dg}")
+    return Controller(sc, ns.dg, mode=ns.mode, **zenoh_kw(ns), peer_timeout=ns.peer_timeout,
+                      log_every=ns.log_every).run()
 
 
 add_parser, main = service_cli('controller', 'the controller of one DG (a Zenoh service)', __doc__, _args, run)

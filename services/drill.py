@@ -78,7 +78,8 @@ class Criteria(msgspec.Struct, forbid_unknown_fields=True):
     detection_ticks: int | None = None  # longest link-fault -> stale-report time [ticks]
     redesign_s: float | None = None  # longest trigger -> every DG active time [s wall]
     min_redesigns: int = 0  # at least this many re-designs must happen
-    certified: bool = False  # every re-design certified (certificate.valid)
+    certified: bool = False  # every trigger's re-design ends certified (certificate.valid); the detection
+    # criterion then times the certified re-design without the link
     ignore_during: list[list[float]] = []  # [t0, t1] windows excluded from band_during
 
 
@@ -352,6 +353,11 @@ def analyse(d: Drill, sc, run_dir: Path, injector_log=()) -> dict:
     tel = sorted((m for m in st.get("telemetry", []) if not m.final), key=lambda m: m.tick)
     ticks = np.array([m.tick for m in tel])
     n_exp = int(round(d.duration / h)) + 1
+    if not tel:
+        rep["ticks"] = {"expected": n_exp, "telemetry": 0, "trace_rows": int(len(tr)), "contiguous": False}
+        rep["criteria"].append(_crit("every plant tick recorded", 0, n_exp, False, "no telemetry recorded"))
+        rep["passed"] = False
+        return rep
     uniq = np.unique(ticks)
     rep["ticks"] = {"expected": n_exp, "telemetry": int(uniq.size), "trace_rows": int(len(tr)),
                     "contiguous": bool(uniq.size > 0 and uniq[0] == 0 and np.all(np.diff(uniq) == 1)),
@@ -473,39 +479,65 @@ def analyse(d: Drill, sc, run_dir: Path, injector_log=()) -> dict:
     for x in det:
         if x["detected_tick"] is None:
             continue
-        r = next((r for r in recs if x["link"] in [list(l) for l in r.get("lost_links", [])]
-                  and r.get("activation_tick", -1) >= x["detected_tick"]), None)
-        if r is not None:
+        without = [r for r in recs if x["link"] in [list(l) for l in r.get("lost_links", [])]
+                   and r.get("activation_tick", -1) >= x["detected_tick"]]
+        for tag, r in (("", next(iter(without), None)),
+                       ("certified_", next((r for r in without if r.get("certified")), None))):
+            if r is None:
+                continue
             a = r["activation_tick"]
-            x["active_tick"] = a
-            x["detect_to_active_ticks"] = a - x["detected_tick"]
+            x[f"{tag}active_tick"] = a
+            x[f"detect_to_{tag}active_ticks"] = a - x["detected_tick"]
             if a in stamp and x["detected_tick"] in stamp:
-                x["detect_to_active_s"] = (stamp[a] - stamp[x["detected_tick"]]) * 1e-9
+                x[f"detect_to_{tag}active_s"] = (stamp[a] - stamp[x["detected_tick"]]) * 1e-9
+            if not tag:
+                x["certified"] = bool(r.get("certified"))
     rep["detection"] = det
+    # the manager's triggers: one or two epochs each (an immediate reaction, then the
+    # certified re-design, when the configuration was not in its contingency table)
+    trig: dict = {}
+    for n, r in enumerate(x for x in recs if x.get("reason") != "initial"):
+        for tid in r.get("answers") or [r.get("trigger", f"r{n}")]:
+            trig.setdefault(tid, []).append(r)
+
+    def _active_for(r, tid):
+        by = r.get("all_active_s_by_trigger") or {}
+        return by.get(str(tid), r.get("all_active_s"))
+    rep["triggers"] = [{"reason": rs[0]["reason"], "epochs": [r["epoch"] for r in rs],
+                        "react_s": rs[0].get("all_active_s"),
+                        "certified": bool(rs[-1].get("certified")),
+                        "certified_s": next((_active_for(r, tid) for r in rs if r.get("certified")), None),
+                        "certify_s": next((r.get("certify_s") for r in rs if r.get("certified")), None),
+                        "method": rs[-1].get("method"), "covers": rs[-1].get("covers"),
+                        "max_real_eig_actual": (rs[-1].get("actual") or {}).get("max_real_eig")}
+                       for tid, rs in trig.items()]
     if c.detection_ticks is not None:
         vals = [x["ticks"] for x in det]
         worst = None if (not vals or any(v is None for v in vals)) else max(vals)
         rep["criteria"].append(_crit("detection time [ticks]", worst, c.detection_ticks,
                                      worst is not None and worst <= c.detection_ticks,
                                      "" if vals else "no designed link cut"))
-    rs = [r.get("all_active_s") for r in recs if r.get("reason") != "initial"]
+    rs = [t_["react_s"] for t_ in rep["triggers"]]
     rep["redesign_s"] = rs
     if c.redesign_s is not None:
         worst = None if (not rs or any(v is None for v in rs)) else max(rs)
         rep["criteria"].append(_crit("re-design active at every DG [s wall]", worst, c.redesign_s,
-                                     worst is not None and worst <= c.redesign_s))
+                                     worst is not None and worst <= c.redesign_s,
+                                     "trigger -> first epoch of each trigger active"))
     if c.redesign_s is not None and det:
-        vals = [x.get("detect_to_active_s") for x in det]
+        f = "detect_to_certified_active_s" if c.certified else "detect_to_active_s"
+        vals = [x.get(f) for x in det]
         worst = None if any(v is None for v in vals) else max(vals)
-        rep["criteria"].append(_crit("detection -> re-design without the link active [s wall]", worst,
+        rep["criteria"].append(_crit("detection -> " + ("certified " if c.certified else "")
+                                     + "re-design without the link active [s wall]", worst,
                                      c.redesign_s, worst is not None and worst <= c.redesign_s))
     if c.min_redesigns:
         rep["criteria"].append(_crit("re-designs", len(recs), c.min_redesigns, len(recs) >= c.min_redesigns))
     if c.certified:
-        cert = [bool(r.get("certified")) for r in recs]
-        rep["criteria"].append(_crit("every re-design certified", sum(cert), len(cert), all(cert),
-                                     "the manager's re-design removes links without re-certifying"
-                                     if not all(cert) else ""))
+        cert = [t_["certified"] for t_ in rep["triggers"]]
+        bad = [t_["reason"] for t_ in rep["triggers"] if not t_["certified"]]
+        rep["criteria"].append(_crit("every re-design ends certified", sum(cert), len(cert),
+                                     bool(cert) and all(cert), f"not certified after {bad}" if bad else ""))
     rep["manager"] = {k: man.get(k) for k in ("epoch", "lost_links", "counters")}
     rep["passed"] = all(x["pass"] for x in rep["criteria"])
     rep["_series"] = {"t": t, "dev": devmax, "V": V, "Vr": Vr, "share": share}
@@ -532,7 +564,15 @@ def write_report(rep: dict, d: Drill, out: Path) -> None:
         lines += ["", "## Detection", ""] + [
             f"* link {x['link'][0]}<-{x['link'][1]}: detected {x['ticks']} ticks after the fault; "
             f"re-design without it active {x.get('detect_to_active_ticks')} ticks "
-            f"({x.get('detect_to_active_s')} s wall) after detection" for x in rep["detection"]]
+            f"({_s(x.get('detect_to_active_s'))} s wall) after detection, certified {x.get('certified')}; "
+            f"the certified one {x.get('detect_to_certified_active_ticks')} ticks "
+            f"({_s(x.get('detect_to_certified_active_s'))} s wall)" for x in rep["detection"]]
+    if rep.get("triggers"):
+        lines += ["", "## Re-designs", "", "| trigger | epochs | active [s] | certified | certified active [s] "
+                  "| certify solve [s] | max Re eig as run [1/s] | how |", "|---|---|---|---|---|---|---|---|"]
+        lines += [f"| {t['reason']} | {t['epochs']} | {_s(t['react_s'])} | {t['certified']} | "
+                  f"{_s(t['certified_s'])} | {_s(t['certify_s'])} | {_s(t['max_real_eig_actual'])} | "
+                  f"{t['method']}; covers: {t['covers']} |" for t in rep["triggers"]]
     lines += ["", "![voltages](drill_voltages.png)", ""]
     (out / "report.md").write_text("\n".join(lines) + "\n")
     if ser is not None:
@@ -540,6 +580,10 @@ def write_report(rep: dict, d: Drill, out: Path) -> None:
             _figure(ser, rep, out / "drill_voltages.png")
         except Exception as e:  # noqa: BLE001
             log(ROLE, f"figure failed: {e}")
+
+
+def _s(v) -> str:
+    return "-" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))
 
 
 def _figure(ser, rep, path):
@@ -588,6 +632,7 @@ def _args(p):
     p.add_argument("drill", nargs="?", default=None, help="built-in drill name or drill TOML file")
     p.add_argument("--out", default=None, help="output directory (default out/drill/<name>)")
     p.add_argument("--mode", choices=["lockstep", "realtime"], default=None, help="override the drill's mode")
+    p.add_argument("--period", type=float, default=None, help="override the drill's control period [s]")
     p.add_argument("--listen", default=None, help="the launcher's endpoint (default: a free loopback port)")
     p.add_argument("--timeout", type=float, default=2.0, help="plant: lockstep command timeout [s]")
     p.add_argument("--list", action="store_true", help="list the built-in drills and exit")
@@ -656,6 +701,9 @@ def run(ns) -> int:
         d = load_drill(ns.drill)
         if ns.mode:
             d.mode = ns.mode
+        if ns.period is not None:
+            d.period = ns.period
+            check_drill(d, f"drill {d.name} with --period {ns.period}")
         out = Path(ns.out or f"out/drill/{d.name}")
         rep = run_drill(d, out, listen=ns.listen, timeout=ns.timeout)
     except (ValueError, OSError) as e:

@@ -188,6 +188,10 @@ def run_up(ns, hook=None) -> int:
         from .recorder import ESSENTIAL
 
         ns.record = ESSENTIAL
+    rt_priority = getattr(ns, "rt_priority", 0) or 0
+    if rt_priority and (ns.mode != "realtime" or not 1 <= rt_priority <= 99):
+        raise GridError(f"--rt-priority {rt_priority}: a SCHED_FIFO priority 1..99, for "
+                        f"--mode realtime only (lockstep never sleeps: it would take the machine)")
     if ns.duration is not None:
         if not ns.duration > 0:
             raise GridError(f"--duration = {ns.duration} must be positive")
@@ -266,11 +270,12 @@ def run_up(ns, hook=None) -> int:
             if ns.margin is not None:
                 margs += ["--margin", str(ns.margin)]
             sup.spawn("manager", child_argv("manager", margs))
+            rt = ["--rt-priority", str(rt_priority)] if rt_priority else []
             for i in range(N):
                 sup.spawn(f"controller/{i}", child_argv("controller", [*common, *mesh(f"controller/{i}"), "--dg", str(i),
-                                                                       "--mode", mode]))
+                                                                       "--mode", mode, *rt]))
             pargs = [*common, *mesh("plant"), "--mode", mode, "--period", str(ns.period), "--duration",
-                     str(sc.duration), "--stats-out", str(stats_path), "--timeout", str(ns.timeout)]
+                     str(sc.duration), "--stats-out", str(stats_path), "--timeout", str(ns.timeout), *rt]
             plant = sup.spawn("plant", child_argv("plant", pargs))
             if ns.monitor:
                 sup.spawn("monitor", child_argv("monitor", [*common, *mesh("monitor")]))
@@ -479,6 +484,9 @@ def _args(p):
     p.add_argument("--timeout", type=float, default=2.0, help="plant: lockstep command timeout [s]")
     p.add_argument("--start-timeout", type=float, default=60.0, help="[s] to wait for every process")
     p.add_argument("--wall-timeout", type=float, default=None, help="[s] abort the run after this")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="P",
+                   help="realtime mode: plant and controllers run under SCHED_FIFO priority P "
+                        "(1..99; 0 = normal scheduling, the default)")
 
 
 

@@ -16,7 +16,9 @@ cmd/<i>                      Command             controller i -> plant (every ti
 share/<i>                    Share               controller i -> the controllers that listen
 config/<i>                   Config              manager -> controller i (also a queryable)
 ack/<i>                      ConfigAck           controller i -> manager, plant
-telemetry                    Telemetry           plant -> manager, recorder, monitor
+telemetry                    Telemetry           plant -> manager, monitor (every few ticks, events)
+trace                        TelemetryBatch      plant -> recorder (the Telemetry of every tick, batched)
+log/<i>                      ControllerLog       controller i -> recorder (its shares, commands, batched)
 events                       EventMsg            anyone (manager, launcher, drills) -> plant
 status/<role>[/<i>]          Status              every process -> manager, recorder, monitor
 ctl                          Control             launcher -> all (start / stop)
@@ -155,6 +157,38 @@ class Telemetry(msgspec.Struct, tag="telemetry", **_S):
     final: bool = False  # the closing sample: only the commands of the last tick
 
 
+class TelemetryBatch(msgspec.Struct, tag="telemetry_batch", **_S):
+    """Plant -> recorder: the Telemetry rows of consecutive ticks (every tick of the run, in
+    order, `seq` = 0, 1, 2, ... so that a lost batch shows as a gap); the last batch ends
+    with the closing row (final = true)."""
+
+    v: int
+    seq: int
+    rows: list[Telemetry]
+
+
+class TelemetryBatchRaw(msgspec.Struct, tag="telemetry_batch", **_S):
+    """The plant's encoder of a TelemetryBatch (the same wire form): rows already encoded
+    (each the payload of its Telemetry sample), so that held rows are bytes, not objects."""
+
+    v: int
+    seq: int
+    rows: list[msgspec.Raw]
+
+
+class ControllerLog(msgspec.Struct, tag="ctllog", **_S):
+    """Controller i -> recorder: the shares and commands it published since its last log
+    (each exactly as sent on share/<i> and cmd/<i>; repeats of a re-sent tick excluded),
+    `seq` = 0, 1, 2, ... per controller process; `final` on the last one before it stops."""
+
+    v: int
+    dg: int
+    seq: int
+    shares: list[Share]
+    commands: list[Command]
+    final: bool = False
+
+
 class EventMsg(msgspec.Struct, tag="event", **_S):
     """Into the plant: apply `event` (its t is ignored) at the next tick or at `at_tick`."""
 
@@ -196,8 +230,8 @@ class InitialState(msgspec.Struct, tag="init", **_S):
     design_id: str = ""
 
 
-Message = Union[Measurement, Command, Share, Config, ConfigAck, Telemetry, EventMsg, Status,
-                Control, InitialState]
+Message = Union[Measurement, Command, Share, Config, ConfigAck, Telemetry, TelemetryBatch,
+                ControllerLog, EventMsg, Status, Control, InitialState]
 
 _ENC = msgspec.msgpack.Encoder()
 _DECODERS: dict[type, msgspec.msgpack.Decoder] = {}
@@ -260,6 +294,13 @@ class Keys:
     @property
     def telemetry(self) -> str:
         return f"{self.base}/telemetry"
+
+    @property
+    def trace(self) -> str:
+        return f"{self.base}/trace"
+
+    def log(self, i) -> str:
+        return f"{self.base}/log/{i}"
 
     @property
     def events(self) -> str:

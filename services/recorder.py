@@ -5,10 +5,19 @@ when the recorder stops, so recording costs the control loop nothing but the
 sample delivery.  Output (in --out):
 
 * ``streams.parquet``: one row per sample: recv_ns, key, category, dg, tick, payload
-  (MessagePack bytes, undecoded; `tick` is filled for messages that carry one);
-* ``recorder.json``: counts per category, malformed samples, ticks seen.
+  (MessagePack bytes, undecoded; `tick` is filled for messages that carry one, the
+  first tick for a batch);
+* ``recorder.json``: counts per category, malformed samples, ticks seen, and the
+  completeness checks of the batched streams (docs/protocol.md).
 
-:func:`load_streams` decodes a streams file into per-kind row lists.
+The per-tick streams reach the recorder batched: the plant's TelemetryBatch (`trace`,
+the Telemetry of every tick) and each controller's ControllerLog (`log/<i>`, the shares
+and commands it published), so that it handles a few samples per 50 ticks instead of
+several per tick.  ``--streams essential`` records those and the event-driven streams
+(configs, acks, events, status, control, faults); ``all`` records every key as well.
+
+:func:`load_streams` decodes a streams file into per-kind row lists (batches expanded:
+``telemetry``, ``share`` and ``cmd`` hold one message per tick as if sent one by one).
 """
 
 from __future__ import annotations
@@ -24,13 +33,13 @@ from .runtime import Service, common_args, log, scenario_from_args, zenoh_kw, se
 
 KINDS = {"meas": P.Measurement, "cmd": P.Command, "share": P.Share, "config": P.Config,
          "ack": P.ConfigAck, "telemetry": P.Telemetry, "events": P.EventMsg, "status": P.Status,
-         "ctl": P.Control}
+         "ctl": P.Control, "trace": P.TelemetryBatch, "log": P.ControllerLog}
 
 
-# every stream but the per-DG measurements, shares and commands, which telemetry
-# already holds (V, I_t, I_load of every DG each tick, s_i = I_ti / P_ni, and the
-# commands u_i with the integrator states v_i the plant applied)
-ESSENTIAL = "telemetry,config,ack,events,status,ctl,faults"
+# the batched per-tick streams (trace: the plant's Telemetry of every tick, which holds the
+# measurements of every DG; log/<i>: each controller's shares and commands) and the
+# event-driven ones; not the per-tick keys meas, share, cmd, telemetry one sample at a time
+ESSENTIAL = "trace,log,config,ack,events,status,ctl,faults"
 
 
 def category(key: str) -> str:
@@ -86,6 +95,10 @@ def write_streams(rows, out: Path) -> dict:
     counts: dict[str, int] = {}
     malformed: dict[str, int] = {}
     tick_set: set[int] = set()
+    batch_ticks: list[int] = []  # ticks of the TelemetryBatch rows, in arrival order
+    batch_seqs: list[int] = []
+    final_rows = 0
+    logs: dict[int, dict] = {}  # dg -> seqs, commands, shares of its ControllerLogs
     for _, key, data in rows:
         c = category(key)
         cats.append(c)
@@ -99,6 +112,25 @@ def write_streams(rows, out: Path) -> dict:
                 dg = getattr(m, "dg", -1)
                 if c == "telemetry" and not m.final:
                     tick_set.add(m.tick)
+                elif c == "trace":
+                    if m.seq >= 0:  # seq -1: the plant's warm-up sample (no rows)
+                        batch_seqs.append(m.seq)
+                    tick = m.rows[0].tick if m.rows else -1
+                    for r in m.rows:
+                        if r.final:
+                            final_rows += 1
+                        else:
+                            batch_ticks.append(r.tick)
+                elif c == "log":
+                    lg = logs.setdefault(m.dg, {"seqs": [], "commands": 0, "shares": 0, "final": 0,
+                                                "cmd_ticks": set()})
+                    if m.seq >= 0:  # seq -1: the controller's warm-up sample (empty)
+                        lg["seqs"].append(m.seq)
+                    lg["commands"] += len(m.commands)
+                    lg["shares"] += len(m.shares)
+                    lg["final"] += int(m.final)
+                    lg["cmd_ticks"].update(x.tick for x in m.commands)
+                    tick = m.commands[0].tick if m.commands else -1
             except P.ProtocolError:
                 malformed[c] = malformed.get(c, 0) + 1
         dgs.append(int(dg))
@@ -109,15 +141,41 @@ def write_streams(rows, out: Path) -> dict:
                       "dg": pa.array(dgs, pa.int32()), "tick": pa.array(ticks, pa.int64()),
                       "payload": pa.array([r[2] for r in rows], pa.binary())})
     pq.write_table(table, str(out / "streams.parquet"), compression="zstd")
+    tick_set.update(batch_ticks)
     summary = {"samples": len(rows), "counts": counts, "malformed": malformed,
                "telemetry_ticks": len(tick_set),
                "max_tick": max(tick_set) if tick_set else -1}
+    if batch_seqs:
+        # completeness of the batched streams: every batch (no gap in seq), every tick once
+        bt = sorted(batch_ticks)
+        summary["trace"] = {
+            "batches": len(batch_seqs), "rows": len(batch_ticks), "final_rows": final_rows,
+            "missing_batches": _gaps(batch_seqs),
+            "duplicate_ticks": len(bt) - len(set(bt)),
+            "contiguous": bool(bt) and bt[0] == 0 and bt[-1] - bt[0] + 1 == len(set(bt))}
+    if logs:
+        summary["logs"] = {str(d): {"logs": len(lg["seqs"]), "missing_logs": _gaps(lg["seqs"]),
+                                    "final": lg["final"], "commands": lg["commands"],
+                                    "shares": lg["shares"], "command_ticks": len(lg["cmd_ticks"])}
+                           for d, lg in sorted(logs.items())}
     (out / "recorder.json").write_text(json.dumps(summary, indent=2))
     return summary
 
 
+def _gaps(seqs) -> int:
+    """How many sequence numbers are missing between 0 and the largest seen (per process:
+    a restarted process starts again at 0, so repeats are allowed)."""
+    s = set(seqs)
+    return (max(s) + 1 - len(s)) if s else 0
+
+
 def load_streams(path) -> dict[str, list]:
-    """{category: [decoded messages in arrival order]} of a streams.parquet (malformed skipped)."""
+    """{category: [decoded messages in arrival order]} of a streams.parquet (malformed skipped).
+
+    Batches are expanded: ``telemetry`` holds the rows of the TelemetryBatch samples
+    (``trace``) when there are any (otherwise the ``telemetry`` samples recorded one by
+    one), ``cmd`` and ``share`` the commands and shares of the ControllerLog samples
+    (``log``) when those keys were not recorded one by one."""
     import pyarrow.parquet as pq
 
     t = pq.read_table(str(path), columns=["category", "payload"])
@@ -130,6 +188,13 @@ def load_streams(path) -> dict[str, list]:
             out.setdefault(c, []).append(P.decode(data, typ))
         except P.ProtocolError:
             pass
+    if out.get("trace"):
+        out["telemetry"] = [r for b in out["trace"] for r in b.rows]
+    if out.get("log"):
+        if not out.get("cmd"):
+            out["cmd"] = [c for lg in out["log"] for c in lg.commands]
+        if not out.get("share"):
+            out["share"] = [s for lg in out["log"] for s in lg.shares]
     return out
 
 

@@ -6,6 +6,7 @@ declarations or status publication."""
 from __future__ import annotations
 
 import collections
+import gc
 import os
 import queue
 import signal
@@ -24,6 +25,24 @@ try:
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 <pid>`: thread stacks
 except (OSError, ValueError, AttributeError):  # stderr without a file descriptor (pytest capture)
     pass
+
+
+def set_rt_priority(prio: int, role: str = "service") -> int:
+    """Run this process under SCHED_FIFO with priority `prio` (1..99; 0: leave it alone), for
+    realtime mode: the threads created afterwards (zenoh's, the I/O worker) inherit it, so
+    call it before the session is opened.  The kernel's RT throttling (95 % of each second
+    by default) bounds what these processes can take from the others.  Returns the priority
+    in force (0 when not permitted, logged)."""
+    if not prio:
+        return 0
+    if not 1 <= int(prio) <= 99:
+        raise ValueError(f"--rt-priority {prio}: expected 1..99 (SCHED_FIFO) or 0 (off)")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(prio)))
+    except (OSError, AttributeError) as e:
+        log(role, f"SCHED_FIFO priority {prio} not permitted ({e}); running at normal priority")
+        return 0
+    return int(prio)
 
 
 def log(role: str, msg: str) -> None:
@@ -47,6 +66,7 @@ class Service:
     `run()` loops until `stop` is set (by a signal, a 'stop' Control or the subclass)."""
 
     role = "service"
+    switch_interval: float | None = None  # [s] sys.setswitchinterval for this process, if set
 
     def __init__(self, grid_name: str, dg: int | None = None, connect: str | None = None,
                  status_period: float = 0.5, listen: str | None = None, mesh=(),
@@ -202,6 +222,16 @@ class Service:
             self.open()
             self.subscribe(self.keys.ctl, P.Control, self.on_control)
             self.setup()
+            # the objects of the imports and the setup (numpy, scipy, zenoh, the model) go to
+            # the permanent generation: a full collection would otherwise walk them all (about
+            # 10 ms, measured) every few seconds, a stall of the control path
+            gc.collect()
+            gc.freeze()
+            if self.switch_interval:
+                # realtime: a thread waiting for the GIL gets it within this (default 5 ms),
+                # so that work on the I/O worker (building a law, encoding a status) delays
+                # a callback of the control path by at most that
+                sys.setswitchinterval(self.switch_interval)
             nxt = time.monotonic()
             while not self.stop.is_set():
                 now = time.monotonic()
@@ -264,6 +294,11 @@ def common_args(p, dg: bool = False) -> None:
     p.add_argument("--n", type=int, default=None, help="number of DGs (random scenario)")
     p.add_argument("--seed", type=int, default=None, help="seed (random scenario)")
     add_zenoh_args(p)
+
+
+def add_rt_args(p) -> None:
+    p.add_argument("--rt-priority", type=int, default=0, metavar="P",
+                   help="realtime mode: run under SCHED_FIFO priority P (1..99; 0 = normal, default)")
 
 
 def zenoh_kw(ns) -> dict:

@@ -289,7 +289,7 @@ def grants(grid: str, n_dg: int) -> dict[str, dict[str, list[str]]]:
         "liveliness_token": [K.alive("manager")],
     })
     g["plant"] = role({
-        "put": [K.meas(star), K.telemetry, K.status("plant")],
+        "put": [K.meas(star), K.telemetry, K.trace, K.status("plant")],
         "declare_subscriber": [K.cmd(star), K.events, K.config(star), K.ack(star)],
         "query": [K.init],
         "liveliness_token": [K.alive("plant")],
@@ -307,7 +307,7 @@ def grants(grid: str, n_dg: int) -> dict[str, dict[str, list[str]]]:
     })
     for i in range(n_dg):
         g[controller_identity(i)] = role({
-            "put": [K.cmd(i), K.share(i), K.ack(i), K.status("controller", i)],
+            "put": [K.cmd(i), K.share(i), K.ack(i), K.log(i), K.status("controller", i)],
             "declare_subscriber": [K.meas(i), K.share(star), K.config(i)],
             "query": [K.config(i)],
             "liveliness_token": [K.alive("controller", i)],

@@ -102,13 +102,14 @@ def test_builtins_load():
 # ---------------------------------------------------------------- the drills (real processes)
 # criterion name prefix -> why it fails today (docs/drills.md)
 KNOWN = {
-    "paper-loads": "sharing spread after re-design 21 % 1.5 s after the impedance loads are removed "
-                   "(limit 2 %): the co-designed gains have a slow sharing mode, slowest closed-loop "
-                   "eigenvalue -0.257 1/s (tau 3.9 s), so sharing needs ~15 s to come within 2 % "
-                   "(voltages are within 0.01 % of V_r one second after every step)",
-    "plug-and-play": "sharing spread 29 % 2 s after DG5 joins (limit 2 %): the joining DG starts "
+    "paper-loads": "sharing spread after re-design 3.6 % (limit 2 %; 21 % with the co-design before commit fbc4d9b) "
+                   "1.5 s after the impedance loads are removed: the co-designed gains have a slow "
+                   "sharing mode (slowest closed-loop eigenvalue about -0.26 1/s at the paper's "
+                   "operating point, linearised check of the manager's re-designs); voltages are "
+                   "within 0.01 % of V_r one second after every step",
+    "plug-and-play": "sharing spread 26 % 2 s after DG5 joins (limit 2 %): the joining DG starts "
                      "from I_t = 0 and reaches its share through the slow sharing mode of the "
-                     "co-designed gains (tau of seconds); voltages are within 0.12 % of V_r",
+                     "co-designed gains (tau of seconds); voltages are within 0.1 % of V_r",
 }
 
 
@@ -139,6 +140,12 @@ def test_builtin_drill(tmp_path, name):
     assert rep["ticks"]["contiguous"]
     if any(isinstance(f, D.LinkFault) and f.kind == "drop" for f in d.faults):
         assert rep["detection"] and all(x["ticks"] is not None and x["ticks"] <= 3 for x in rep["detection"])
+    if d.criteria.certified:
+        # issue 5: a certified re-design (without the lost link) active within 1 s of detection
+        assert rep["triggers"] and all(t["certified"] for t in rep["triggers"]), rep["triggers"]
+        for x in rep["detection"]:
+            assert x.get("detect_to_certified_active_s") is not None, x
+            assert x["detect_to_certified_active_s"] <= d.criteria.redesign_s, x
     if any(isinstance(f, D.ProcessFault) and f.process == "manager" for f in d.faults):
         # the restarted manager took over the epoch from its saved state and re-designed
         assert rep["manager"]["counters"].get("resumed") == 1, rep["manager"]
