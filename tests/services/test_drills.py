@@ -102,14 +102,10 @@ def test_builtins_load():
 # ---------------------------------------------------------------- the drills (real processes)
 # criterion name prefix -> why it fails today (docs/drills.md)
 KNOWN = {
-    "paper-loads": "sharing spread after re-design 3.6 % (limit 2 %; 21 % with the co-design before commit fbc4d9b) "
-                   "1.5 s after the impedance loads are removed: the co-designed gains have a slow "
-                   "sharing mode (slowest closed-loop eigenvalue about -0.26 1/s at the paper's "
-                   "operating point, linearised check of the manager's re-designs); voltages are "
-                   "within 0.01 % of V_r one second after every step",
-    "plug-and-play": "sharing spread 26 % 2 s after DG5 joins (limit 2 %): the joining DG starts "
-                     "from I_t = 0 and reaches its share through the slow sharing mode of the "
-                     "co-designed gains (tau of seconds); voltages are within 0.1 % of V_r",
+    "plug-and-play": "sharing spread 10 % (26 % before the feed-forward transfer) 2 s after DG5 "
+                     "joins (limit 2 %): the joining DG starts from I_t = 0 and ~10 A must move "
+                     "through lines with L/R ~ 0.5 s while the PI loops hold every voltage at "
+                     "V_r (docs/drills.md); voltages are within 0.05 % of V_r",
 }
 
 
