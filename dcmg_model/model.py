@@ -545,14 +545,19 @@ def initial_guess(grid: Grid, state: PlantState, law, arrays: GridArrays | None 
     return np.concatenate([V, I_t, v, I_l])
 
 
-def steady_state(grid: Grid, state: PlantState, law, x0=None, tol: float = 1e-11) -> np.ndarray:
+def steady_state(grid: Grid, state: PlantState, law, x0=None, tol: float = 1e-11,
+                 frozen=None) -> np.ndarray:
     """The closed-loop equilibrium for `state` (root of closed_loop_rhs; held states keep x0's values).
 
-    Raises GridError when no equilibrium is found from the guess."""
+    frozen: optional boolean mask (length 3N+L) of further states held at x0's values (e.g. the
+    integrator of a DG whose controller is gone).  Raises GridError when no equilibrium is found
+    from the guess."""
     a = grid_arrays(grid)
     cl = ClosedLoop(a, state, law)
     x0 = initial_guess(grid, state, law, a) if x0 is None else np.asarray(x0, float).copy()
     held = held_mask(state)
+    if frozen is not None:
+        held = held | np.asarray(frozen, bool)
     N = grid.N
     x0[N:2 * N][state.tripped] = 0.0
     x0[3 * N:][~state.closed] = 0.0

@@ -205,10 +205,9 @@ def actual_check(grid, st, d: dict, held=(), u_hold=None) -> dict:
     held command u_hold[j] (their controller is gone).  Returns the largest real part of
     the eigenvalues [1/s] at that configuration's equilibrium (frozen states left out),
     or the reason it could not be computed."""
-    from scipy.optimize import root
-
-    from dcmg_model.model import ClosedLoop, held_mask, initial_guess
+    from dcmg_model.model import ClosedLoop, held_mask, steady_state
     from dcmg_model.network import arrays as grid_arrays
+    from dcmg_model.schema import GridError
 
     N = grid.N
     try:
@@ -216,32 +215,17 @@ def actual_check(grid, st, d: dict, held=(), u_hold=None) -> dict:
         law.set_active(~st.tripped)
         a = grid_arrays(grid)
         held = [int(j) for j in held if not st.tripped[j]]
-        x0 = initial_guess(grid, st, law, a)
         if held:
             if u_hold is None or len(u_hold) != N:
                 return {"max_real_eig": None, "note": "held command unknown"}
             law = _HeldLaw(law, held, u_hold)
         cl = ClosedLoop(a, st, law)
-        fz = held_mask(st)
-        fz[[2 * N + j for j in held]] = True  # the integrator of a gone controller
-        x0[N:2 * N][st.tripped] = 0.0
-        x0[3 * N:][~st.closed] = 0.0
-        xh = x0[fz]
-
-        def F(x):
-            r = cl.rhs(0.0, x)
-            r[fz] = x[fz] - xh
-            return r
-
-        def J(x):
-            M = cl.jac(0.0, x)
-            M[fz] = 0.0
-            M[fz, fz] = 1.0
-            return M
-
-        sol = root(F, x0, jac=J, method="hybr")
-        x = sol.x
-        if not np.all(np.isfinite(x)) or np.max(np.abs(F(x))) > 1e-6 * max(1.0, np.max(np.abs(x))):
+        extra = np.zeros(3 * N + grid.L, bool)
+        extra[[2 * N + j for j in held]] = True  # the integrator of a gone controller
+        fz = held_mask(st) | extra
+        try:
+            x = steady_state(grid, st, law, frozen=extra)
+        except GridError:
             return {"max_real_eig": None, "note": "no equilibrium found"}
         keep = ~fz
         ev = np.linalg.eigvals(cl.jac(0.0, x)[np.ix_(keep, keep)])
