@@ -64,11 +64,14 @@ def _leftovers(endpoint: str) -> list[int]:
     return out
 
 
-def run_one(name: str, mode: str, out: Path, limit_s: float, period: float | None = None) -> dict:
+def run_one(name: str, mode: str, out: Path, limit_s: float, period: float | None = None,
+            rt_priority: int = 0) -> dict:
     """One drill in its own process; its report's figures, or what went wrong."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     cmd = [sys.executable, "-m", "services.cli", "drill", name, "--mode", mode, "--out", str(out),
            "--listen", ep] + ([] if period is None else ["--period", str(period)])
+    if rt_priority and mode == "realtime":
+        cmd += ["--rt-priority", str(rt_priority)]
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     with open(out / "drill.log", "wb") as logf:
@@ -184,6 +187,8 @@ def main(argv=None) -> int:
     ap.add_argument("--keep", default=None, help="keep each drill's output under this directory")
     ap.add_argument("--limit", type=float, default=150.0,
                     help="wall-clock limit per drill beyond its plant duration [s]")
+    ap.add_argument("--rt-priority", type=int, default=10,
+                    help="realtime: SCHED_FIFO priority (as benchmarks/loop.py; 0 = normal scheduling)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "drills.json"))
     ns = ap.parse_args(argv)
     names = ns.only.split(",") if ns.only else D.builtin_names()
@@ -196,7 +201,7 @@ def main(argv=None) -> int:
         limit = ns.limit + (d.duration if ns.mode == "realtime" else 3.0 * d.duration)
         print(f"drill {n} ({ns.mode}, {d.duration:g} s plant time, limit {limit:.0f} s wall) ...", flush=True)
         try:
-            r = run_one(n, ns.mode, base / n, limit, ns.period)
+            r = run_one(n, ns.mode, base / n, limit, ns.period, ns.rt_priority)
         except Exception as e:  # noqa: BLE001 - record it and go on with the next drill
             r = {"drill": n, "mode": ns.mode, "status": f"benchmark error: {type(e).__name__}: {e}",
                  "passed": False, "wall_s": 0.0}
@@ -205,6 +210,7 @@ def main(argv=None) -> int:
     res = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                        "loadavg_start": la0, "loadavg_end": os.getloadavg()},
            "started": time.strftime("%Y-%m-%d %H:%M:%S"), "mode": ns.mode, "period_s": ns.period,
+           "rt_priority": ns.rt_priority if ns.mode == "realtime" else 0,
            "wall_s": time.monotonic() - t0,
            "passed": sum(r["passed"] for r in results), "drills": results}
     Path(ns.out).parent.mkdir(parents=True, exist_ok=True)

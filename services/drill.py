@@ -25,7 +25,7 @@ from typing import Union
 import msgspec
 import numpy as np
 
-from dcmg_model.schema import DGTripEvent, LineEvent, LoadEvent
+from dcmg_model.schema import DGTripEvent, GridError, LineEvent, LoadEvent
 
 from . import faults as F
 from . import protocol as P
@@ -282,7 +282,7 @@ def scenario_for(d: Drill, out: Path):
 
 
 def run_drill(d: Drill, out: Path, listen: str | None = None, timeout: float = 2.0,
-              wall_timeout: float | None = 90.0) -> dict:
+              wall_timeout: float | None = 90.0, rt_priority: int = 0) -> dict:
     from . import launcher
 
     out.mkdir(parents=True, exist_ok=True)
@@ -306,6 +306,11 @@ def run_drill(d: Drill, out: Path, listen: str | None = None, timeout: float = 2
         argv.append("--redesign-initial")
     if wall_timeout:
         argv += ["--wall-timeout", str(wall_timeout)]
+    if rt_priority:
+        if d.mode != "realtime":
+            raise GridError(f"drill {d.name}: --rt-priority {rt_priority} is for --mode realtime only "
+                            f"(mode is {d.mode!r})")
+        argv += ["--rt-priority", str(int(rt_priority))]
     ns = p.parse_args(argv)
     inj = Injector(d, sc.grid.N)
     t0 = time.monotonic()
@@ -635,6 +640,8 @@ def _args(p):
     p.add_argument("--period", type=float, default=None, help="override the drill's control period [s]")
     p.add_argument("--listen", default=None, help="the launcher's endpoint (default: a free loopback port)")
     p.add_argument("--timeout", type=float, default=2.0, help="plant: lockstep command timeout [s]")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="P",
+                   help="realtime: SCHED_FIFO priority of plant and controllers (dcmg up --rt-priority)")
     p.add_argument("--list", action="store_true", help="list the built-in drills and exit")
 
 
@@ -705,7 +712,7 @@ def run(ns) -> int:
             d.period = ns.period
             check_drill(d, f"drill {d.name} with --period {ns.period}")
         out = Path(ns.out or f"out/drill/{d.name}")
-        rep = run_drill(d, out, listen=ns.listen, timeout=ns.timeout)
+        rep = run_drill(d, out, listen=ns.listen, timeout=ns.timeout, rt_priority=ns.rt_priority)
     except (ValueError, OSError) as e:
         print(f"dcmg drill: error: {e}", file=sys.stderr)
         return 2
