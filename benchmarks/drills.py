@@ -40,6 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from services import drill as D  # noqa: E402
+from services.runtime import pids_with  # noqa: E402
 from services.zsession import SMALL_RUNTIME, free_port  # noqa: E402
 
 
@@ -51,17 +52,7 @@ def env() -> dict:
 
 def _leftovers(endpoint: str) -> list[int]:
     """pids of processes whose command line names this run's endpoint (started by us)."""
-    out = []
-    for p in Path("/proc").iterdir():
-        if not p.name.isdigit() or int(p.name) == os.getpid():
-            continue
-        try:
-            cmd = (p / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-        except OSError:
-            continue
-        if endpoint in cmd:
-            out.append(int(p.name))
-    return out
+    return pids_with(endpoint)
 
 
 def run_one(name: str, mode: str, out: Path, limit_s: float, period: float | None = None,

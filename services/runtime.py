@@ -45,6 +45,24 @@ def set_rt_priority(prio: int, role: str = "service") -> int:
     return int(prio)
 
 
+def pids_with(marker: str) -> list[int]:
+    """pids of the processes (not this one) whose command line contains `marker`, e.g. a
+    run's loopback endpoint: how the tests and benchmarks find what a run left behind."""
+    from pathlib import Path
+
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if marker in cmd:
+            out.append(int(d.name))
+    return out
+
+
 def log(role: str, msg: str) -> None:
     print(f"[{role} {os.getpid()}] {msg}", file=sys.stderr, flush=True)
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from services.runtime import pids_with
 from services.zsession import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -53,18 +54,7 @@ def design_file(tmp_path) -> Path:
     return write_fixture_design(tmp_path / "design.json")
 
 
-def _pids_with(marker: str) -> list[int]:
-    out = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit() or int(d.name) == os.getpid():
-            continue
-        try:
-            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-        except OSError:
-            continue
-        if marker in cmd:
-            out.append(int(d.name))
-    return out
+_pids_with = pids_with  # services.runtime.pids_with (the name the tests use)
 
 
 def leftover(endpoint: str) -> list[int]:
