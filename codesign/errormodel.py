@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dcmg_model.equilibrium import InfeasibleOperatingPoint, Loads, OperatingPoint, operating_point
+from dcmg_model.model import disturbance_input
 from dcmg_model.network import arrays
 from dcmg_model.schema import DGTripEvent, Grid, GridError, LineEvent, LoadEvent, Scenario
 
@@ -224,13 +225,8 @@ class NetworkedModel:
         return A
 
     def B_w(self) -> np.ndarray:
-        """Physical disturbance channels w = [w_v (N), w_c (N), w-bar (L)]."""
-        N, nL = self.N, self.nL
-        Bw = np.zeros((3 * N + nL, 2 * N + nL))
-        Bw[np.arange(N), np.arange(N)] = 1.0 / self.C_t
-        Bw[N + np.arange(N), N + np.arange(N)] = 1.0 / self.L_t
-        Bw[3 * N + np.arange(nL), 2 * N + np.arange(nL)] = 1.0 / self.L
-        return Bw
+        """Physical disturbance channels w = [w_v (N), w_c (N), w-bar (L)] (those of plant_rhs)."""
+        return disturbance_input(self.C_t, self.L_t, self.L)
 
     def C_z(self) -> np.ndarray:
         return np.eye(3 * self.N + self.nL)

@@ -23,7 +23,7 @@ import numpy as np
 
 from dcmg_model.equilibrium import operating_point
 from dcmg_model.metrics import metrics as sim_metrics
-from dcmg_model.model import DroopLaw, HierarchicalLaw, PlantState, linearize
+from dcmg_model.model import DroopLaw, HierarchicalLaw, PlantState, disturbance_input, linearize
 from dcmg_model.network import arrays
 from dcmg_model.schema import Grid, Scenario
 
@@ -32,13 +32,9 @@ from .errormodel import DesignError, declared_load_states, tight_sector
 
 
 def physical_Bw(grid: Grid) -> np.ndarray:
+    """The physical disturbance channels of the grid's ODE (dcmg_model.model.disturbance_input)."""
     a = arrays(grid)
-    N, L = a.N, a.n_lines
-    B = np.zeros((3 * N + L, 2 * N + L))
-    B[np.arange(N), np.arange(N)] = 1.0 / a.C_t
-    B[N + np.arange(N), N + np.arange(N)] = 1.0 / a.L_t
-    B[3 * N + np.arange(L), 2 * N + np.arange(L)] = 1.0 / a.L
-    return B
+    return disturbance_input(a.C_t, a.L_t, a.L)
 
 
 def hinf_norm(A: np.ndarray, B: np.ndarray, C: np.ndarray, rtol: float = 1e-6) -> tuple[float, float]:

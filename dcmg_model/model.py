@@ -188,6 +188,19 @@ def plant_rhs(x_plant: np.ndarray, u: np.ndarray, arrays: GridArrays, state: Pla
 
 
 # ---------------------------------------------------------------- controller laws
+def disturbance_input(C_t: np.ndarray, L_t: np.ndarray, L_l: np.ndarray) -> np.ndarray:
+    """B_w of the closed-loop state [V, I_t, v, I_l] for w = [w_v (N), w_c (N), w_l (L)]: the
+    physical channels of plant_rhs (w_v/C_t into dV, w_c/L_t into dI_t, w_l/L_l into dI_l; none
+    into the integrator v).  Shape (3N+L, 2N+L)."""
+    C_t, L_t, L_l = (np.asarray(z, float) for z in (C_t, L_t, L_l))
+    N, nL = C_t.size, L_l.size
+    Bw = np.zeros((3 * N + nL, 2 * N + nL))
+    Bw[np.arange(N), np.arange(N)] = 1.0 / C_t
+    Bw[N + np.arange(N), N + np.arange(N)] = 1.0 / L_t
+    Bw[3 * N + np.arange(nL), 2 * N + np.arange(nL)] = 1.0 / L_l
+    return Bw
+
+
 def _vec(name: str, value, N: int) -> np.ndarray:
     arr = np.broadcast_to(np.asarray(value, dtype=float), (N,)).copy() if np.ndim(value) <= 1 else None
     if arr is None or arr.shape != (N,):

@@ -7,7 +7,7 @@ from dcmg_model import scenarios
 from dcmg_model.equilibrium import Loads, operating_point
 from dcmg_model.model import (CPL_V_MIN, DroopLaw, HierarchicalLaw, PlantState, StateIndex,
                               apply_event, closed_loop_rhs, eigenvalues, jacobian, linearize,
-                              local_pi_gains, plant_rhs, steady_state)
+                              disturbance_input, local_pi_gains, plant_rhs, steady_state)
 from dcmg_model.network import arrays, laplacian
 from dcmg_model.schema import DGTripEvent, GridError, LineEvent, LoadEvent
 
@@ -247,3 +247,25 @@ def test_bad_law_inputs(grid):
         HierarchicalLaw(grid, FIXTURE_K0, np.zeros((2, 2)))
     with pytest.raises(GridError, match="droop slope"):
         DroopLaw(grid, m=-1.0)
+
+
+def test_disturbance_input_is_the_w_derivative_of_plant_rhs(grid):
+    """disturbance_input (the B_w of verification and of the error model) is d plant_rhs / dw
+    (plant_rhs is affine in w), placed in the closed-loop layout [V, I_t, v, I_l]."""
+    a = arrays(grid)
+    st = PlantState.nominal(grid)
+    N, L = grid.N, grid.L
+    idx = StateIndex(N, L)
+    rng = np.random.default_rng(5)
+    xp = np.concatenate([rng.uniform(40, 55, N), rng.uniform(0, 10, N), rng.uniform(-3, 3, L)])
+    u = rng.uniform(45, 60, N)
+    f0 = plant_rhs(xp, u, a, st)
+    Bw = disturbance_input(a.C_t, a.L_t, a.L)
+    assert Bw.shape == (idx.n, 2 * N + L)
+    plant_rows = np.r_[np.arange(2 * N), 3 * N + np.arange(L)]
+    assert np.all(Bw[2 * N:3 * N] == 0)  # nothing into the integrator
+    for c in range(2 * N + L):
+        w = np.zeros(2 * N + L)
+        w[c] = 1.0
+        df = plant_rhs(xp, u, a, st, w=(w[:N], w[N:2 * N], w[2 * N:])) - f0
+        assert np.allclose(df, Bw[plant_rows, c], rtol=1e-9, atol=1e-12)
