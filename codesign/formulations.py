@@ -9,9 +9,10 @@ later calls with the same topology only refill Parameters (DPP).
 * ``robust`` (default structure 'full', K0 = [k_V, k_I, k_v]): local gains by a direct search
   (pole placement candidates, each certified by the local LMI of :mod:`codesign.local`,
   chosen by the decay rate of the networked closed loop, Options.decay_rate);
-  global stage :class:`codesign.global_.RobustGlobal` (network dissipation inequality with
-  structured block-diagonal storage, alternating analysis/synthesis, then link pruning and a
-  final analysis that certifies exactly the delivered k).
+  global stage: least-cost connected topology (:class:`codesign.global_.ShapeSDP`), consensus
+  magnitude from the load-event transients, then the certificate
+  :class:`codesign.global_.RobustGlobal` (network dissipation inequality with structured
+  block-diagonal storage) for exactly the delivered k.
 * ``paper`` (default structure 'pi', K0 = [k_V, 0, k_v]): Th:Local_CPL / Th:LocalControllerDesign
   with the errata fixed, Lm:LineDissipativityStep, and W of Th:CentralizedTopologyDesign with
   scalar IF-OFP indices and S = 0 (see :mod:`codesign.paper`).

@@ -241,13 +241,12 @@ def storage_terms(d: RobustData, lay: RobustLayout, i: int) -> SymTerms:
 
 # ------------------------------------------------------------------ robust global solver
 class RobustGlobal:
-    """The robust global stage as two DPP problems, alternated (each step convex, each
-    feasible at the previous step's solution, so the objective never increases):
+    """The robust global stage's certificate as a DPP problem: the network dissipation LMI
+    with k fixed and the whole block-diagonal storage free (``analysis``).  A synthesis form
+    with q_ij = p_i k_ij free was tried and returned |k| ~ 1e-8 (docs/theory.md); k comes
+    from the consensus line search instead.
 
-    * ``analysis``: k fixed, the whole block-diagonal storage free  -> shapes c_i = P_i e2 / p_i;
-    * ``synthesis``: c_i fixed, q_ij = p_i k_ij free (sparsity by weighted l1, c_ij) -> k.
-
-    Problems are built once per (grid topology, allowed pairs); `solve` refills numbers only.
+    Problems are built once per consensus pattern (LMI structure); `_run` refills numbers only.
     """
 
     def __init__(self, model: NetworkedModel, pairs, eps: float = 1e-3):
@@ -255,13 +254,11 @@ class RobustGlobal:
         self.pairs = list(pairs)
         self.eps = eps
         self.lay_a = RobustLayout(self.N, self.nL, 0)
-        self.lay_s = RobustLayout(self.N, self.nL, len(self.pairs))
         self._pa = {}  # analysis problems by consensus pattern (LMI structure)
-        self._ps = None
         self.n_builds = 0
 
     # -- build / refill
-    def _build(self, T: SymTerms, Ps: list, lay: RobustLayout, synth: bool):
+    def _build(self, T: SymTerms, Ps: list, lay: RobustLayout):
         x = cp.Variable(lay.vars.size)
         F = ParamLMI(T, x, "W")
         PL = [ParamLMI(t, x, f"P{i}") for i, t in enumerate(Ps)]
@@ -270,14 +267,6 @@ class RobustGlobal:
         cons += [x[V["tau"]] >= 0, x[V["pl"]] >= self.eps, x[V["p"]] >= self.eps]
         par = {"g2w": cp.Parameter(nonneg=True, name="g2w")}
         obj = par["g2w"] * x[V["g2"]][0]
-        if synth and lay.npair:
-            par["cost"] = cp.Parameter(lay.npair, nonneg=True, name="cost")
-            par["qs"] = cp.Parameter(lay.npair, nonneg=True, name="qscale")  # vs_q / vs_p
-            par["kmax"] = cp.Parameter(lay.npair, nonneg=True, name="kmax")  # kmax * vs_p/vs_q (0 = no link)
-            rows = np.array([i for i, _ in self.pairs])
-            q = x[V["q"]]
-            cons += [cp.abs(q) <= cp.multiply(par["kmax"], x[V["p"]][rows])]
-            obj = obj + cp.sum(cp.multiply(par["cost"], cp.abs(q)))
         prob = cp.Problem(cp.Minimize(obj), cons)
         self.n_builds += 1
         return {"x": x, "F": F, "PL": PL, "prob": prob, "par": par, "lay": lay}
@@ -315,35 +304,25 @@ class RobustGlobal:
         DP = [1.0 / np.array([WV[i], WI[i], Wi[i]]) for i in range(N)]
         return D, vs, DP
 
-    def _run(self, which: str, d: RobustData, gamma_base: float, cost=None, kmax=None, settings=None,
-             time_limit=None):
-        """One solve of the analysis/synthesis problem (built on first use per LMI structure).
+    def _run(self, which: str, d: RobustData, gamma_base: float, settings=None, time_limit=None):
+        """One solve of the analysis problem (built on first use per LMI structure).
         settings: extra Clarabel settings (e.g. codesign.solve.FAST); time_limit [s] per attempt."""
-        lay = self.lay_a if which == "analysis" else self.lay_s
+        if which != "analysis":
+            raise ValueError(f"RobustGlobal._run({which!r}): only 'analysis' exists")
+        lay = self.lay_a
         T = robust_terms(d, lay)
         Ps = [storage_terms(d, lay, i) for i in range(self.N)]
-        if which == "analysis":
-            pat = d.pattern()
-            pkey = None if pat is None else np.packbits(pat).tobytes()
-            store = self._pa.get(pkey)
-        else:
-            store = self._ps
+        pat = d.pattern()
+        pkey = None if pat is None else np.packbits(pat).tobytes()
+        store = self._pa.get(pkey)
         if store is None:
-            store = self._build(T, Ps, lay, which == "synthesis")
-            if which == "analysis":
-                self._pa[pkey] = store
-            else:
-                self._ps = store
+            store = self._build(T, Ps, lay)
+            self._pa[pkey] = store
         D, vs, DP = self.physical_scaling(d, lay, gamma_base)
         store["F"].set(D, vs, T)
         for P, t, Dp in zip(store["PL"], Ps, DP):
             P.set(Dp, vs, t)
         store["par"]["g2w"].value = 1.0
-        if "cost" in store["par"]:
-            V = lay.vars
-            rows = np.array([i for i, _ in d.pairs])
-            store["par"]["cost"].value = np.asarray(cost, float) * vs[V["q"]] / vs[V["g2"]][0]
-            store["par"]["kmax"].value = np.asarray(kmax, float) * vs[V["p"]][rows] / vs[V["q"]]
         prob = store["prob"]
         kw = dict(settings or {})
         if time_limit is not None:
@@ -356,14 +335,6 @@ class RobustGlobal:
         return {"status": prob.status, "x": xv, "T": T, "D": D, "lay": lay, "Ps": Ps,
                 "solve_s": float(st.solve_time or 0.0), "setup_s": float(getattr(st, "setup_time", 0.0) or 0.0),
                 "compile_s": float(prob.compilation_time or 0.0)}
-
-    def k_of(self, xv: np.ndarray) -> np.ndarray:
-        V = self.lay_s.vars
-        k = np.zeros((self.N, self.N))
-        p = xv[V["p"]]
-        for t, (i, j) in enumerate(self.pairs):
-            k[i, j] = xv[V["q"]][t] / p[i]
-        return k
 
 
 # ------------------------------------------------------------------ consensus shape and magnitude
