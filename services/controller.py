@@ -452,6 +452,11 @@ class Controller(Service):
                     if self.done_tick < k:  # nothing awaited: compute with what is there
                         self._try_compute(final=True)
                     return
+                if self.stop.is_set():
+                    # checked under the lock: the watchdog's last look at _blocked_on (after
+                    # stop is set, under the lock) either sees this wait or comes before it,
+                    # so no wait can start after its final wake and block the stop forever
+                    return
                 ring = self._rings.get(j)
                 self._blocked_on = j if ring is not None else None
             if ring is None:  # its subscriber is being declared (I/O worker)
