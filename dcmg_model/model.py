@@ -36,7 +36,8 @@ k_V and k_v (u decreases when V > V_r).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+import itertools
 
 import numpy as np
 from scipy.optimize import root
@@ -89,6 +90,7 @@ class PlantState:
     loads: Loads
     closed: np.ndarray  # bool[L]
     tripped: np.ndarray  # bool[N]
+    ramps: dict = field(default_factory=dict)  # (load field, DG) -> the ramp in progress there (RampStep.rid)
 
     @classmethod
     def nominal(cls, grid: Grid) -> "PlantState":
@@ -108,7 +110,7 @@ class PlantState:
         return ~self.tripped
 
     def copy(self) -> "PlantState":
-        return PlantState(self.loads.copy(), self.closed.copy(), self.tripped.copy())
+        return PlantState(self.loads.copy(), self.closed.copy(), self.tripped.copy(), dict(self.ramps))
 
 
 _PART_FIELDS = {"Z": ("Y",), "I": ("I",), "P": ("P",), "ZIP": ("Y", "I", "P")}
@@ -120,6 +122,8 @@ def apply_event(grid: Grid, state: PlantState, event) -> str:
     LoadEvent: part Z (Y [S]), I (I [A]), P (P [W]) or ZIP of one DG or all ("*"),
     set to `scale` times the grid's nominal value or to an absolute `value`.
     LineEvent: open/close a line.  DGTripEvent: trip a DG (its converter current is 0).
+    A ramped LoadEvent is applied at once (its final value); timelines expand it into
+    RampStep events first (ramp_steps, expand_ramps).
     """
     if isinstance(event, LoadEvent):
         idx = np.arange(grid.N) if event.dg == "*" else np.array([grid.dg_index(event.dg)])
@@ -129,6 +133,8 @@ def apply_event(grid: Grid, state: PlantState, event) -> str:
             raise GridError(f"load event at t = {event.t}: value needs a single part Z, I or P")
         nom = grid_arrays(grid)
         for f in _PART_FIELDS[event.part]:
+            for i in idx:
+                state.ramps.pop((f, int(i)), None)  # a new value supersedes a ramp in progress
             arr = getattr(state.loads, f)
             if event.scale is not None:
                 arr[idx] = getattr(nom, f)[idx] * event.scale
@@ -137,6 +143,19 @@ def apply_event(grid: Grid, state: PlantState, event) -> str:
         how = f"x{event.scale:g}" if event.scale is not None else f"= {event.value:g}"
         who = "all DGs" if event.dg == "*" else grid.dgs[int(idx[0])].name
         return f"load {event.part} {how} at {who}"
+    if isinstance(event, RampStep):
+        for f, (idx, vals) in event.values.items():
+            arr = getattr(state.loads, f)
+            for i, v in zip(idx, vals):
+                key = (f, int(i))
+                if event.first:  # the ramp takes over this load part (superseding one in progress)
+                    state.ramps[key] = event.rid
+                elif state.ramps.get(key) != event.rid:
+                    continue  # superseded by a later event on this part
+                arr[i] = v
+                if event.final:
+                    state.ramps.pop(key, None)
+        return event.label
     if isinstance(event, LineEvent):
         l = grid.line_index(event.line)
         state.closed[l] = bool(event.closed)
@@ -146,6 +165,87 @@ def apply_event(grid: Grid, state: PlantState, event) -> str:
         state.tripped[i] = not event.reclose
         return f"DG {grid.dgs[i].name} {'reclosed (joined)' if event.reclose else 'tripped'}"
     raise GridError(f"unknown event type {type(event).__name__}")
+
+
+@dataclass
+class RampStep:
+    """One step of a ramped LoadEvent's staircase (internal, never on the wire or in a
+    file): set the load arrays `values` {field: (DG indices, values)}.  `label` is the
+    step's description: the ramped event's on the first step, "" on the others (a
+    silent step: not listed among the applied events)."""
+
+    t: float
+    values: dict
+    label: str = ""
+    final: bool = False
+    first: bool = False
+    rid: int = 0  # the ramp it belongs to: a later event on the same load part supersedes it
+
+
+_RAMP_IDS = itertools.count(1)
+
+
+def ramp_steps(grid: Grid, state: PlantState, event: LoadEvent, step: float) -> list[RampStep]:
+    """The staircase of a ramped load event, from the loads of `state` (those in force
+    when the ramp starts) to the event's values: n = ceil(ramp / step) steps at
+    t + k ramp / n (k = 0 .. n-1), step k setting the fraction (k + 1) / n of the
+    change, so the load reaches its new value one step before t + ramp and the
+    staircase lies on the linear ramp's right end points.  A ramp of 0 (or shorter
+    than one step) is one step: the event itself.  A later event setting the same
+    load part of a DG (a step or the first step of another ramp) supersedes the rest
+    of this staircase there (PlantState.ramps)."""
+    if not step > 0:
+        raise GridError(f"ramp_steps: step = {step!r} s must be positive")
+    target = state.copy()
+    descr = apply_event(grid, target, msgspec_replace_ramp(event))
+    n = max(1, int(np.ceil(event.ramp / step - 1e-9)))
+    fields = [f for f in _PART_FIELDS[event.part]]
+    idx = np.arange(grid.N) if event.dg == "*" else np.array([grid.dg_index(event.dg)])
+    start = {f: getattr(state.loads, f)[idx].copy() for f in fields}
+    end = {f: getattr(target.loads, f)[idx].copy() for f in fields}
+    label = descr + (f" (ramp {event.ramp * 1e3:g} ms, {n} steps)" if n > 1 else "")
+    rid = next(_RAMP_IDS)
+    out = []
+    for k in range(n):
+        frac = (k + 1) / n
+        vals = {f: (idx, start[f] + (end[f] - start[f]) * frac) if k < n - 1 else (idx, end[f])
+                for f in fields}
+        out.append(RampStep(t=float(event.t) + k * event.ramp / n, values=vals,
+                            label=label if k == 0 else "", final=k == n - 1, first=k == 0, rid=rid))
+    return out
+
+
+def msgspec_replace_ramp(event: LoadEvent) -> LoadEvent:
+    """The same load event as a step (ramp = 0)."""
+    import msgspec
+
+    return msgspec.structs.replace(event, ramp=0.0) if event.ramp else event
+
+
+def expand_ramps(scenario: Scenario, step: float) -> list:
+    """The scenario's events after t = 0 in time order, every ramped LoadEvent replaced
+    by its RampStep staircase (ramp_steps, from the load state in force when the ramp
+    starts: the state is advanced through the events in time order).  Events at equal
+    times keep their order; a step of a ramp that falls on another event's time comes
+    after it."""
+    import heapq
+
+    st = PlantState.initial(scenario)
+    heap = [(float(e.t), n, e) for n, e in enumerate(e for e in scenario.events if e.t > 0)]
+    heapq.heapify(heap)
+    seq = len(heap)
+    out = []
+    while heap:
+        t, _, e = heapq.heappop(heap)
+        if isinstance(e, LoadEvent) and e.ramp > 0:
+            steps = ramp_steps(scenario.grid, st, e, step)
+            e = steps[0]  # applied now: it takes over the load part at once
+            for s in steps[1:]:
+                seq += 1
+                heapq.heappush(heap, (s.t, seq, s))
+        apply_event(scenario.grid, st, e)
+        out.append(e)
+    return out
 
 
 # ---------------------------------------------------------------- plant

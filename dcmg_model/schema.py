@@ -123,6 +123,12 @@ class LoadEvent(msgspec.Struct, tag="load", tag_field="kind", forbid_unknown_fie
 
     Exactly one of `scale` (times the grid's nominal value) or `value`
     (absolute, in the part's unit: Z in S, I in A, P in W) is given.
+
+    ramp [s]: 0 is a step (a breaker); ramp > 0 is a load switched through a soft
+    start / soft stop: the part moves linearly from its value at t to the new one at
+    t + ramp, as a staircase of one step per control period (per millisecond in a
+    continuous simulation; dcmg_model.model.ramp_steps).  Not allowed at t = 0 (the
+    initial load state has no history).
     """
 
     t: float
@@ -130,6 +136,7 @@ class LoadEvent(msgspec.Struct, tag="load", tag_field="kind", forbid_unknown_fie
     part: LoadPart = "ZIP"
     scale: float | None = None
     value: float | None = None
+    ramp: float = 0.0
 
 
 class LineEvent(msgspec.Struct, tag="line", tag_field="kind", forbid_unknown_fields=True):
@@ -255,6 +262,15 @@ def connected_components(n: int, edges: list[tuple[int, int]]) -> list[list[int]
     return sorted(groups.values())
 
 
+def check_ramp(ev: LoadEvent) -> None:
+    """A load event's ramp [s]: finite, >= 0, and 0 at t = 0 (GridError naming it)."""
+    r = ev.ramp
+    if not (isinstance(r, (int, float)) and r == r and 0 <= r < float("inf")):
+        raise GridError(f"ramp = {r!r} s must be a finite number >= 0")
+    if r > 0 and ev.t == 0:
+        raise GridError(f"ramp = {r} s at t = 0: the initial load state has no ramp (give ramp = 0)")
+
+
 def validate_scenario(sc: Scenario) -> Scenario:
     validate_grid(sc.grid)
     _positive(f"scenario {sc.name!r}", "duration", sc.duration)
@@ -275,6 +291,7 @@ def validate_scenario(sc: Scenario) -> Scenario:
                 v = ev.scale if ev.scale is not None else ev.value
                 if v < 0:
                     raise GridError(f"{'scale' if ev.scale is not None else 'value'} = {v} must be non-negative")
+                check_ramp(ev)
             elif isinstance(ev, LineEvent):
                 sc.grid.line_index(ev.line)
             elif isinstance(ev, DGTripEvent):

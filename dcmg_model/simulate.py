@@ -35,7 +35,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
-from .model import (CPL_V_MIN, ClosedLoop, PlantState, StateIndex, _cpl, apply_event, held_mask,
+from .model import (CPL_V_MIN, ClosedLoop, PlantState, RampStep, StateIndex, _cpl, apply_event, expand_ramps, held_mask,
                     steady_state)
 from .network import arrays as grid_arrays
 from .schema import Grid, GridError, Scenario
@@ -190,8 +190,14 @@ class ZOHPlant:
 
 
 # ---------------------------------------------------------------- the run
-def _event_groups(scenario: Scenario):
-    evs = sorted([e for e in scenario.events if e.t > 0], key=lambda e: e.t)
+RAMP_STEP = 1e-3  # [s] staircase step of a ramped load event in a continuous simulation
+
+
+def _event_groups(scenario: Scenario, step: float | None = None):
+    """[(t, [events at t])] of the events after t = 0, in time order; ramped load
+    events expanded into their staircase (model.expand_ramps) with `step` [s]
+    (default RAMP_STEP)."""
+    evs = expand_ramps(scenario, RAMP_STEP if step is None else step)
     groups: list[tuple[float, list]] = []
     for e in evs:
         if groups and abs(groups[-1][0] - e.t) <= 1e-12:
@@ -202,11 +208,13 @@ def _event_groups(scenario: Scenario):
 
 
 def _kind(ev) -> str:
-    return {"LoadEvent": "load", "LineEvent": "line", "DGTripEvent": "dg_trip"}.get(
+    return {"LoadEvent": "load", "LineEvent": "line", "DGTripEvent": "dg_trip", "RampStep": "load"}.get(
         type(ev).__name__, type(ev).__name__)
 
 
 def _describe(grid: Grid, e) -> str:
+    if isinstance(e, RampStep):
+        return e.label
     return apply_event(grid, PlantState.nominal(grid), e)
 
 
@@ -240,7 +248,7 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
                               for e in scenario.events if e.t == 0]
     prog = _Progress(progress, T)
 
-    def do_redesign(t: float):
+    def do_redesign(t: float, log: bool = True):
         if redesign is None:
             return
         try:
@@ -250,14 +258,15 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
             return
         if op is not None:
             law.set_operating_point(op)
-            events_log.append({"t": t, "kind": "redesign",
-                               "description": f"V_r mean {np.mean(op.V_r):.4f} V, I_s {op.I_s:.4f} A/kW"})
+            if log:
+                events_log.append({"t": t, "kind": "redesign",
+                                   "description": f"V_r mean {np.mean(op.V_r):.4f} V, I_s {op.I_s:.4f} A/kW"})
 
     if hasattr(law, "set_active"):
         law.set_active(state.active)
     do_redesign(0.0)
     x = steady_state(grid, state, law) if x0 is None else np.array(x0, float)
-    groups = _event_groups(scenario)
+    groups = _event_groups(scenario, control_period)
     bounds = [0.0] + [g[0] for g in groups] + [T]
     stages, ts, xs, us = [], [], [], []
     counters = {"n_rhs": 0, "n_jac": 0, "n_steps": 0}
@@ -276,17 +285,27 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
     for k in range(len(bounds) - 1):
         t0, t1 = bounds[k], bounds[k + 1]
         last = k == len(bounds) - 2
+        silent = False  # a group of silent ramp steps continues the stage before it
         if k > 0:
+            silent = all(isinstance(e, RampStep) and not e.label for e in groups[k - 1][1])
             for e in groups[k - 1][1]:
-                events_log.append({"t": t0, "kind": _kind(e), "description": apply_event(grid, state, e)})
+                d = apply_event(grid, state, e)
+                if d:
+                    events_log.append({"t": t0, "kind": _kind(e), "description": d})
             x[idx.I_t] = np.where(state.tripped, 0.0, x[idx.I_t])  # breaker opens: current forced to 0
             x[idx.I_l] = np.where(state.closed, x[idx.I_l], 0.0)
             if hasattr(law, "set_active"):
                 law.set_active(state.active)
-            do_redesign(t0)
-        stages.append({"t0": t0, "t1": t1, "V_r": np.array(law.V_r, float).tolist(),
-                       "active": state.active.tolist(), "closed": state.closed.tolist(),
-                       "label": "initial" if k == 0 else "; ".join(_describe(grid, e) for e in groups[k - 1][1])})
+            # offline, the operating point follows every step of a ramp (an ideal manager;
+            # without a bumpless transfer a single late switch would step u); logged at its end
+            do_redesign(t0, log=any(not isinstance(e, RampStep) or e.final for e in groups[k - 1][1]))
+        if silent and stages:
+            stages[-1].update(t1=t1, V_r=np.array(law.V_r, float).tolist())
+        else:
+            stages.append({"t0": t0, "t1": t1, "V_r": np.array(law.V_r, float).tolist(),
+                           "active": state.active.tolist(), "closed": state.closed.tolist(),
+                           "label": "initial" if k == 0 else "; ".join(
+                               d for d in (_describe(grid, e) for e in groups[k - 1][1]) if d)})
         if ctrl is None:
             sel = (t_grid >= t0 - 1e-12) & ((t_grid < t1 - 1e-12) | (last & (t_grid <= t1 + 1e-12)))
             x, xx = _run_continuous(a, state, law, x, t0, t1, t_grid[sel], method, rtol, prog, counters)

@@ -276,6 +276,9 @@ def scenario_for(d: Drill, out: Path):
         [e for e in sc.events if e.t == 0]
     sc.events = sorted([*ev, *d.events], key=lambda e: e.t)
     sc.name = sc.name  # the grid name keys the zenoh streams
+    from dcmg_model.schema import validate_scenario
+
+    validate_scenario(sc)  # bad events (a negative ramp, an unknown DG) before any process starts
     path = out / "scenario.toml"
     path.write_text(dumps_toml(sc))
     return sc, path

@@ -3,7 +3,9 @@ re-designs on change.
 
 Triggers of a re-design
   * a load change beyond `--threshold` (relative change of a DG's ZIP load
-    parameters in the plant telemetry, against the state of the design in force);
+    parameters in the plant telemetry, against the state of the design in force),
+    judged once the loads have been steady `--load-settle-ticks` plant ticks (a
+    ramped load is designed for at its end);
   * a line switched (telemetry line states) or a DG tripped / reclosed;
   * a DG's controller joining or leaving (liveliness `alive/controller/<i>`);
   * a lost link reported by a controller (Status.stale_peers, confirmed after
@@ -58,6 +60,8 @@ LOST_AFTER_TICKS = 10  # a link reported stale this many plant ticks in a row is
 LOST_AFTER_S = 0.05  # ... and reported at least this long ago [s wall] (a clearing report has arrived)
 LOST_GRACE_TICKS = 100  # ... and the link in force this many ticks before it went stale
 STATE_FILE = "manager_state.json"  # in --out: the state a restarted manager resumes from
+LOAD_SETTLE_TICKS = 10  # a load change is designed for once the loads are steady this many ticks
+LOAD_SETTLE_MAX_TICKS = 500  # ... or this many ticks after they began to move (they never settle)
 TABLE_FILE = "contingencies.json"  # in --out: the certified designs of the contingency table
 
 
@@ -588,7 +592,7 @@ class Manager(Service):
                  stale_ticks: int = 3, connect: str | None = None, redesign_fn=None,
                  out: str | None = None, listen: str | None = None, mesh=(), mesh_size=None,
                  resume: bool = False, precompute_s: float = 20.0, contingencies=("links",),
-                 background=("links", "dgs", "lines")):
+                 background=("links", "dgs", "lines"), load_settle_ticks: int = LOAD_SETTLE_TICKS):
         super().__init__(scenario.grid.name, None, connect, listen=listen, mesh=mesh, mesh_size=mesh_size)
         self.scenario = scenario
         self.grid = scenario.grid
@@ -596,6 +600,10 @@ class Manager(Service):
         self.h = period
         self.margin = margin
         self.threshold = threshold
+        self.load_settle_ticks = int(load_settle_ticks)
+        if not 0 <= self.load_settle_ticks <= 100000:
+            raise ValueError(f"load_settle_ticks = {load_settle_ticks!r}: expected 0..100000 ticks")
+        self._load_moving = None  # (first, last) tick of a load change not yet designed for
         self.auto = auto_redesign
         self.stale_ticks = stale_ticks
         self.redesigner = None
@@ -931,23 +939,44 @@ class Manager(Service):
                 self.VI_last = (msg.V, msg.I_t)
             key = (msg.Y, msg.I, msg.P, msg.closed, msg.tripped)
             if key == self._last_key:
-                return  # nothing changed since the last sample
-            self._last_key = key
-            st = self.plant_state
-            st.loads.Y[:] = msg.Y
-            st.loads.I[:] = msg.I
-            st.loads.P[:] = msg.P
-            st.closed[:] = msg.closed
-            st.tripped[:] = msg.tripped
-            if not self.auto:
-                return
-            why = self._changed(st)
+                if self._load_moving is None:
+                    return  # nothing changed since the last sample
+                why = self._load_settled(msg.tick)  # a load change waits until the loads are steady
+            else:
+                topo = (msg.closed, msg.tripped) != self._last_key[3:] if self._last_key else True
+                self._last_key = key
+                st = self.plant_state
+                st.loads.Y[:] = msg.Y
+                st.loads.I[:] = msg.I
+                st.loads.P[:] = msg.P
+                st.closed[:] = msg.closed
+                st.tripped[:] = msg.tripped
+                if not self.auto:
+                    return
+                if topo or self.load_settle_ticks <= 0:
+                    why = self._changed(st)  # a line or a breaker: at once
+                    self._load_moving = None
+                else:  # the loads moved: (re)start the settle clock
+                    first = msg.tick if self._load_moving is None else self._load_moving[0]
+                    self._load_moving = (first, msg.tick)
+                    why = self._load_settled(msg.tick)
             if why:
                 self.reasons.append(why)
-                self.ref_state = st.copy()  # the next change is measured from here
+                self.ref_state = self.plant_state.copy()  # the next change is measured from here
                 self._t_trigger = time.monotonic()
                 self._tick_trigger = msg.tick
                 self.trigger.set()
+
+    def _load_settled(self, tick: int) -> str:
+        """A load change is designed for once the loads have not moved for
+        `load_settle_ticks` plant ticks (a ramped load, a soft start, is designed for at
+        its end, not at each step of it), or once they have been moving for
+        LOAD_SETTLE_MAX_TICKS (a load that never settles).  Returns the trigger reason."""
+        first, last = self._load_moving
+        if tick - last < self.load_settle_ticks and tick - first < LOAD_SETTLE_MAX_TICKS:
+            return ""
+        self._load_moving = None
+        return self._changed(self.plant_state)
 
     def _changed(self, st) -> str:
         ref = self.ref_state
@@ -1247,6 +1276,10 @@ def _args(p):
     p.add_argument("--margin", type=int, default=50, help="activation tick margin [ticks]")
     p.add_argument("--threshold", type=float, default=0.05,
                    help="relative load change that triggers a re-design")
+    p.add_argument("--load-settle-ticks", type=int, default=LOAD_SETTLE_TICKS,
+                   help="a load change triggers a re-design once the loads have been steady this many "
+                        f"plant ticks (a ramped load at its end; at most {LOAD_SETTLE_MAX_TICKS} ticks "
+                        "after it began); 0: at once")
     p.add_argument("--stale-ticks", type=int, default=3, help="a share older than this is stale")
     p.add_argument("--redesign-initial", action="store_true",
                    help="re-choose the operating point for the initial load state")
@@ -1292,6 +1325,7 @@ def run(ns) -> int:
     return Manager(sc, d, period=ns.period, margin=ns.margin, threshold=ns.threshold,
                    redesign_initial=ns.redesign_initial, auto_redesign=not ns.no_redesign,
                    stale_ticks=ns.stale_ticks, **zenoh_kw(ns), out=ns.out,
+                   load_settle_ticks=getattr(ns, "load_settle_ticks", LOAD_SETTLE_TICKS),
                    resume=getattr(ns, "resume", False),
                    precompute_s=getattr(ns, "precompute_s", 20.0),
                    contingencies=_kinds(getattr(ns, "contingencies", "links")),

@@ -270,7 +270,7 @@ class Plant(Service):
         self.state = PlantState.initial(self.scenario)
         # timeline: events at the first sample at or after their time (as offline)
         self.timeline: dict[int, list] = {}
-        for t, evs in _event_groups(self.scenario):
+        for t, evs in _event_groups(self.scenario, h):  # ramped load events as staircases of h
             if t > self.T + 1e-12:
                 continue  # beyond a shortened run
             k = min(self.n_steps, int(math.ceil(t / h - 1e-9)))
@@ -331,7 +331,8 @@ class Plant(Service):
     # ------------------------------------------------------------ one tick
     def _apply_events(self, k):
         """Events of tick k: the scenario's timeline, then live events (lock held)."""
-        from dcmg_model.model import apply_event
+        from dcmg_model.model import apply_event, ramp_steps
+        from dcmg_model.schema import LoadEvent
         from dcmg_model.simulate import ZOHPlant
 
         N = self.N
@@ -344,7 +345,17 @@ class Plant(Service):
             evs += [m.event for m in live_ev]
         if not evs:
             return []
-        descr = [apply_event(self.grid, self.state, e) for e in evs]
+        descr = []
+        for e in evs:
+            if isinstance(e, LoadEvent) and e.ramp > 0:  # a live ramp: its staircase from now
+                steps = ramp_steps(self.grid, self.state, e, self.h)
+                e = steps[0]
+                for j, s in enumerate(steps[1:], start=1):
+                    kk = k + max(j, int(math.ceil((s.t - steps[0].t) / self.h - 1e-9)))
+                    self.timeline.setdefault(kk, []).append(s)
+            d = apply_event(self.grid, self.state, e)
+            if d:
+                descr.append(d)
         st, xp = self.state, self.xp
         xp[N:2 * N] = np.where(st.tripped, 0.0, xp[N:2 * N])  # breaker opens: current 0
         xp[2 * N:] = np.where(st.closed, xp[2 * N:], 0.0)

@@ -256,3 +256,92 @@ def test_random_grid_runs():
     r = simulate(sc, DroopLaw(sc.grid))
     assert np.all(np.isfinite(r.x)) and r.V.shape == (10001, 8)
     assert metrics(r)["summary"]["window_ok"] in (True, False)
+
+
+# ---------------------------------------------------------------- ramped load events
+def test_ramp_steps_staircase(paper):
+    from dcmg_model.model import ramp_steps
+
+    g = paper.grid
+    st = PlantState.initial(paper)  # the paper's t = 0 state: no constant-current load
+    I_end = np.array([d.load.I for d in g.dgs])
+    ev = LoadEvent(t=1.0, part="I", scale=1.0, ramp=0.02)
+    steps = ramp_steps(g, st, ev, 1e-3)
+    assert len(steps) == 20
+    assert np.allclose([s.t for s in steps], 1.0 + 1e-3 * np.arange(20))
+    assert "ramp 20 ms" in steps[0].label and all(s.label == "" for s in steps[1:])
+    assert steps[-1].final and not any(s.final for s in steps[:-1])
+    work = st.copy()
+    for k, s in enumerate(steps):
+        apply_event(g, work, s)
+        assert np.allclose(work.loads.I, I_end * (k + 1) / 20), k  # on the linear ramp
+    assert np.array_equal(work.loads.I, I_end)  # exactly the step event's end state
+    assert np.array_equal(work.loads.Y, st.loads.Y)  # the other parts untouched
+    assert len(ramp_steps(g, st, LoadEvent(t=1.0, part="I", scale=1.0, ramp=2e-4), 1e-3)) == 1
+    with pytest.raises(GridError, match="step = 0"):
+        ramp_steps(g, st, ev, 0.0)
+
+
+def test_expand_ramps_follows_the_state_in_force(paper):
+    """A ramp starts from the loads in force at its start (after an earlier ramp);
+    the end state equals that of the same timeline of steps."""
+    from dcmg_model.model import RampStep, expand_ramps
+
+    g = paper.grid
+    steps = [LoadEvent(t=0.5, dg="DG2", part="Z", scale=0.5, ramp=0.01),
+             LoadEvent(t=0.505, dg="*", part="Z", scale=0.0, ramp=0.004),
+             LineEvent(t=0.507, line="L4", closed=False)]
+    sc = Scenario(name="r", grid=g, duration=1.0, events=list(paper.events[:2]) + steps)
+    evs = expand_ramps(sc, 1e-3)
+    assert [type(e).__name__ for e in evs].count("RampStep") == 10 + 4
+    assert any(isinstance(e, LineEvent) for e in evs)
+    ts = [e.t for e in evs]
+    assert ts == sorted(ts)
+    st = PlantState.initial(sc)
+    for e in evs:
+        apply_event(g, st, e)
+    ref = PlantState.initial(sc)
+    for e in steps:
+        apply_event(g, ref, e)
+    assert np.array_equal(st.loads.Y, ref.loads.Y) and np.array_equal(st.closed, ref.closed)
+    # the second ramp starts at DG2 from where the first was at 0.505 s (the event comes
+    # before the first ramp's step of that time, which it supersedes)
+    second = [e for e in evs if isinstance(e, RampStep) and e.t >= 0.505 - 1e-12
+              and len(e.values["Y"][0]) == g.N]
+    Y2 = g.dgs[1].load.Y
+    assert second[0].values["Y"][1][1] == pytest.approx(Y2 * (1 - 0.5 * 0.5) * 0.75)  # 5 of 10 steps done at 0.505 s
+
+
+def test_ramp_validation(paper):
+    from dcmg_model.schema import validate_scenario
+
+    g = paper.grid
+    for bad, msg in [(-0.01, "ramp = -0.01"), (float("nan"), "ramp = nan"), (float("inf"), "ramp = inf")]:
+        sc = Scenario(name="r", grid=g, duration=1.0, events=[LoadEvent(t=0.5, part="I", scale=1.0, ramp=bad)])
+        with pytest.raises(GridError, match=msg):
+            validate_scenario(sc)
+    sc = Scenario(name="r", grid=g, duration=1.0, events=[LoadEvent(t=0.0, part="I", scale=1.0, ramp=0.1)])
+    with pytest.raises(GridError, match="at t = 0"):
+        validate_scenario(sc)
+
+
+def test_ramped_load_in_a_zoh_run(paper):
+    """The same load steps ramped over 20 ms: the same end state and stages, a smaller
+    voltage excursion (the impedance step is the paper's hardest disturbance)."""
+    g = paper.grid
+    base = [LoadEvent(t=0.0, part="I", scale=0.0), LoadEvent(t=0.0, part="P", scale=0.0)]
+    runs = {}
+    for ramp in (0.0, 0.02):
+        sc = Scenario(name=f"r{ramp}", grid=g, duration=0.8, events=base + [
+            LoadEvent(t=0.2, part="Z", scale=0.0, ramp=ramp), LoadEvent(t=0.5, part="Z", scale=1.0, ramp=ramp)])
+        law = HierarchicalLaw(g, FIXTURE_K0, fixture_k(g))
+        runs[ramp] = simulate(sc, law, control_period=1e-3, redesign=redesign)
+    step, soft = runs[0.0], runs[0.02]
+    assert len(soft.stages) == len(step.stages) == 3
+    assert [s["t0"] for s in soft.stages] == [s["t0"] for s in step.stages]
+    assert [e["kind"] for e in soft.events] == [e["kind"] for e in step.events]
+    assert soft.stages[1]["V_r"] == step.stages[1]["V_r"]  # re-designed for the end of the ramp
+    dev = {r: float(np.max(np.abs(x.V / 48.0 - 1))) for r, x in runs.items()}
+    assert dev[0.02] < 0.5 * dev[0.0], dev
+    # the same equilibrium at the end (up to what the slow sharing mode has left after 0.3 s)
+    assert np.allclose(soft.x[-1], step.x[-1], atol=2e-3)

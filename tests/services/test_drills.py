@@ -88,6 +88,20 @@ def test_drill_file_errors(tmp_path):
         D.load_drill(str(p))
     with pytest.raises(ValueError, match="not a file nor a built-in"):
         D.load_drill("no-such-drill")
+    p.write_text('name = "x"\nduration = 2.0\n[[events]]\nkind = "load"\nt = 0.5\npart = "I"\n'
+                 'scale = 1.0\nramp = -0.1\n')
+    with pytest.raises(ValueError, match="ramp = -0.1"):
+        D.scenario_for(D.load_drill(str(p)), tmp_path)
+
+
+def test_example_drills_load():
+    from pathlib import Path
+
+    files = sorted((Path(__file__).parents[2] / "docs" / "examples").glob("*.toml"))
+    assert files
+    for f in files:
+        d = D.load_drill(str(f))
+        assert d.name == f.stem
 
 
 def test_builtins_load():

@@ -139,3 +139,66 @@ def test_solver_process_solves_off_the_manager_process(paper):
     finally:
         sp.close()
     assert not sp.proc.is_alive()
+
+
+def _telemetry(sc, st, tick):
+    from services import protocol as P
+
+    N, L = sc.grid.N, sc.grid.L
+    return P.Telemetry(v=P.SCHEMA_VERSION, tick=tick, t=tick * 1e-3, V=[48.0] * N, I_t=[10.0] * N,
+                       I_load=[10.0] * N, I_l=[0.0] * L, closed=st.closed.tolist(),
+                       tripped=st.tripped.tolist(), Y=st.loads.Y.tolist(), I=st.loads.I.tolist(),
+                       P=st.loads.P.tolist(), stamp=0)
+
+
+def test_ramped_load_is_designed_for_once_steady(paper):
+    """A load ramped in over 20 ticks (a soft start) triggers one re-design, after the
+    loads have been steady LOAD_SETTLE_TICKS ticks, for the end state; a line switched
+    meanwhile triggers at once; a load that never settles triggers after
+    LOAD_SETTLE_MAX_TICKS."""
+    from services.manager import LOAD_SETTLE_MAX_TICKS, LOAD_SETTLE_TICKS, Manager
+
+    sc, d0 = paper
+    m = Manager(sc, d0)
+    st = PlantState.initial(sc)
+    m.on_telemetry(_telemetry(sc, st, 0), None)
+    assert not m.trigger.is_set()
+    I_end = np.array([d.load.I for d in sc.grid.dgs]) * 1.0
+    I0 = st.loads.I.copy()
+    for k in range(1, 21):  # the ramp: one step per tick, telemetry every tick
+        st.loads.I[:] = I0 + (I_end - I0) * k / 20
+        m.on_telemetry(_telemetry(sc, st, k), None)
+        assert not m.trigger.is_set(), k
+    for k in range(21, 20 + LOAD_SETTLE_TICKS):  # steady, not long enough yet
+        m.on_telemetry(_telemetry(sc, st, k), None)
+        assert not m.trigger.is_set(), k
+    m.on_telemetry(_telemetry(sc, st, 20 + LOAD_SETTLE_TICKS), None)
+    assert m.trigger.is_set() and len(m.reasons) == 1 and "load I" in m.reasons[0], m.reasons
+    assert np.allclose(m.ref_state.loads.I, I_end)  # designed for the end of the ramp
+    m.trigger.clear()
+    # a line opened during a load ramp: at once
+    k0 = 100
+    st.loads.I[:] = I_end * 0.5
+    m.on_telemetry(_telemetry(sc, st, k0), None)
+    assert not m.trigger.is_set()
+    st.closed[3] = False
+    m.on_telemetry(_telemetry(sc, st, k0 + 1), None)
+    assert m.trigger.is_set() and "line" in m.reasons[-1], m.reasons
+    m.trigger.clear()
+    # a load moving every tick never settles: designed for after LOAD_SETTLE_MAX_TICKS
+    k0 = 200
+    for k in range(k0, k0 + LOAD_SETTLE_MAX_TICKS + 3):
+        st.loads.I[:] = I_end * (0.5 + 0.5 * (k - k0) / LOAD_SETTLE_MAX_TICKS)
+        m.on_telemetry(_telemetry(sc, st, k), None)
+        if m.trigger.is_set():
+            break
+    assert m.trigger.is_set() and k - k0 == LOAD_SETTLE_MAX_TICKS + 1, k - k0  # first move at k0 + 1
+    # settle 0: the former behaviour, a load change beyond the threshold at once
+    m0 = Manager(sc, d0, load_settle_ticks=0)
+    st0 = PlantState.initial(sc)
+    m0.on_telemetry(_telemetry(sc, st0, 0), None)
+    st0.loads.I[:] = I_end
+    m0.on_telemetry(_telemetry(sc, st0, 1), None)
+    assert m0.trigger.is_set()
+    with pytest.raises(ValueError, match="load_settle_ticks = -1"):
+        Manager(sc, d0, load_settle_ticks=-1)
