@@ -265,3 +265,48 @@ def _max_load_scale(grid, loads, closed, active, alpha_V, alpha_I, V_bar, it=40)
         m = 0.5 * (lo + hi)
         lo, hi = (m, hi) if ok(m) else (lo, m)
     return lo
+
+
+@dataclass
+class ReferenceLead:
+    """A transient lead on the references of a new operating point (docs/theory.md,
+    "Reference lead").  With s the time since the switch:
+    V_r(s) = V_r + V e^{-s/tau}, I_t_ref(s) = I_t + I e^{-s/tau}, u_s(s) = u_s + u e^{-s/tau}."""
+
+    V: np.ndarray  # [V]
+    I: np.ndarray  # [A]
+    u: np.ndarray  # [V] = V + R_t I (u_s = V_r + R_t I_t_ref, Eq:Rm:SteadyStateControl)
+    tau: float  # [s]
+    residual: float  # [V] max |B^T V - (R - L/tau) dI|: the part node voltages cannot drive (loop currents)
+
+
+def reference_lead(grid: Grid, op: OperatingPoint, I_line_now, tau: float, running=None) -> ReferenceLead:
+    """The lead that moves the line currents from the measured I_line_now to the new
+    equilibrium op.I_line along I(s) = I_new + (I_now - I_new) e^{-s/tau} instead of at
+    the lines' own rate R_l/L_l (tau_l ~ 0.5 s on the benchmark).
+
+    From the line equation L_l dI_l/dt = (B^T V)_l - R_l I_l (Eq:line) and
+    B^T V_r = R_l I_new at the new equilibrium:  B^T V_lead = (R_l - L_l/tau) dI,
+    dI = I_now - I_new (open lines: 0), solved by least squares (minimum norm, so zero
+    mean on a connected grid; the circulating part of dI around a loop is not reachable
+    by node voltages and is left: `residual`).  The converter currents follow by KCL at
+    each PCC (C_t dV/dt = I_t - I_load(V) - (B I_l)), linearised at V_r:
+    I_lead = B dI + (Y - P/V_r^2) V_lead - C_t V_lead / tau, for the DGs in `running`
+    (converter on; default: op.active), 0 for the others."""
+    if not (tau > 0 and math.isfinite(tau)):
+        raise GridError(f"reference_lead: tau = {tau!r} s must be positive")
+    a = arrays(grid)
+    I_now = np.asarray(I_line_now, float)
+    if I_now.shape != (grid.L,) or not np.all(np.isfinite(I_now)):
+        raise GridError(f"reference_lead: I_line_now must be {grid.L} finite line currents, got {I_now!r}")
+    closed = np.asarray(op.closed, bool)
+    B = a.B * closed[None, :]
+    dI = (I_now - op.I_line) * closed
+    rhs = (a.R - a.L / tau) * dI
+    V_lead = np.linalg.lstsq(B.T, rhs, rcond=None)[0]
+    resid = float(np.max(np.abs(B.T @ V_lead - rhs))) if grid.L else 0.0
+    loads = op.loads
+    g = loads.Y - loads.P / op.V_r ** 2  # d I_load / dV at V_r (ZIP)
+    run = np.asarray(op.active if running is None else running, bool)
+    I_lead = np.where(run, B @ dI + g * V_lead - a.C_t * V_lead / tau, 0.0)
+    return ReferenceLead(V=V_lead, I=I_lead, u=V_lead + a.R_t * I_lead, tau=float(tau), residual=resid)

@@ -44,7 +44,7 @@ from scipy.optimize import root
 
 from .equilibrium import Loads, OperatingPoint, operating_point
 from .network import GridArrays, arrays as grid_arrays
-from .schema import DGTripEvent, Grid, GridError, LineEvent, LoadEvent, Scenario
+from .schema import DGLeaveEvent, DGTripEvent, Grid, GridError, LineEvent, LoadEvent, Scenario
 
 CPL_V_MIN = 1.0  # [V] below this PCC voltage a CPL is modelled as a resistor (see module doc)
 
@@ -91,6 +91,16 @@ class PlantState:
     closed: np.ndarray  # bool[L]
     tripped: np.ndarray  # bool[N]
     ramps: dict = field(default_factory=dict)  # (load field, DG) -> the ramp in progress there (RampStep.rid)
+    leaving: np.ndarray | None = None  # bool[N]: announced as leaving, breaker still closed (DGLeaveEvent)
+
+    def __post_init__(self):
+        if self.leaving is None:
+            self.leaving = np.zeros(len(self.tripped), bool)
+
+    @property
+    def gone(self) -> np.ndarray:
+        """DGs out of the sharing: tripped or leaving (their current reference is 0)."""
+        return self.tripped | self.leaving
 
     @classmethod
     def nominal(cls, grid: Grid) -> "PlantState":
@@ -110,7 +120,8 @@ class PlantState:
         return ~self.tripped
 
     def copy(self) -> "PlantState":
-        return PlantState(self.loads.copy(), self.closed.copy(), self.tripped.copy(), dict(self.ramps))
+        return PlantState(self.loads.copy(), self.closed.copy(), self.tripped.copy(), dict(self.ramps),
+                          self.leaving.copy())
 
 
 _PART_FIELDS = {"Z": ("Y",), "I": ("I",), "P": ("P",), "ZIP": ("Y", "I", "P")}
@@ -160,8 +171,15 @@ def apply_event(grid: Grid, state: PlantState, event) -> str:
         l = grid.line_index(event.line)
         state.closed[l] = bool(event.closed)
         return f"line {grid.lines[l].name} {'closed' if event.closed else 'opened'}"
+    if isinstance(event, DGLeaveEvent):
+        i = grid.dg_index(event.dg)
+        if state.tripped[i]:
+            return f"DG {grid.dgs[i].name} leaving: already tripped"
+        state.leaving[i] = True
+        return f"DG {grid.dgs[i].name} leaving (sheds its current, then its breaker opens)"
     if isinstance(event, DGTripEvent):
         i = grid.dg_index(event.dg)
+        state.leaving[i] = False
         state.tripped[i] = not event.reclose
         return f"DG {grid.dgs[i].name} {'reclosed (joined)' if event.reclose else 'tripped'}"
     raise GridError(f"unknown event type {type(event).__name__}")

@@ -156,7 +156,20 @@ class DGTripEvent(msgspec.Struct, tag="dg_trip", tag_field="kind", forbid_unknow
     reclose: bool = False
 
 
-Event = Union[LoadEvent, LineEvent, DGTripEvent]
+class DGLeaveEvent(msgspec.Struct, tag="dg_leave", tag_field="kind", forbid_unknown_fields=True):
+    """A DG leaves gracefully (plug-and-play, docs/drills.md): it is announced as leaving
+    (the manager re-designs without it while its converter still runs, its current
+    reference 0), and its breaker opens once |I_t| < I_open [A] or `timeout` [s] after
+    the announcement, whichever comes first.  The plant service's breaker logic (dcmg up,
+    dcmg drill) carries it out; the offline simulation refuses it (use dg_trip there)."""
+
+    t: float
+    dg: Union[int, str]
+    I_open: float = 0.3
+    timeout: float = 1.0
+
+
+Event = Union[LoadEvent, LineEvent, DGTripEvent, DGLeaveEvent]
 
 
 class Scenario(msgspec.Struct, forbid_unknown_fields=True):
@@ -271,6 +284,14 @@ def check_ramp(ev: LoadEvent) -> None:
         raise GridError(f"ramp = {r} s at t = 0: the initial load state has no ramp (give ramp = 0)")
 
 
+def check_leave(grid: Grid, ev: DGLeaveEvent) -> None:
+    grid.dg_index(ev.dg)
+    for f in ("I_open", "timeout"):
+        v = getattr(ev, f)
+        if not (isinstance(v, (int, float)) and v == v and 0 < v < float("inf")):
+            raise GridError(f"{f} = {v!r} must be a positive finite number")
+
+
 def validate_scenario(sc: Scenario) -> Scenario:
     validate_grid(sc.grid)
     _positive(f"scenario {sc.name!r}", "duration", sc.duration)
@@ -296,6 +317,8 @@ def validate_scenario(sc: Scenario) -> Scenario:
                 sc.grid.line_index(ev.line)
             elif isinstance(ev, DGTripEvent):
                 sc.grid.dg_index(ev.dg)
+            elif isinstance(ev, DGLeaveEvent):
+                check_leave(sc.grid, ev)
         except GridError as e:
             raise GridError(f"{where}: {e}") from None
     return sc

@@ -208,7 +208,8 @@ def _event_groups(scenario: Scenario, step: float | None = None):
 
 
 def _kind(ev) -> str:
-    return {"LoadEvent": "load", "LineEvent": "line", "DGTripEvent": "dg_trip", "RampStep": "load"}.get(
+    return {"LoadEvent": "load", "LineEvent": "line", "DGTripEvent": "dg_trip", "DGLeaveEvent": "dg_leave",
+            "RampStep": "load"}.get(
         type(ev).__name__, type(ev).__name__)
 
 
@@ -266,6 +267,10 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
         law.set_active(state.active)
     do_redesign(0.0)
     x = steady_state(grid, state, law) if x0 is None else np.array(x0, float)
+    for e in scenario.events:
+        if type(e).__name__ == "DGLeaveEvent":
+            raise GridError(f"scenario {scenario.name!r}: dg_leave at t = {e.t} ({e.dg}) needs the plant "
+                            "service's breaker logic (dcmg up, dcmg drill); offline, use dg_trip")
     groups = _event_groups(scenario, control_period)
     bounds = [0.0] + [g[0] for g in groups] + [T]
     stages, ts, xs, us = [], [], [], []

@@ -103,6 +103,8 @@ class Controller(Service):
         self._prev_ctrl = None  # the law before a switch (bumpless transfer, _try_compute)
         self.transfer, self.transfer_ticks = transfer, int(transfer_ticks)  # _bumpless
         self._ff, self._ff_left = 0.0, 0  # the transfer's feed-forward [V] and ticks left
+        self._lead = None  # (activation tick, h/tau, lead_V, du) of the config in force (_lead_of)
+        self._prev_lead = None  # ... of the law before a switch (_bumpless)
         # the shares and commands published, sent to the recorder as a ControllerLog every
         # `log_every` commands (docs/protocol.md: the recorder gets one sample, not 2 per tick)
         self.log_every = max(1, int(log_every))
@@ -270,9 +272,11 @@ class Controller(Service):
             raise P.ProtocolError(f"config for DG {msg.dg} on the key of DG {self.dg}")
         if len(msg.K0) != 3 or not all(math.isfinite(x) for x in msg.K0):
             raise P.ProtocolError(f"config K0 = {msg.K0!r}: expected 3 finite gains")
-        for f in ("V_r", "u_s", "I_t_ref", "P_n", "period"):
+        for f in ("V_r", "u_s", "I_t_ref", "P_n", "period", "lead_V", "lead_I", "lead_u", "lead_tau"):
             if not math.isfinite(getattr(msg, f)):
                 raise P.ProtocolError(f"config {f} = {getattr(msg, f)!r} is not finite")
+        if msg.lead_tau < 0:
+            raise P.ProtocolError(f"config lead_tau = {msg.lead_tau!r} s must be >= 0")
         for p in msg.peers:
             if not (0 <= p.j < self.N) or p.j == self.dg or not math.isfinite(p.k):
                 raise P.ProtocolError(f"config peer j = {p.j}, k = {p.k!r} invalid for DG {self.dg}")
@@ -351,6 +355,7 @@ class Controller(Service):
             cfg = self.pending.pop(0)
             if self.ctrl is not None and self._prev_ctrl is None:
                 self._prev_ctrl = self.ctrl  # bumpless transfer at the next command
+                self._prev_lead = self._lead  # ... from the old law with its lead
             built = self._built.pop(cfg.epoch, None)
             if built is not None and built[2] == self.tripped_mask:
                 dc, fast, _ = built
@@ -360,6 +365,7 @@ class Controller(Service):
                 self.ctrl = self._make_law(cfg)
                 self._set_fast()
             self.config = cfg
+            self._lead = self._lead_of(cfg)
             self.peer_js = [p.j for p in cfg.peers]
             self.epoch = cfg.epoch
             switched = cfg
@@ -370,6 +376,27 @@ class Controller(Service):
             self.defer(self._undeclare_peers, keep)
             self.defer(self._ack, switched, True, tick)
             self.counters["switches"] += 1
+
+    @staticmethod
+    def _lead_of(cfg: P.Config):
+        """The config's reference lead (docs/theory.md "Reference lead") as the terms it adds,
+        times f = exp(-(tick - activation_tick) h / tau): du = lead_u - k_V lead_V - k_I lead_I
+        on u_i (u_s + f lead_u, V_r + f lead_V, I_t_ref + f lead_I in Eq:Controller) and
+        -h lead_V on the integrator step (Eq:error with V_r + f lead_V)."""
+        if not cfg.lead_tau > 0:
+            return None
+        du = cfg.lead_u - cfg.K0[0] * cfg.lead_V - cfg.K0[1] * cfg.lead_I
+        return (cfg.activation_tick, cfg.period / cfg.lead_tau, cfg.lead_V, du)
+
+    def _lead_f(self, tick: int) -> float:
+        ld = self._lead
+        if ld is None or tick < ld[0]:
+            return 0.0
+        f = math.exp(-(tick - ld[0]) * ld[1])
+        if f < 1e-6:
+            self._lead = None  # decayed: the plain law from here on
+            return 0.0
+        return f
 
     # ------------------------------------------------------------ control path
     def on_meas(self, msg: P.Measurement, sample):
@@ -533,6 +560,11 @@ class Controller(Service):
         # u_i(k) (Eq:Controller, Eq:ControllerG; the term k_ij (s_i - s_j) of a stale peer is
         # dropped), then v_i(k+1) = v_i(k) + h (V_i - V_r,i) (forward Euler, Eq:error)
         u, ctrl.v = self.fast.step(m.V, m.I_t, xi, self.shares, stale)
+        if self._lead is not None:  # the reference lead of the config in force (_lead_of)
+            f = self._lead_f(k)
+            if f:
+                u += f * self._lead[3]
+                ctrl.v -= self.fast.h * self.fast.a_i * f * self._lead[2]
         if self._ff_left > 0:  # feed-forward of the bumpless transfer, ramping out (_bumpless)
             u += self._ff * (self._ff_left / self.transfer_ticks)
             self._ff_left -= 1
@@ -587,8 +619,13 @@ class Controller(Service):
             shares[stale] = own  # the term k_ij (s_i - s_j) of a stale peer is dropped
         sh_old = np.where(np.isfinite(shares), shares, own)  # a peer no longer heard: term dropped
         u_old = old.law.u_local(i, m.V, m.I_t, old.v, sh_old)
+        pl, self._prev_lead = self._prev_lead, None
+        if pl is not None and m.tick >= pl[0]:
+            u_old += math.exp(-(m.tick - pl[0]) * pl[1]) * pl[3]
         u_new = law.u_local(i, m.V, m.I_t, self.ctrl.v, shares)
         k_v = law.u_local(i, m.V, m.I_t, self.ctrl.v + 1.0, shares) - u_new
+        if self._lead is not None:
+            u_new += self._lead_f(m.tick) * self._lead[3]  # the new law with its lead in force
         if abs(k_v) > 1e-12 and math.isfinite(u_old) and math.isfinite(u_new):
             if self.transfer == "feedforward" and self.transfer_ticks > 0:
                 u_new0 = u_new - k_v * self.ctrl.v  # the new law at v_i = 0 (u is affine in v_i)

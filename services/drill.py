@@ -25,7 +25,7 @@ from typing import Union
 import msgspec
 import numpy as np
 
-from dcmg_model.schema import DGTripEvent, GridError, LineEvent, LoadEvent
+from dcmg_model.schema import DGLeaveEvent, DGTripEvent, GridError, LineEvent, LoadEvent
 
 from . import faults as F
 from . import protocol as P
@@ -64,7 +64,7 @@ class DeferredEvent(msgspec.Struct, forbid_unknown_fields=True):
 
     after: str  # "manager" or "controller/<i>" (a ProcessFault with restart = true)
     delay: float  # [s] plant time after it is back
-    event: Union[LoadEvent, LineEvent, DGTripEvent]
+    event: Union[LoadEvent, LineEvent, DGTripEvent, DGLeaveEvent]
 
 
 class Criteria(msgspec.Struct, forbid_unknown_fields=True):
@@ -96,7 +96,7 @@ class Drill(msgspec.Struct, forbid_unknown_fields=True):
     margin: int | None = None  # activation margin [ticks]
     redesign_initial: bool = True  # the manager re-chooses the operating point for the t = 0 loads
     faults: list[Union[LinkFault, ProcessFault]] = []
-    events: list[Union[LoadEvent, LineEvent, DGTripEvent]] = []
+    events: list[Union[LoadEvent, LineEvent, DGTripEvent, DGLeaveEvent]] = []
     deferred: list[DeferredEvent] = []
     criteria: Criteria = msgspec.field(default_factory=Criteria)
 
@@ -171,6 +171,8 @@ def _event_label(e) -> str:
         return f"load {e.part} {v} at {e.dg}"
     if isinstance(e, LineEvent):
         return f"line {e.line} {'closed' if e.closed else 'opened'}"
+    if isinstance(e, DGLeaveEvent):
+        return f"DG {e.dg} leaves (sheds its current, then its breaker opens)"
     return f"DG {e.dg} {'recloses (joins)' if e.reclose else 'trips'}"
 
 
@@ -377,6 +379,7 @@ def analyse(d: Drill, sc, run_dir: Path, injector_log=()) -> dict:
     V = np.array([m.V for m in tel])
     It = np.array([m.I_t for m in tel])
     tripped = np.array([m.tripped for m in tel], bool)
+    gone = tripped | np.array([m.leaving or [False] * N for m in tel], bool)  # out of the sharing
     t = ticks * h
     cfgs = sorted({(m.epoch, m.dg): m for m in st.get("config", [])}.values(),
                   key=lambda m: (m.activation_tick, m.epoch))
@@ -426,7 +429,7 @@ def analyse(d: Drill, sc, run_dir: Path, injector_log=()) -> dict:
         ent = {"t": tf, "what": labels, "handled_t": t_h, "redesigns": len(handled), "window": [w0, t_next]}
         if win.any():
             ent["band_after"] = float(devmax[win].max())
-            act = ~tripped[win][-1]
+            act = ~gone[win][-1]
             sh = share[win][-max(1, int(0.1 * win.sum())):].mean(axis=0)[act]
             ent["sharing_spread"] = float(np.max(np.abs(sh - sh.mean())) / sh.mean()) if sh.mean() > 0 else 0.0
         else:

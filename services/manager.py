@@ -60,6 +60,7 @@ LOST_AFTER_TICKS = 10  # a link reported stale this many plant ticks in a row is
 LOST_AFTER_S = 0.05  # ... and reported at least this long ago [s wall] (a clearing report has arrived)
 LOST_GRACE_TICKS = 100  # ... and the link in force this many ticks before it went stale
 STATE_FILE = "manager_state.json"  # in --out: the state a restarted manager resumes from
+LEAD_TAU = 0.2  # [s] time constant of the reference lead of a re-design (0: none)
 LOAD_SETTLE_TICKS = 10  # a load change is designed for once the loads are steady this many ticks
 LOAD_SETTLE_MAX_TICKS = 500  # ... or this many ticks after they began to move (they never settle)
 TABLE_FILE = "contingencies.json"  # in --out: the certified designs of the contingency table
@@ -164,7 +165,7 @@ def redesign(grid, plant_state, last_design: dict, lost_links=(), absent=()) -> 
     for j in absent:
         k[:, j] = 0.0
         k[j, :] = 0.0
-    op = operating_point(grid, plant_state.loads, plant_state.closed, ~plant_state.tripped)
+    op = operating_point(grid, plant_state.loads, plant_state.closed, ~plant_state.gone)
     d = copy.deepcopy(last_design)  # gains, indices and certificate of the last design
     d["equilibrium"] = _equilibrium(op)
     d["global"]["k"] = k.tolist()
@@ -233,7 +234,7 @@ def actual_check(grid, st, d: dict, held=(), u_hold=None) -> dict:
             return {"max_real_eig": None, "note": "no equilibrium found"}
         keep = ~fz
         ev = np.linalg.eigvals(cl.jac(0.0, x)[np.ix_(keep, keep)])
-        on = ~st.tripped
+        on = ~st.gone
         sh = x[N:2 * N][on] / a.P_n[on]
         return {"max_real_eig": float(ev.real.max()), "held": held,
                 "V_min": float(x[:N].min()), "V_max": float(x[:N].max()),
@@ -313,7 +314,7 @@ class Redesigner:
     # ------------------------------------------------------------ configurations
     def key(self, st, lost_links=(), absent=()) -> tuple:
         """(edges lost, DGs gone, lines open, number of present load states added)."""
-        gone = tuple(sorted({int(j) for j in absent} | {int(j) for j in np.nonzero(st.tripped)[0]}))
+        gone = tuple(sorted({int(j) for j in absent} | {int(j) for j in np.nonzero(st.gone)[0]}))
         edges = tuple(sorted({(min(int(i), int(j)), max(int(i), int(j))) for i, j in lost_links}))
         open_l = tuple(int(l) for l in np.nonzero(~np.asarray(st.closed, bool))[0])
         nx = 0  # the present load state is declared: the declared states cover it
@@ -478,7 +479,7 @@ class Redesigner:
             d = copy.deepcopy(g)
             from dcmg_model.equilibrium import operating_point
 
-            d["equilibrium"] = _equilibrium(operating_point(grid, st.loads, st.closed, ~st.tripped))
+            d["equilibrium"] = _equilibrium(operating_point(grid, st.loads, st.closed, ~st.gone))
             cov = ["local gains K0 kept, global stage re-run" if g is not self.design0 else "the starting design"]
             cov.append(f"links forbidden: edges {[list(e) for e in edges]}" if edges else "no link lost")
             if gone:
@@ -592,7 +593,8 @@ class Manager(Service):
                  stale_ticks: int = 3, connect: str | None = None, redesign_fn=None,
                  out: str | None = None, listen: str | None = None, mesh=(), mesh_size=None,
                  resume: bool = False, precompute_s: float = 20.0, contingencies=("links",),
-                 background=("links", "dgs", "lines"), load_settle_ticks: int = LOAD_SETTLE_TICKS):
+                 background=("links", "dgs", "lines"), load_settle_ticks: int = LOAD_SETTLE_TICKS,
+                 lead_tau: float = LEAD_TAU):
         super().__init__(scenario.grid.name, None, connect, listen=listen, mesh=mesh, mesh_size=mesh_size)
         self.scenario = scenario
         self.grid = scenario.grid
@@ -612,6 +614,10 @@ class Manager(Service):
             redesign_fn = self.redesigner
         self.redesign_fn = redesign_fn
         self.u_last = None  # the plant's last applied commands (telemetry)
+        self.Il_last = None  # the line currents of the latest telemetry [A]
+        if not (lead_tau >= 0 and math.isfinite(lead_tau)):
+            raise ValueError(f"lead_tau = {lead_tau!r} s: expected a finite number >= 0 (0: no lead)")
+        self.lead_tau = float(lead_tau)
         self.VI_last = None  # ... and the V, I_t of that telemetry
         self._busy = False  # the worker is re-designing (the background table yields)
         self.n_triggers = 0  # re-design triggers handled (a trigger may publish two epochs)
@@ -773,7 +779,8 @@ class Manager(Service):
                    "design": self.design, "lost_links": sorted(map(list, self.lost_links)),
                    "ref": {"Y": self.ref_state.loads.Y.tolist(), "I": self.ref_state.loads.I.tolist(),
                            "P": self.ref_state.loads.P.tolist(), "closed": self.ref_state.closed.tolist(),
-                           "tripped": self.ref_state.tripped.tolist()},
+                           "tripped": self.ref_state.tripped.tolist(),
+                           "leaving": self.ref_state.leaving.tolist()},
                    "history": self.history, "reconfigs": [_public(r) for r in self.reconfigs],
                    "peers": {c.dg: [p.j for p in c.peers] for c in self.configs.values()}}
         d = Path(self.out)
@@ -794,6 +801,7 @@ class Manager(Service):
         st.loads.P[:] = r["P"]
         st.closed[:] = r["closed"]
         st.tripped[:] = r["tripped"]
+        st.leaving[:] = r.get("leaving", [False] * self.N)
         self.plant_state = st.copy()
         peers = {int(i): set(js) for i, js in doc.get("peers", {}).items()}
         K0, k, *_ = design_arrays(self.design)
@@ -822,7 +830,25 @@ class Manager(Service):
                 since[l] = self.link_since.get(l, activation) if old and p.j in old.get(i, ()) else activation
         self.link_since = since
 
-    def _configs(self, d, epoch, activation, reason, v0=None, absent=()):
+    def _lead(self, st, absent):
+        """The reference lead of a re-design (dcmg_model.equilibrium.reference_lead; docs/
+        theory.md "Reference lead"): from the line currents of the latest telemetry to the
+        new equilibrium at rate 1/lead_tau; None when off or nothing measured yet."""
+        if not self.lead_tau > 0 or self.Il_last is None:
+            return None
+        from dcmg_model.equilibrium import operating_point, reference_lead
+        from dcmg_model.schema import GridError
+
+        try:
+            op = operating_point(self.grid, st.loads, st.closed, ~st.gone)
+            run = ~st.tripped
+            run[list(absent)] = False  # no controller: no lead to follow
+            return reference_lead(self.grid, op, self.Il_last, self.lead_tau, running=run)
+        except GridError as e:
+            log(self.name, f"no reference lead: {e}")
+            return None
+
+    def _configs(self, d, epoch, activation, reason, v0=None, absent=(), lead=None):
         K0, k, V_r, u_s, I_t = design_arrays(d)
         from dcmg_model.network import arrays as grid_arrays
 
@@ -836,7 +862,10 @@ class Manager(Service):
                               self.h, self.stale_ticks,
                               None if v0 is None else float(v0[i]),
                               f"{d.get('formulation', '')}:{epoch}", reason,
-                              manager=security.expected_manager())
+                              manager=security.expected_manager(),
+                              **({} if lead is None else dict(
+                                  lead_V=float(lead.V[i]), lead_I=float(lead.I[i]),
+                                  lead_u=float(lead.u[i]), lead_tau=lead.tau)))
         master = security.load_key()  # the manager holds the master key; controller i holds K_i
         if master is not None:
             out = {i: security.sign(c, security.derive_key(master, security.controller_identity(i)))
@@ -927,8 +956,10 @@ class Manager(Service):
     # ------------------------------------------------------------ inputs
     def on_telemetry(self, msg: P.Telemetry, sample):
         N, L = self.N, self.grid.L
-        if len(msg.Y) != N or len(msg.closed) != L or len(msg.tripped) != N:
-            raise P.ProtocolError(f"telemetry sizes Y {len(msg.Y)}, closed {len(msg.closed)} "
+        if (len(msg.Y) != N or len(msg.closed) != L or len(msg.tripped) != N
+                or len(msg.leaving) not in (0, N) or len(msg.I_l) != L):
+            raise P.ProtocolError(f"telemetry sizes Y {len(msg.Y)}, closed {len(msg.closed)}, tripped "
+                                  f"{len(msg.tripped)}, leaving {len(msg.leaving)}, I_l {len(msg.I_l)} "
                                   f"do not match N = {N}, L = {L}")
         with self.lock:
             self.tick = msg.tick
@@ -937,13 +968,15 @@ class Manager(Service):
             if msg.u:
                 self.u_last = msg.u  # the commands the plant applies (held for a gone controller)
                 self.VI_last = (msg.V, msg.I_t)
-            key = (msg.Y, msg.I, msg.P, msg.closed, msg.tripped)
+            self.Il_last = msg.I_l  # the line currents now (the reference lead starts from them)
+            leaving = msg.leaving or [False] * N
+            key = (msg.Y, msg.I, msg.P, msg.closed, msg.tripped, leaving)
             if key == self._last_key:
                 if self._load_moving is None:
                     return  # nothing changed since the last sample
                 why = self._load_settled(msg.tick)  # a load change waits until the loads are steady
             else:
-                topo = (msg.closed, msg.tripped) != self._last_key[3:] if self._last_key else True
+                topo = (msg.closed, msg.tripped, leaving) != self._last_key[3:] if self._last_key else True
                 self._last_key = key
                 st = self.plant_state
                 st.loads.Y[:] = msg.Y
@@ -951,6 +984,7 @@ class Manager(Service):
                 st.loads.P[:] = msg.P
                 st.closed[:] = msg.closed
                 st.tripped[:] = msg.tripped
+                st.leaving[:] = leaving
                 if not self.auto:
                     return
                 if topo or self.load_settle_ticks <= 0:
@@ -983,9 +1017,10 @@ class Manager(Service):
         if not np.array_equal(st.closed, ref.closed):
             l = int(np.nonzero(st.closed != ref.closed)[0][0])
             return f"line {self.grid.lines[l].name} {'closed' if st.closed[l] else 'opened'}"
-        if not np.array_equal(st.tripped, ref.tripped):
-            i = int(np.nonzero(st.tripped != ref.tripped)[0][0])
-            return f"DG {self.grid.dgs[i].name} {'tripped' if st.tripped[i] else 'joined'}"
+        if not np.array_equal(st.gone, ref.gone):  # a leaving DG's breaker opening changes nothing more
+            i = int(np.nonzero(st.gone != ref.gone)[0][0])
+            how = "leaving" if st.leaving[i] else ("tripped" if st.tripped[i] else "joined")
+            return f"DG {self.grid.dgs[i].name} {how}"
         a = self._nominal
         for f, nom in (("Y", a.Y), ("I", a.I), ("P", a.P)):
             d = np.abs(getattr(st.loads, f) - getattr(ref.loads, f))
@@ -1206,7 +1241,8 @@ class Manager(Service):
             a = self.tick + self.margin
             self.design = new
             old = {i: {p.j for p in c.peers} for i, c in self.configs.items()}
-            self.configs = self._configs(new, self.epoch, a, reason, absent=absent)
+            lead = self._lead(ctx["st"], absent)
+            self.configs = self._configs(new, self.epoch, a, reason, absent=absent, lead=lead)
             self._note_links(a, old)
             dgs = sorted(self.live) if self.live else list(range(self.N))
             self.reconfigs.append({"epoch": self.epoch, "reason": reason, "activation_tick": a,
@@ -1219,7 +1255,10 @@ class Manager(Service):
                                    "stale_since_tick": ctx["since"], "t_redesign_done": time.monotonic(),
                                    "method": info.get("method"), "covers": info.get("covers"),
                                    "certify_s": info.get("solve_s"), "table_solve_s": info.get("table_solve_s"),
-                                   "actual": info.get("actual")})
+                                   "actual": info.get("actual"),
+                                   "lead": None if lead is None else {
+                                       "tau": lead.tau, "V": lead.V.tolist(), "I": lead.I.tolist(),
+                                       "residual": lead.residual}})
             self.history.append({"epoch": self.epoch, "activation_tick": a, "reason": reason,
                                  "V_r": new["equilibrium"]["V_r"], "certified": cert})
             cfgs = list(self.configs.values())
@@ -1276,6 +1315,9 @@ def _args(p):
     p.add_argument("--margin", type=int, default=50, help="activation tick margin [ticks]")
     p.add_argument("--threshold", type=float, default=0.05,
                    help="relative load change that triggers a re-design")
+    p.add_argument("--lead-tau", type=float, default=LEAD_TAU,
+                   help="[s] reference lead of a re-design: the line currents move to the new "
+                        "equilibrium with this time constant instead of the lines' L/R (0: off)")
     p.add_argument("--load-settle-ticks", type=int, default=LOAD_SETTLE_TICKS,
                    help="a load change triggers a re-design once the loads have been steady this many "
                         f"plant ticks (a ramped load at its end; at most {LOAD_SETTLE_MAX_TICKS} ticks "
@@ -1326,6 +1368,7 @@ def run(ns) -> int:
                    redesign_initial=ns.redesign_initial, auto_redesign=not ns.no_redesign,
                    stale_ticks=ns.stale_ticks, **zenoh_kw(ns), out=ns.out,
                    load_settle_ticks=getattr(ns, "load_settle_ticks", LOAD_SETTLE_TICKS),
+                   lead_tau=getattr(ns, "lead_tau", LEAD_TAU),
                    resume=getattr(ns, "resume", False),
                    precompute_s=getattr(ns, "precompute_s", 20.0),
                    contingencies=_kinds(getattr(ns, "contingencies", "links")),

@@ -203,6 +203,15 @@ class Plant(Service):
     def on_event(self, msg: P.EventMsg, sample):
         from dcmg_model.model import PlantState, apply_event
 
+        from dcmg_model.schema import DGLeaveEvent, LoadEvent, check_leave, check_ramp
+
+        import msgspec
+
+        e = msg.event
+        if isinstance(e, LoadEvent):
+            check_ramp(msgspec.structs.replace(e, t=1.0))  # t is ignored on the wire: the ramp alone
+        elif isinstance(e, DGLeaveEvent):
+            check_leave(self.grid, e)
         apply_event(self.grid, PlantState.nominal(self.grid), msg.event)  # validates (raises)
         with self.lock:
             self.pending_events.append(msg)
@@ -278,6 +287,7 @@ class Plant(Service):
         self.zoh = _FastZOH(ZOHPlant(self.arr, self.state, h, self.xp[:N], self.substeps), self.xp)
         self._state_lists()
         self.applied_events: list[str] = []
+        self.leave: dict[int, tuple[int, float]] = {}  # leaving DG -> (tick its breaker opens at the latest, I_open)
         self.misses = 0
         self.slip_ns = 0
         self.timeouts = 0
@@ -332,13 +342,18 @@ class Plant(Service):
     def _apply_events(self, k):
         """Events of tick k: the scenario's timeline, then live events (lock held)."""
         from dcmg_model.model import apply_event, ramp_steps
-        from dcmg_model.schema import LoadEvent
+        from dcmg_model.schema import DGLeaveEvent, DGTripEvent, LoadEvent
         from dcmg_model.simulate import ZOHPlant
 
         N = self.N
-        if not self.pending_events and k not in self.timeline:
+        if not self.pending_events and k not in self.timeline and not self.leave:
             return []
         evs = list(self.timeline.get(k, []))
+        for i, (deadline, I_open) in list(self.leave.items()):  # a leaving DG's breaker (DGLeaveEvent)
+            if abs(self.xp[N + i]) < I_open or k >= deadline:
+                del self.leave[i]
+                evs.append(DGTripEvent(t=k * self.h, dg=i))
+                self.counters["leave_opened_at_timeout" if k >= deadline else "leave_opened_shed"] += 1
         if self.pending_events:
             live_ev = [m for m in self.pending_events if m.at_tick is None or m.at_tick <= k]
             self.pending_events = [m for m in self.pending_events if m not in live_ev]
@@ -354,6 +369,11 @@ class Plant(Service):
                     kk = k + max(j, int(math.ceil((s.t - steps[0].t) / self.h - 1e-9)))
                     self.timeline.setdefault(kk, []).append(s)
             d = apply_event(self.grid, self.state, e)
+            if isinstance(e, DGLeaveEvent) and self.state.leaving[self.grid.dg_index(e.dg)]:
+                self.leave[self.grid.dg_index(e.dg)] = (k + max(1, int(math.ceil(e.timeout / self.h - 1e-9))),
+                                                        float(e.I_open))
+            elif isinstance(e, DGTripEvent):
+                self.leave.pop(self.grid.dg_index(e.dg), None)
             if d:
                 descr.append(d)
         st, xp = self.state, self.xp
@@ -370,6 +390,7 @@ class Plant(Service):
         st = self.state
         self._Y, self._I, self._P = st.loads.Y.tolist(), st.loads.I.tolist(), st.loads.P.tolist()
         self._closed, self._tripped = st.closed.tolist(), st.tripped.tolist()
+        self._leaving = st.leaving.tolist() if st.leaving.any() else []  # (Telemetry.leaving)
         self.tmask = sum(1 << j for j, t in enumerate(self._tripped) if t)
 
     def _publish(self, k, descr, resend=False, only=None, final=False):
@@ -402,7 +423,7 @@ class Plant(Service):
             return
         ct, uu, xi = self.applied if self.applied is not None else (-1, [], [])
         row = enc(P.Telemetry(V_, k, t_k, V, I_t, I_load, xl[2 * N:], self._closed, self._tripped,
-                              Y, I, Pw, stamp, descr, ct, uu, xi, final))
+                              Y, I, Pw, stamp, descr, ct, uu, xi, final, self._leaving))
         if k % self.telemetry_every == 0 or descr or final:
             self.pub_tel.put(row)
         rows = self._rows

@@ -39,7 +39,7 @@ from typing import Union
 
 import msgspec
 
-from dcmg_model.schema import DGTripEvent, LineEvent, LoadEvent
+from dcmg_model.schema import DGLeaveEvent, DGTripEvent, LineEvent, LoadEvent
 
 SCHEMA_VERSION = 1
 ROOT = "dcmg"
@@ -121,6 +121,13 @@ class Config(msgspec.Struct, tag="config", **_S):
     # manager and an HMAC-SHA256 tag over the message with sig = b"" (empty when no key is set)
     manager: str = "manager"
     sig: bytes = b""
+    # reference lead of a re-design (docs/theory.md "Reference lead"): from activation_tick on,
+    # with f = exp(-(tick - activation_tick) h / lead_tau):  V_r + f lead_V, I_t_ref + f lead_I,
+    # u_s + f lead_u  (lead_tau = 0: none)
+    lead_V: float = 0.0  # [V]
+    lead_I: float = 0.0  # [A]
+    lead_u: float = 0.0  # [V]
+    lead_tau: float = 0.0  # [s]
 
 
 class ConfigAck(msgspec.Struct, tag="ack", **_S):
@@ -155,6 +162,7 @@ class Telemetry(msgspec.Struct, tag="telemetry", **_S):
     u: list[float] = []  # [V] commands applied over [t_cmd_tick, t_cmd_tick + h), per DG
     xi: list[float] = []  # [V s] the controllers' integrator states v_i of cmd_tick
     final: bool = False  # the closing sample: only the commands of the last tick
+    leaving: list[bool] = []  # DGs announced as leaving, breaker still closed (DGLeaveEvent)
 
 
 class TelemetryBatch(msgspec.Struct, tag="telemetry_batch", **_S):
@@ -193,7 +201,7 @@ class EventMsg(msgspec.Struct, tag="event", **_S):
     """Into the plant: apply `event` (its t is ignored) at the next tick or at `at_tick`."""
 
     v: int
-    event: Union[LoadEvent, LineEvent, DGTripEvent]
+    event: Union[LoadEvent, LineEvent, DGTripEvent, DGLeaveEvent]
     at_tick: int | None = None
     source: str = ""
 

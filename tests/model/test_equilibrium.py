@@ -123,3 +123,70 @@ def test_negative_load_state_rejected():
     loads.I[1] = -2.0
     with pytest.raises(GridError, match=r"load.I of 'DG2' = -2.0"):
         operating_point(g, loads)
+
+
+# ---------------------------------------------------------------- reference lead
+def _lead_case(grid_fn, active=None):
+    from dcmg_model.equilibrium import reference_lead
+
+    g = grid_fn()
+    before = operating_point(g, active=active)
+    after = operating_point(g, Loads.nominal(g).scaled(0.6), active=active)
+    lead = reference_lead(g, after, before.I_line, 0.2)
+    return g, before, after, lead
+
+
+def test_reference_lead_drives_the_lines_at_rate_one_over_tau():
+    """With V(s) = V_r + V_lead e^{-s/tau} imposed on the line equation (Eq:line) the
+    line currents follow I_new + (I_now - I_new) e^{-s/tau}: exactly on a tree, and up to
+    the loop (circulating) part, which node voltages cannot drive, on the meshed paper grid."""
+    from scipy.integrate import solve_ivp
+
+    tree = lambda: scenarios.random_grid(5, seed=1, threshold=0.4)  # noqa: E731 (4 lines: a tree)
+    assert tree().L == tree().N - 1
+    for fn in (tree, scenarios.paper_grid):
+        g, before, after, lead = _lead_case(fn)
+        a = arrays(g)
+        B = incidence(g)
+        dI = before.I_line - after.I_line
+        assert np.max(np.abs(dI)) > 0.1  # the lead has something to do
+        assert abs(lead.V.mean()) < 1e-9 * max(1.0, np.abs(lead.V).max())  # minimum norm: zero mean
+        assert np.allclose(lead.u, lead.V + a.R_t * lead.I)
+        tau = lead.tau
+        rhs = lambda s, I: (B.T @ (after.V_r + lead.V * np.exp(-s / tau)) - a.R * I) / a.L  # noqa: E731
+        sol = solve_ivp(rhs, (0, 1.0), before.I_line, rtol=1e-10, atol=1e-12, dense_output=True)
+        for s in (0.05, 0.2, 0.5, 1.0):
+            want = after.I_line + dI * np.exp(-s / tau)
+            err = np.max(np.abs(sol.sol(s) - want))
+            if g.L == g.N - 1:  # a tree: exact
+                assert err < 1e-6, (g.name, s, err)
+            else:  # the residual is the loop part: its current decays at the loop's own L/R
+                assert lead.residual > 0 and err < 0.2 * np.max(np.abs(dI)), (g.name, s, err)
+        # without the lead the lines are much slower (their own L/R ~ 0.5 s)
+        rhs0 = lambda s, I: (B.T @ after.V_r - a.R * I) / a.L  # noqa: E731
+        I0 = solve_ivp(rhs0, (0, 0.5), before.I_line, rtol=1e-10, atol=1e-12).y[:, -1]
+        assert np.max(np.abs(I0 - after.I_line)) > 3 * np.max(np.abs(sol.sol(0.5) - after.I_line))
+
+
+def test_reference_lead_converter_currents_by_kcl():
+    """I_lead is the converter current the PCC needs (KCL, C dV/dt = I_t - I_load(V) - B I_l)
+    along the lead, linearised at V_r: checked against the nonlinear ZIP current at s = 0.1 s;
+    a DG not running gets none; bad input names the field."""
+    from dcmg_model.equilibrium import reference_lead
+
+    g, before, after, lead = _lead_case(scenarios.paper_grid)
+    a = arrays(g)
+    B = incidence(g)
+    s, tau = 0.1, lead.tau
+    e = np.exp(-s / tau)
+    V = after.V_r + lead.V * e
+    I_l = after.I_line + (before.I_line - after.I_line) * e
+    dV = -lead.V / tau * e
+    I_t = after.loads.current(V) + B @ I_l + a.C_t * dV
+    assert np.allclose(I_t, after.I_t + lead.I * e, atol=1e-3 * np.abs(lead.I).max() + 1e-9)
+    off = reference_lead(g, after, before.I_line, 0.2, running=[True, False, True, True])
+    assert off.I[1] == 0.0 and np.allclose(off.I[[0, 2, 3]], lead.I[[0, 2, 3]])
+    with pytest.raises(GridError, match="tau = 0"):
+        reference_lead(g, after, before.I_line, 0.0)
+    with pytest.raises(GridError, match="I_line_now"):
+        reference_lead(g, after, before.I_line[:2], 0.2)

@@ -58,3 +58,55 @@ def test_signed_configs_with_keys(monkeypatch):
     bad = msgspec.structs.replace(security.sign(_config(2), k0), K0=[-9.0, -5.0, -500.0])
     c.on_config(bad, None)
     assert c.counters["config_rejected"] == 3
+
+
+class _Pub:
+    def __init__(self):
+        self.sent = []
+
+    def put(self, b):
+        self.sent.append(b)
+
+
+def _run_ticks(c, ticks, V, I_t):
+    import time
+
+    c.pub_share, c.pub_cmd, c.pub_log = _Pub(), _Pub(), _Pub()
+    for k in ticks:
+        c.on_meas(P.Measurement(P.SCHEMA_VERSION, k, k * 1e-3, 0, V, I_t, 10.0, 0,
+                                time.monotonic_ns()), None)
+    return [P.decode(b, P.Command) for b in c.pub_cmd.sent]
+
+
+def test_reference_lead_in_the_control_law(monkeypatch):
+    """A config's reference lead (docs/theory.md): the commands equal Eq:Controller with
+    V_r + f lead_V, I_t_ref + f lead_I, u_s + f lead_u and the integrator Eq:error with
+    V_r + f lead_V, f = exp(-(k - activation) h / lead_tau); no lead: the plain law."""
+    import math
+
+    monkeypatch.delenv("DCMG_CONFIG_KEY", raising=False)
+    monkeypatch.delenv("DCMG_CONFIG_KEY_FILE", raising=False)
+    monkeypatch.delenv("DCMG_MANAGER_ID", raising=False)
+    K0, V_r, u_s, I_ref, h, tau = [-2.0, -5.0, -500.0], 48.0, 48.7, 13.5, 1e-3, 0.2
+    lV, lI, lu = 0.4, -2.5, 0.4 + 0.0558 * -2.5
+    runs = {}
+    for lead in (False, True):
+        c = Controller(scenarios.paper(), 0, mode="realtime")
+        c.defer = lambda *a: None
+        cfg = P.Config(P.SCHEMA_VERSION, 1, 0, K0, V_r, u_s, I_ref, 0.7552, [], 10, h, 3, 0.0, "t", "t",
+                       **(dict(lead_V=lV, lead_I=lI, lead_u=lu, lead_tau=tau) if lead else {}))
+        c.on_config(cfg, None)
+        runs[lead] = _run_ticks(c, range(10, 410), 48.1, 13.0)
+    v = 0.0
+    for n, (plain, led) in enumerate(zip(runs[False], runs[True])):
+        f = math.exp(-n * h / tau)
+        want = (u_s + f * lu + K0[0] * (48.1 - V_r - f * lV) + K0[1] * (13.0 - I_ref - f * lI) + K0[2] * v)
+        assert led.u == pytest.approx(want, abs=1e-9), n
+        v += h * (48.1 - V_r - f * lV)
+        assert plain.u != pytest.approx(led.u, abs=1e-6) or f < 1e-5
+    assert len(runs[True]) == 400
+    bad = msgspec.structs.replace(_config(7), lead_tau=-1.0)
+    c = Controller(scenarios.paper(), 0)
+    c.defer = lambda *a: None
+    with pytest.raises(P.ProtocolError, match="lead_tau = -1.0"):
+        c.on_config(bad, None)

@@ -111,16 +111,21 @@ def test_builtins_load():
         d = D.load_drill(n)
         assert d.name == n and d.mode == "lockstep"
         msgspec.to_builtins(d)
+        # issue 5's acceptance is judged by every built-in drill, with nothing left out:
+        # +/-5 % throughout, +/-1 % one second after each fault is handled, sharing within 2 %
+        # after each re-design, re-design active within 1 s
+        c = d.criteria
+        assert c.band_during is not None and c.band_during <= 0.05 and not c.ignore_during, (n, c)
+        assert c.band_after is not None and c.band_after <= 0.01 and c.after_s <= 1.0, (n, c)
+        assert c.sharing_after is not None and c.sharing_after <= 0.02, (n, c)
+        assert c.redesign_s is not None and c.redesign_s <= 1.0, (n, c)
+        if any(isinstance(f, D.LinkFault) and f.kind == "drop" for f in d.faults):
+            assert c.detection_ticks is not None and c.detection_ticks <= 3 and c.certified, (n, c)
 
 
 # ---------------------------------------------------------------- the drills (real processes)
 # criterion name prefix -> why it fails today (docs/drills.md)
-KNOWN = {
-    "plug-and-play": "sharing spread 10 % (26 % before the feed-forward transfer) 2 s after DG5 "
-                     "joins (limit 2 %): the joining DG starts from I_t = 0 and ~10 A must move "
-                     "through lines with L/R ~ 0.5 s while the PI loops hold every voltage at "
-                     "V_r (docs/drills.md); voltages are within 0.05 % of V_r",
-}
+KNOWN: dict[str, str] = {}
 
 
 def _params():
