@@ -1088,7 +1088,14 @@ class Manager(Service):
                     since[l] = msg.tick
                     self.stale_wall[l] = time.monotonic()
                 nrep[l] = nrep.get(l, 0) + 1
-            self._confirm_lost(msg.tick, same_tick={l for l in now_stale if nrep[l] >= 2 and msg.tick == since[l]})
+            # (two reports at the same tick only count when they are LOST_AFTER_S apart: a
+            # periodic status sent in the same millisecond as the stale-change report is not a
+            # stalled plant; measured once in realtime lossy-links, a 4-sample loss burst
+            # confirmed as a lost link that way)
+            t_now = time.monotonic()
+            self._confirm_lost(msg.tick, same_tick={
+                l for l in now_stale if nrep[l] >= 2 and msg.tick == since[l]
+                and t_now - self.stale_wall.get(l, t_now) >= LOST_AFTER_S})
 
     def _confirm_lost(self, tick: int, same_tick=()):
         """(under self.lock) declare the links stale long enough lost and trigger a re-design."""

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -202,3 +203,98 @@ def test_ramped_load_is_designed_for_once_steady(paper):
     assert m0.trigger.is_set()
     with pytest.raises(ValueError, match="load_settle_ticks = -1"):
         Manager(sc, d0, load_settle_ticks=-1)
+
+
+def test_leaving_dg_is_designed_out_once_and_gets_zero_current(paper):
+    """A DG announced as leaving (Telemetry.leaving, dg_leave) triggers a re-design at
+    once; the design leaves it out (certified, its current reference 0, its links gone);
+    its breaker opening later (leaving -> tripped) triggers nothing more."""
+    from services.manager import Manager
+
+    sc, d0 = paper
+    m = Manager(sc, d0)
+    st = PlantState.initial(sc)
+    m.on_telemetry(_telemetry(sc, st, 0), None)
+    st.leaving[3] = True
+    msg = msgspec.structs.replace(_telemetry(sc, st, 5), leaving=st.leaving.tolist())
+    m.on_telemetry(msg, None)
+    assert m.trigger.is_set() and m.reasons[-1] == "DG DG4 leaving", m.reasons
+    m.trigger.clear()
+    d = m.redesigner(sc.grid, m.plant_state, d0)
+    assert d["certificate"]["valid"] and m.redesigner.last_info["certified"]
+    assert d["equilibrium"]["I_t"][3] == 0.0 and d["equilibrium"]["u_s"][3] == d["equilibrium"]["V_r"][3]
+    k = np.asarray(d["global"]["k"])
+    assert not k[3].any() and not k[:, 3].any()
+    st.leaving[3] = False
+    st.tripped[3] = True  # the breaker opens once the current is shed
+    m.on_telemetry(_telemetry(sc, st, 400), None)
+    assert not m.trigger.is_set(), m.reasons
+    bad = msgspec.structs.replace(_telemetry(sc, st, 401), leaving=[True])
+    with pytest.raises(Exception, match="leaving 1"):
+        m.on_telemetry(bad, None)
+
+
+def test_reference_lead_in_the_configs(paper):
+    """The manager's configs carry the reference lead of the new operating point from the
+    latest telemetry's line currents (dcmg_model.equilibrium.reference_lead); none with
+    --lead-tau 0 or before any telemetry; a bad --lead-tau names itself."""
+    from dcmg_model.equilibrium import operating_point, reference_lead
+    from services.manager import Manager
+
+    sc, d0 = paper
+    m = Manager(sc, d0)
+    st = PlantState.initial(sc)
+    assert m._lead(st, ()) is None  # nothing measured yet
+    I_now = (np.arange(sc.grid.L) - 1.5).tolist()
+    tel = msgspec.structs.replace(_telemetry(sc, st, 0), I_l=I_now)
+    m.on_telemetry(tel, None)
+    lead = m._lead(st, absent={2})
+    want = reference_lead(sc.grid, operating_point(sc.grid, st.loads, st.closed, ~st.gone), I_now, m.lead_tau)
+    assert np.allclose(lead.V, want.V) and lead.I[2] == 0.0 and np.allclose(lead.I[[0, 1, 3]], want.I[[0, 1, 3]])
+    cfg = m._configs(d0, 2, 100, "test", lead=lead)
+    assert [c.lead_V for c in cfg.values()] == pytest.approx(lead.V.tolist())
+    assert all(c.lead_tau == m.lead_tau == 0.2 for c in cfg.values())
+    assert all(c.lead_tau == 0.0 for c in m._configs(d0, 3, 200, "test").values())
+    assert Manager(sc, d0, lead_tau=0.0)._lead(st, ()) is None
+    with pytest.raises(ValueError, match="lead_tau = -1"):
+        Manager(sc, d0, lead_tau=-1.0)
+
+
+def test_lost_link_needs_ten_stale_ticks_or_a_stalled_plant(paper):
+    """A link reported stale is lost only once stale for LOST_AFTER_TICKS plant ticks
+    (and LOST_AFTER_S of wall time); two reports at the same tick confirm it only when
+    they are LOST_AFTER_S apart (a stalled plant), not a periodic status sent in the same
+    millisecond as the stale-change report (seen in realtime lossy-links)."""
+    import time
+
+    from services import protocol as P
+    from services.manager import LOST_AFTER_S, LOST_AFTER_TICKS, Manager
+
+    sc, d0 = paper
+    m = Manager(sc, d0)
+    m.live = {0, 1, 2, 3}
+    m.link_since[(1, 0)] = -1000
+
+    def status(tick, stale):
+        return P.Status(P.SCHEMA_VERSION, "controller", 1, tick, 1, {}, stale_peers=stale)
+
+    m.on_status(status(500, [0]), None)
+    m.on_status(status(500, [0]), None)  # the periodic status, same tick, same moment
+    assert not m.trigger.is_set() and not m.lost_links
+    m.on_status(status(503, []), None)  # the burst ends: cleared
+    assert not m.stale_since
+    m.on_status(status(600, [0]), None)
+    time.sleep(LOST_AFTER_S + 0.01)
+    m.on_status(status(600, [0]), None)  # the ticks have not moved for LOST_AFTER_S: stalled
+    assert m.trigger.is_set() and (1, 0) in m.lost_links, m.reasons
+    m2 = Manager(sc, d0)
+    m2.live = {0, 1, 2, 3}
+    m2.link_since[(1, 0)] = -1000
+    st = PlantState.initial(sc)
+    m2.on_status(status(700, [0]), None)
+    m2.on_telemetry(_telemetry(sc, st, 700 + LOST_AFTER_TICKS - 1), None)
+    time.sleep(LOST_AFTER_S + 0.01)
+    m2.on_telemetry(_telemetry(sc, st, 700 + LOST_AFTER_TICKS - 1), None)
+    assert not m2.lost_links  # 9 ticks: not yet
+    m2.on_telemetry(_telemetry(sc, st, 700 + LOST_AFTER_TICKS), None)
+    assert (1, 0) in m2.lost_links and "lost links" in m2.reasons[-1]
