@@ -596,8 +596,22 @@ class Controller(Service):
         """The last ControllerLog (the recorder stops after every other process)."""
         if getattr(self, "pub_log", None) is None:
             return
-        with self.lock:
+        # bounded: a control-path thread that holds the lock and never returns (a put that
+        # blocks on a peer's closing transport) must not keep the process from stopping;
+        # then the stacks go to the log and the last log is skipped (the plant's trace holds
+        # every command anyway)
+        if not self.lock.acquire(timeout=FINISH_LOCK_S):
+            self.counters["finish_lock_timeout"] += 1
+            log(self.name, f"stop: the control lock is held for more than {FINISH_LOCK_S} s; "
+                           "thread stacks follow; the last controller log is not sent")
+            import faulthandler
+
+            faulthandler.dump_traceback(all_threads=True)
+            return
+        try:
             msg = self._take_log(True)
+        finally:
+            self.lock.release()
         self._put_log(msg)
 
     def _bumpless(self, m, stale):
@@ -651,13 +665,19 @@ class Controller(Service):
             self._wake(j)
 
     def loop_once(self):
-        with self.lock:
+        if not self.lock.acquire(timeout=FINISH_LOCK_S):  # see finish(): the main loop stays live
+            self.counters["status_lock_timeout"] += 1
+            return
+        try:
             msg = self.status_msg(self.done_tick, self.epoch, stale_peers=list(self.stale_now),
                                   values={"v": float(self.ctrl.v) if self.ctrl is not None else 0.0},
                                   text=",".join(str(j) for j in sorted(self.peer_subs)))
+        finally:
+            self.lock.release()
         self.publish_status(msg)
 
 
+FINISH_LOCK_S = 2.0  # [s] the main thread's longest wait for the control lock (finish, status)
 SHARE_RING = 64  # shares kept per peer between two looks of the control path (newest kept)
 WAKE = b"dcmg/wake"  # attachment of the local sample that wakes a blocked wait (_wake)
 LOG_MAX = 200  # commands per ControllerLog at most (~12 kB with their shares and stale lists)

@@ -164,7 +164,13 @@ class Supervisor:
             try:
                 c.proc.wait(max(0.0, t_end - time.monotonic()))
             except subprocess.TimeoutExpired:
-                log(ROLE, f"{c.name} (pid {c.pid}) did not stop in {grace} s: SIGKILL")
+                log(ROLE, f"{c.name} (pid {c.pid}) did not stop in {grace} s: its thread stacks "
+                          "(SIGUSR1, in its log), then SIGKILL")
+                try:  # every service registers faulthandler on SIGUSR1 (services/runtime.py)
+                    os.kill(c.pid, signal.SIGUSR1)
+                    c.proc.wait(0.5)
+                except (ProcessLookupError, PermissionError, subprocess.TimeoutExpired):
+                    pass
                 c.kill()
                 c.proc.wait(5)
         for c in kids:

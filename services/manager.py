@@ -830,21 +830,30 @@ class Manager(Service):
                 since[l] = self.link_since.get(l, activation) if old and p.j in old.get(i, ()) else activation
         self.link_since = since
 
-    def _lead(self, st, absent):
+    def _lead(self, st, absent, d: dict | None = None):
         """The reference lead of a re-design (dcmg_model.equilibrium.reference_lead; docs/
         theory.md "Reference lead"): from the line currents of the latest telemetry to the
-        new equilibrium at rate 1/lead_tau; None when off or nothing measured yet."""
-        if not self.lead_tau > 0 or self.Il_last is None:
+        new equilibrium (that of design `d`, or computed for `st`) at rate 1/lead_tau; None
+        when off or nothing measured yet."""
+        I_now = self.Il_last
+        if not self.lead_tau > 0 or I_now is None:
             return None
-        from dcmg_model.equilibrium import operating_point, reference_lead
+        from dcmg_model.equilibrium import OperatingPoint, operating_point, reference_lead
         from dcmg_model.schema import GridError
 
         try:
-            op = operating_point(self.grid, st.loads, st.closed, ~st.gone)
+            if d is not None:  # the design's equilibrium: no second solve in the publish path
+                eq = d["equilibrium"]
+                op = OperatingPoint(V_r=np.asarray(eq["V_r"], float), I_s=float(eq["I_s"]),
+                                    I_t=np.asarray(eq["I_t"], float), I_line=np.asarray(eq["I_line"], float),
+                                    u_s=np.asarray(eq["u_s"], float), residual=0.0, sharing_spread=0.0,
+                                    cost=0.0, active=~st.gone, closed=st.closed.copy(), loads=st.loads.copy())
+            else:
+                op = operating_point(self.grid, st.loads, st.closed, ~st.gone)
             run = ~st.tripped
             run[list(absent)] = False  # no controller: no lead to follow
-            return reference_lead(self.grid, op, self.Il_last, self.lead_tau, running=run)
-        except GridError as e:
+            return reference_lead(self.grid, op, I_now, self.lead_tau, running=run)
+        except (GridError, KeyError, ValueError) as e:
             log(self.name, f"no reference lead: {e}")
             return None
 
@@ -1243,12 +1252,12 @@ class Manager(Service):
                                                    self.redesigner.u_hold if self.redesigner else None)}
         absent = ctx["absent"]
         cert = bool((new.get("certificate") or {}).get("valid"))
+        lead = self._lead(ctx["st"], absent, new)  # before the activation tick is chosen (margin)
         with self.lock:
             self.epoch += 1
             a = self.tick + self.margin
             self.design = new
             old = {i: {p.j for p in c.peers} for i, c in self.configs.items()}
-            lead = self._lead(ctx["st"], absent)
             self.configs = self._configs(new, self.epoch, a, reason, absent=absent, lead=lead)
             self._note_links(a, old)
             dgs = sorted(self.live) if self.live else list(range(self.N))

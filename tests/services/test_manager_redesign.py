@@ -251,6 +251,9 @@ def test_reference_lead_in_the_configs(paper):
     lead = m._lead(st, absent={2})
     want = reference_lead(sc.grid, operating_point(sc.grid, st.loads, st.closed, ~st.gone), I_now, m.lead_tau)
     assert np.allclose(lead.V, want.V) and lead.I[2] == 0.0 and np.allclose(lead.I[[0, 1, 3]], want.I[[0, 1, 3]])
+    d_st = m.redesigner(sc.grid, st, d0)  # its equilibrium is that of st: the same lead, no solve
+    lead_d = m._lead(st, {2}, d_st)
+    assert np.allclose(lead_d.V, lead.V, atol=1e-9) and np.allclose(lead_d.I, lead.I, atol=1e-9)
     cfg = m._configs(d0, 2, 100, "test", lead=lead)
     assert [c.lead_V for c in cfg.values()] == pytest.approx(lead.V.tolist())
     assert all(c.lead_tau == m.lead_tau == 0.2 for c in cfg.values())

@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 
 from services import protocol as P
+from services.manager import LOST_AFTER_S
 from services.zsession import client_config, open_session
 
 from .conftest import launcher, launcher_log, leftover, wait_for
@@ -136,8 +137,11 @@ def test_c_reconfiguration_changes_subscriptions(tmp_path, design_file):
                      30, "controller 0 receiving shares of DG 1")
             assert w.get("controller/0").text == "1"
             # report the link 0 <- 1 as lost, as controller 0 would after k stale ticks
-            # (twice: the manager confirms a lost link on a second consecutive report)
-            for _ in range(2):
+            # (twice, LOST_AFTER_S apart: two reports at one tick that far apart, the ticks not
+            # advancing, confirm it; services/manager.py on_status)
+            for n in range(2):
+                if n:
+                    time.sleep(LOST_AFTER_S + 0.05)
                 s.put(P.Keys("paper").status("controller", 0),
                       P.encode(P.Status(V, "controller", 0, 10**6, 1, {}, [1], {}, "injected")))
             m = wait_for(lambda: (m := w.get("controller/0")) and m.text == "" and m.epoch >= 2 and m,
