@@ -44,6 +44,9 @@ class Child:
         self.proc = subprocess.Popen(argv, stdout=self._log, stderr=subprocess.STDOUT, env=env,
                                      preexec_fn=set_pdeathsig, start_new_session=True)
         self.stopped_by_us = False
+        # a dcmg service (python -m services.<name>) dumps its thread stacks on SIGUSR1
+        # (services/runtime.py); any other child would be killed by it
+        self.dumps_stacks = any(a.startswith("services.") for a in argv)
 
     @property
     def pid(self) -> int:
@@ -164,13 +167,14 @@ class Supervisor:
             try:
                 c.proc.wait(max(0.0, t_end - time.monotonic()))
             except subprocess.TimeoutExpired:
-                log(ROLE, f"{c.name} (pid {c.pid}) did not stop in {grace} s: its thread stacks "
-                          "(SIGUSR1, in its log), then SIGKILL")
-                try:  # every service registers faulthandler on SIGUSR1 (services/runtime.py)
-                    os.kill(c.pid, signal.SIGUSR1)
-                    c.proc.wait(0.5)
-                except (ProcessLookupError, PermissionError, subprocess.TimeoutExpired):
-                    pass
+                log(ROLE, f"{c.name} (pid {c.pid}) did not stop in {grace} s: SIGKILL"
+                          + (" (its thread stacks first: SIGUSR1, in its log)" if c.dumps_stacks else ""))
+                if c.dumps_stacks:
+                    try:
+                        os.kill(c.pid, signal.SIGUSR1)
+                        c.proc.wait(0.5)
+                    except (ProcessLookupError, PermissionError, subprocess.TimeoutExpired):
+                        pass
                 c.kill()
                 c.proc.wait(5)
         for c in kids:

@@ -89,3 +89,17 @@ def test_no_orphans_when_launcher_killed(tmp_path):
                 os.kill(x, signal.SIGKILL)
         if p.poll() is None:
             p.kill()
+
+
+def test_stuck_service_dumps_its_stacks_before_sigkill(tmp_path):
+    """A dcmg service that does not stop in the grace period gets SIGUSR1 first (its
+    faulthandler writes every thread's stack to its log), then SIGKILL."""
+    sup = Supervisor(tmp_path / "logs", env=ENV)
+    code = ("import faulthandler, signal, sys, time; faulthandler.register(signal.SIGUSR1, all_threads=True); "
+            "signal.signal(signal.SIGTERM, signal.SIG_IGN); print('armed', flush=True); time.sleep(60)")
+    c = sup.spawn("stuck", [sys.executable, "-c", code, "services.stuck"])
+    assert c.dumps_stacks
+    wait_for(lambda: "armed" in c.log_path.read_text(), 10, "the child to ignore SIGTERM")
+    sup.stop_all(grace=0.5)
+    assert c.poll() == -signal.SIGKILL
+    assert "Thread" in c.log_path.read_text() or "Current thread" in c.log_path.read_text()
