@@ -345,3 +345,22 @@ def test_ramped_load_in_a_zoh_run(paper):
     assert dev[0.02] < 0.5 * dev[0.0], dev
     # the same equilibrium at the end (up to what the slow sharing mode has left after 0.3 s)
     assert np.allclose(soft.x[-1], step.x[-1], atol=2e-3)
+
+
+def test_dg_leave_refused_offline_with_a_clear_error(paper):
+    from dcmg_model.schema import DGLeaveEvent, validate_scenario
+
+    g = paper.grid
+    sc = Scenario(name="leave", grid=g, duration=1.0, events=[DGLeaveEvent(t=0.5, dg="DG4")])
+    validate_scenario(sc)
+    with pytest.raises(GridError, match="dg_leave at t = 0.5 .DG4. needs the plant"):
+        simulate(sc, HierarchicalLaw(g, FIXTURE_K0, fixture_k(g)))
+    for f, v in (("I_open", 0.0), ("timeout", float("nan"))):
+        bad = Scenario(name="leave", grid=g, duration=1.0, events=[DGLeaveEvent(t=0.5, dg="DG4", **{f: v})])
+        with pytest.raises(GridError, match=f"{f} = "):
+            validate_scenario(bad)
+    st = PlantState.initial(paper)
+    assert "leaving" in apply_event(g, st, DGLeaveEvent(t=0.5, dg="DG4"))
+    assert st.leaving[3] and st.gone[3] and not st.tripped[3]
+    apply_event(g, st, DGTripEvent(t=0.6, dg="DG4"))  # the breaker opens: no longer leaving
+    assert st.tripped[3] and not st.leaving[3] and st.gone[3]
