@@ -128,7 +128,7 @@ def _check_connected(grid: Grid, closed: np.ndarray) -> None:
 
 def operating_point(grid: Grid, loads: Loads | None = None, closed=None, active=None,
                     alpha_V: float | None = None, alpha_I: float | None = None,
-                    V_bar: np.ndarray | float | None = None,
+                    V_bar: np.ndarray | float | None = None, held=None,
                     _search_scale: bool = True) -> OperatingPoint:
     """(V_r, I_s) of the theorem, with I_tE, line currents and u_S (see module doc).
 
@@ -137,19 +137,38 @@ def operating_point(grid: Grid, loads: Loads | None = None, closed=None, active=
     shares current (default all; a tripped DG has I_t = 0).
     alpha_V [1/V^2], alpha_I [kW/A]: cost weights; defaults 1/V_ref^2 and
     1e-3/I_s_max, so that voltage regulation dominates and I_s breaks ties.
+    held: {DG index: u [V]} DGs whose converter runs on a fixed command u (their
+    controller is gone and the plant holds its last command): at equilibrium
+    I_t = (u - V)/R_t (dI_t/dt = 0 in the DG's filter equation), a Thevenin source that
+    enters the balance as its Norton equivalent (conductance 1/R_t, current u/R_t); they
+    are out of the sharing, and the point is chosen for the others.  Their I_t and u_s in
+    the result are that current and u.
     """
     a = arrays(grid)
     N = grid.N
     loads = Loads.nominal(grid) if loads is None else loads
     closed = np.ones(grid.L, bool) if closed is None else np.asarray(closed, bool)
     active = np.ones(N, bool) if active is None else np.asarray(active, bool)
-    if not active.any():
-        raise GridError(f"grid {grid.name!r}: no active DG left to supply the load")
     for f in ("Y", "I", "P"):
         v = getattr(loads, f)
         if np.any(v < 0) or not np.all(np.isfinite(v)):
             k = int(np.argmax((v < 0) | ~np.isfinite(v)))
             raise GridError(f"load.{f} of {grid.dgs[k].name!r} = {float(v[k])!r} must be finite and non-negative")
+    held = {} if not held else {int(j): float(u) for j, u in dict(held).items()}
+    loads_in = loads
+    if held:
+        g, inj = np.zeros(N), np.zeros(N)
+        for j, u in held.items():
+            if not 0 <= j < N:
+                raise GridError(f"held DG index {j} out of range 0..{N - 1}")
+            if not (math.isfinite(u) and 0 <= u <= a.V_dc[j]):
+                raise GridError(f"held command of {grid.dgs[j].name!r}: u = {u!r} V must be in [0, V_dc = {a.V_dc[j]}]")
+            g[j], inj[j] = 1.0 / a.R_t[j], u / a.R_t[j]  # Norton equivalent of (u, R_t)
+        active = active.copy()
+        active[list(held)] = False
+        loads = Loads(loads.Y + g, loads.I - inj, loads.P.copy())  # the balance below sees it as a load
+    if not active.any():
+        raise GridError(f"grid {grid.name!r}: no active DG left to supply the load")
     _check_connected(grid, closed)
     Lap = laplacian(grid, closed)
     w = a.P_n * active  # sharing weights
@@ -240,12 +259,14 @@ def operating_point(grid: Grid, loads: Loads | None = None, closed=None, active=
     scale = max(1e-12, float(np.max(np.abs(I_t))), float(np.max(np.abs(loads.current(V)))))
     B = a.B
     I_line = (closed / a.R) * (B.T @ V)  # Eq:EqLineCompact
-    u_s = V + a.R_t * I_t  # Eq:Rm:SteadyStateControl
+    for j, u in held.items():
+        I_t[j] = (u - V[j]) / a.R_t[j]  # the held source's current (in the balance as Norton)
+    u_s = V + a.R_t * I_t  # Eq:Rm:SteadyStateControl (= u for a held DG)
     share = I_t[active] / a.P_n[active]
     spread = float(np.max(np.abs(share - share.mean())) / share.mean()) if share.mean() > 0 else 0.0
     return OperatingPoint(V_r=V, I_s=float(Is), I_t=I_t, I_line=I_line, u_s=u_s,
                           residual=float(np.max(np.abs(bal)) / scale), sharing_spread=spread,
-                          cost=cost_of((V, Is)), active=active, closed=closed, loads=loads)
+                          cost=cost_of((V, Is)), active=active, closed=closed, loads=loads_in)
 
 
 def _max_load_scale(grid, loads, closed, active, alpha_V, alpha_I, V_bar, it=40) -> float | None:

@@ -50,11 +50,14 @@ class LinkFault(msgspec.Struct, tag="link", tag_field="type", forbid_unknown_fie
 
 
 class ProcessFault(msgspec.Struct, tag="process", tag_field="type", forbid_unknown_fields=True):
-    """Kill a process at plant time t (SIGKILL: a crash) and restart it (restart = true)."""
+    """Kill a process at plant time t (SIGKILL: a crash) and restart it (restart = true):
+    at once, or at plant time `restart_at` (the process is away until then; e.g. a DG's
+    controller that comes online while the system runs)."""
 
     t: float  # [s]
     process: str  # "controller/<i>" or "manager"
     restart: bool = True
+    restart_at: float | None = None  # [s] plant time of the restart (None: at once)
 
 
 class DeferredEvent(msgspec.Struct, forbid_unknown_fields=True):
@@ -145,6 +148,9 @@ def check_drill(d: Drill, where: str = "drill") -> None:
                 raise ValueError(f"{where}: fault {f.kind} until = {f.until} < t = {f.t}")
         elif not (f.process == "manager" or f.process.startswith("controller/")):
             raise ValueError(f"{where}: process = {f.process!r}: expected 'manager' or 'controller/<i>'")
+        elif f.restart_at is not None and not (f.restart and f.t < f.restart_at < d.duration):
+            raise ValueError(f"{where}: {f.process} restart_at = {f.restart_at}: needs restart = true "
+                             f"and t = {f.t} < restart_at < duration = {d.duration}")
 
 
 def timeline(d: Drill) -> list[tuple[float, str]]:
@@ -159,7 +165,11 @@ def timeline(d: Drill) -> list[tuple[float, str]]:
             if f.until is not None:
                 out.append((f.until, f"end of {lab}"))
         else:
-            out.append((f.t, f"kill {f.process}" + (" + restart" if f.restart else "")))
+            if f.restart_at is not None:
+                out.append((f.t, f"kill {f.process}"))
+                out.append((f.restart_at, f"start {f.process}"))
+            else:
+                out.append((f.t, f"kill {f.process}" + (" + restart" if f.restart else "")))
     for e in d.events:
         out.append((e.t, _event_label(e)))
     return sorted(out, key=lambda x: x[0])
@@ -199,6 +209,7 @@ class Injector:
         self.log: list[dict] = []
         self.deferred = list(drill.deferred)
         self.back: dict[str, int] = {}  # restarted process -> plant tick it was alive again
+        self.later: list = []  # (plant tick, ProcessFault, log entry): restarts at restart_at
 
     def started(self, s, sup, keys):
         self.keys = keys
@@ -245,21 +256,33 @@ class Injector:
                 self.log.append({"what": _event_label(de.event), "event_t": at * self.d.period, "tick": tick,
                                  "after": de.after})
                 log(ROLE, f"tick {tick}: {_event_label(de.event)} sent for tick {at}")
+        for item in [x for x in self.later if tick >= x[0]]:
+            self.later.remove(item)
+            _, f, ent = item
+            self._restart(sup, f, ent, time.monotonic())
+            ent["restart_tick"] = tick
+            log(ROLE, f"tick {tick}: started {f.process} again")
         while self.procs and tick >= int(round(self.procs[0].t / self.d.period)):
             f = self.procs.pop(0)
             t0 = time.monotonic()
             sup.kill(f.process)
             ent = {"what": f"killed {f.process}", "tick": tick, "wall_s": 0.0}
             log(ROLE, f"tick {tick}: killed {f.process}")
-            if f.restart:
-                extra = ["--resume"] if f.process == "manager" else []
-                ent["_t"] = t0
-                with self.lock:
-                    self.waiting[f.process] = ent
-                sup.restart(f.process, extra)
-                ent["restarted"] = True
+            if f.restart and f.restart_at is not None:
+                self.later.append((int(round(f.restart_at / self.d.period)), f, ent))
+                ent["restart_at"] = f.restart_at
+            elif f.restart:
+                self._restart(sup, f, ent, t0)
             ent["wall_s"] = time.monotonic() - t0
             self.log.append(ent)
+
+    def _restart(self, sup, f, ent, t0):
+        extra = ["--resume"] if f.process == "manager" else []
+        ent["_t"] = t0
+        with self.lock:
+            self.waiting[f.process] = ent
+        sup.restart(f.process, extra)
+        ent["restarted"] = True
 
 
 def scenario_for(d: Drill, out: Path):
@@ -430,6 +453,12 @@ def analyse(d: Drill, sc, run_dir: Path, injector_log=()) -> dict:
         if win.any():
             ent["band_after"] = float(devmax[win].max())
             act = ~gone[win][-1]
+            # the sharing is among the DGs under control: not those whose controller is gone
+            # (the manager's `absent` of the epoch in force; the plant holds their command)
+            k_end = int(ticks[win][-1])
+            in_force = [r for r in recs if r.get("activation_tick") is not None and r["activation_tick"] <= k_end]
+            if in_force:
+                act[[j for j in in_force[-1].get("absent", []) if 0 <= j < N]] = False
             sh = share[win][-max(1, int(0.1 * win.sum())):].mean(axis=0)[act]
             ent["sharing_spread"] = float(np.max(np.abs(sh - sh.mean())) / sh.mean()) if sh.mean() > 0 else 0.0
         else:
@@ -448,8 +477,9 @@ def analyse(d: Drill, sc, run_dir: Path, injector_log=()) -> dict:
         empty = [f["t"] for f in rep["faults"] if f["band_after"] is None]
         worst = max(vals) if vals else None
         rep["criteria"].append(_crit(f"band {c.after_s:g} s after each fault is handled", worst, c.band_after,
-                                     worst is not None and worst <= c.band_after,
-                                     f"no window after the faults at {empty}" if empty else ""))
+                                     worst is not None and worst <= c.band_after and not empty,
+                                     f"no window after the faults at {empty} (the next one came "
+                                     f"before {c.after_s:g} s after it was handled)" if empty else ""))
     if c.settling_s is not None:
         vals = [f.get("settling_s") for f in rep["faults"]]
         worst = None if any(v is None for v in vals) else max(vals, default=0.0)
@@ -460,8 +490,11 @@ def analyse(d: Drill, sc, run_dir: Path, injector_log=()) -> dict:
         if not vals:  # no re-design: judge the end of the run
             vals = [f["sharing_spread"] for f in rep["faults"][-1:] if f["sharing_spread"] is not None]
         worst = max(vals) if vals else None
+        unjudged = [f["t"] for f in rep["faults"] if f["redesigns"] and f["sharing_spread"] is None]
         rep["criteria"].append(_crit("sharing spread after re-design", worst, c.sharing_after,
-                                     worst is not None and worst <= c.sharing_after))
+                                     worst is not None and worst <= c.sharing_after and not unjudged,
+                                     f"not judged after the re-designs of the faults at {unjudged} "
+                                     "(no window)" if unjudged else ""))
     # detection: link faults that cut a designed link -> first stale report naming it
     def links_at(k):  # the links of the configs in force at tick k (listener i -> {j})
         out = {}

@@ -150,7 +150,17 @@ def law_of(grid, d: dict):
     return HierarchicalLaw(grid, K0, k, V_r, u_s, I_t)
 
 
-def redesign(grid, plant_state, last_design: dict, lost_links=(), absent=()) -> dict:
+def held_commands(st, absent, u_hold) -> dict:
+    """{DG: held command [V]} of the DGs whose controller is gone (absent, not tripped):
+    the plant holds their last command (zero-order hold), so the operating point of the
+    others is chosen with each of them as the source (u, R_t) it is
+    (dcmg_model.equilibrium.operating_point, held=).  Empty when no command is known."""
+    if u_hold is None or len(u_hold) != len(st.tripped):
+        return {}
+    return {int(j): float(u_hold[j]) for j in absent if not st.gone[j] and math.isfinite(u_hold[j])}
+
+
+def redesign(grid, plant_state, last_design: dict, lost_links=(), absent=(), u_hold=None) -> dict:
     """The re-design without codesign (fixture gains, or no certificate to keep): the
     operating point of the present plant state with the gains of `last_design`, the lost
     links and those of absent DGs removed (k_ij = 0) and the design marked not
@@ -165,7 +175,8 @@ def redesign(grid, plant_state, last_design: dict, lost_links=(), absent=()) -> 
     for j in absent:
         k[:, j] = 0.0
         k[j, :] = 0.0
-    op = operating_point(grid, plant_state.loads, plant_state.closed, ~plant_state.gone)
+    op = operating_point(grid, plant_state.loads, plant_state.closed, ~plant_state.gone,
+                         held=held_commands(plant_state, absent, u_hold))
     d = copy.deepcopy(last_design)  # gains, indices and certificate of the last design
     d["equilibrium"] = _equilibrium(op)
     d["global"]["k"] = k.tolist()
@@ -235,6 +246,7 @@ def actual_check(grid, st, d: dict, held=(), u_hold=None) -> dict:
         keep = ~fz
         ev = np.linalg.eigvals(cl.jac(0.0, x)[np.ix_(keep, keep)])
         on = ~st.gone
+        on[held] = False  # the sharing is among the DGs under control
         sh = x[N:2 * N][on] / a.P_n[on]
         return {"max_real_eig": float(ev.real.max()), "held": held,
                 "V_min": float(x[:N].min()), "V_max": float(x[:N].max()),
@@ -467,7 +479,7 @@ class Redesigner:
                 "tripped": [int(j) for j in np.nonzero(st.tripped)[0]],
                 "open_lines": [grid.lines[l].name for l in np.nonzero(~st.closed)[0]]}
         if not self.enabled:
-            d = redesign(grid, st, last, lost_links=lost_links, absent=absent)
+            d = redesign(grid, st, last, lost_links=lost_links, absent=absent, u_hold=self.u_hold)
             info.update(method="links removed by the manager" if (lost_links or absent) else "gains kept",
                         certified=self.certified(d), covers=(d.get("certificate") or {}).get("status", ""))
         else:
@@ -479,7 +491,8 @@ class Redesigner:
             d = copy.deepcopy(g)
             from dcmg_model.equilibrium import operating_point
 
-            d["equilibrium"] = _equilibrium(operating_point(grid, st.loads, st.closed, ~st.gone))
+            d["equilibrium"] = _equilibrium(operating_point(grid, st.loads, st.closed, ~st.gone,
+                                                            held=held_commands(st, absent, self.u_hold)))
             cov = ["local gains K0 kept, global stage re-run" if g is not self.design0 else "the starting design"]
             cov.append(f"links forbidden: edges {[list(e) for e in edges]}" if edges else "no link lost")
             if gone:
@@ -849,7 +862,8 @@ class Manager(Service):
                                     u_s=np.asarray(eq["u_s"], float), residual=0.0, sharing_spread=0.0,
                                     cost=0.0, active=~st.gone, closed=st.closed.copy(), loads=st.loads.copy())
             else:
-                op = operating_point(self.grid, st.loads, st.closed, ~st.gone)
+                op = operating_point(self.grid, st.loads, st.closed, ~st.gone,
+                                     held=held_commands(st, absent, self.u_last))
             run = ~st.tripped
             run[list(absent)] = False  # no controller: no lead to follow
             return reference_lead(self.grid, op, I_now, self.lead_tau, running=run)
@@ -1201,7 +1215,8 @@ class Manager(Service):
                     key = rd.key_locked(st, lost, absent)
                     if rd.gains(key, solve=False) is None and key not in rd._failed:
                         self._publish({**ctx, "answers": {trig: t_trig}}, "reaction", lambda: _uncertified(
-                            redesign(self.grid, st, last, lost_links=lost, absent=absent)),
+                            redesign(self.grid, st, last, lost_links=lost, absent=absent,
+                                     u_hold=self.redesigner.u_hold if self.redesigner else self.u_last)),
                             {"method": "immediate reaction: links removed by the manager, not re-certified "
                                        "(the certified re-design follows)",
                              "covers": "nothing (not re-certified)"})

@@ -190,3 +190,28 @@ def test_reference_lead_converter_currents_by_kcl():
         reference_lead(g, after, before.I_line, 0.0)
     with pytest.raises(GridError, match="I_line_now"):
         reference_lead(g, after, before.I_line[:2], 0.2)
+
+
+def test_held_dg_operating_point_kcl_and_sharing():
+    """A DG on a held command (its controller gone) is a Thevenin source (u, R_t): the
+    operating point of the others balances every node with its current (u - V)/R_t and
+    shares the rest exactly among them; bad input names the field."""
+    g = scenarios.paper_grid()
+    a = arrays(g)
+    loads = Loads.nominal(g)
+    full = operating_point(g, loads)
+    u = float(full.u_s[2]) - 0.3  # a command held a little below its former equilibrium
+    op = operating_point(g, loads, held={2: u})
+    assert not op.active[2] and op.active[[0, 1, 3]].all()
+    assert op.I_t[2] == pytest.approx((u - op.V_r[2]) / a.R_t[2])
+    assert op.u_s[2] == pytest.approx(u)
+    Lap = laplacian(g)
+    kcl = op.I_t - Lap @ op.V_r - loads.current(op.V_r)  # every node, the held one included
+    assert np.max(np.abs(kcl)) < 1e-9 * np.max(np.abs(op.I_t))
+    share = op.I_t[[0, 1, 3]] / a.P_n[[0, 1, 3]]
+    assert np.ptp(share) < 1e-9 * share.mean() and op.sharing_spread < 1e-9
+    assert op.I_t[2] / a.P_n[2] < share.mean()  # held below: it carries less than its share
+    with pytest.raises(GridError, match="u = 500.0 V"):
+        operating_point(g, loads, held={2: 500.0})
+    with pytest.raises(GridError, match="held DG index 7"):
+        operating_point(g, loads, held={7: 48.0})
