@@ -170,3 +170,30 @@ def test_builtin_drill(tmp_path, name):
         assert "left" in reasons and "joined" in reasons, reasons
     failed = [c for c in rep["criteria"] if not c["pass"]]
     assert not failed, json.dumps(failed, indent=1)
+
+
+def test_fault_without_its_window_fails_the_drill(tmp_path):
+    """Two load steps 0.3 s apart: the first has no window (+/-1 % from 1 s after it is
+    handled to the next fault), so the band-after and sharing criteria fail and say why
+    (the second is judged); every plant tick is still recorded."""
+    from services.zsession import free_port
+
+    p = tmp_path / "close.toml"
+    p.write_text('name = "close-steps"\nscenario = "paper"\nduration = 3.0\n'
+                 '[[events]]\nkind = "load"\nt = 0.4\ndg = "DG2"\npart = "I"\nscale = 0.5\n'
+                 '[[events]]\nkind = "load"\nt = 0.7\ndg = "DG3"\npart = "I"\nscale = 0.5\n'
+                 '[criteria]\nband_after = 0.01\nafter_s = 1.0\nsharing_after = 0.02\n')
+    d = D.load_drill(str(p))
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    try:
+        rep = D.run_drill(d, tmp_path / "out", listen=ep, wall_timeout=120)
+    finally:
+        kill_leftovers(ep)
+    band = next(c for c in rep["criteria"] if c["name"].startswith("band 1 s after"))
+    share = next(c for c in rep["criteria"] if c["name"].startswith("sharing spread"))
+    assert not band["pass"] and "no window after the faults at [0.4]" in band["note"], band
+    assert not share["pass"] and "[0.4]" in share["note"], share
+    assert not rep["passed"]
+    assert rep["ticks"]["telemetry"] == rep["ticks"]["trace_rows"] == 3001
+    judged = [f for f in rep["faults"] if f["t"] == 0.7]
+    assert judged and judged[0]["band_after"] is not None and judged[0]["band_after"] < 0.01  # the second: judged
