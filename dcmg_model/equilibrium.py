@@ -296,7 +296,7 @@ class ReferenceLead:
 
     V: np.ndarray  # [V]
     I: np.ndarray  # [A]
-    u: np.ndarray  # [V] = V + R_t I (u_s = V_r + R_t I_t_ref, Eq:Rm:SteadyStateControl)
+    u: np.ndarray  # [V] = V + (R_t - L_t/tau) I: the converter voltage along the lead (DG filter equation)
     tau: float  # [s]
     residual: float  # [V] max |B^T V - (R - L/tau) dI|: the part node voltages cannot drive (loop currents)
 
@@ -313,7 +313,9 @@ def reference_lead(grid: Grid, op: OperatingPoint, I_line_now, tau: float, runni
     by node voltages and is left: `residual`).  The converter currents follow by KCL at
     each PCC (C_t dV/dt = I_t - I_load(V) - (B I_l)), linearised at V_r:
     I_lead = B dI + (Y - P/V_r^2) V_lead - C_t V_lead / tau, for the DGs in `running`
-    (converter on; default: op.active), 0 for the others."""
+    (converter on; default: op.active), 0 for the others; and the converter voltage from
+    the DG's filter equation L_t dI_t/dt = u - V - R_t I_t along the lead:
+    u_lead = V_lead + (R_t - L_t/tau) I_lead."""
     if not (tau > 0 and math.isfinite(tau)):
         raise GridError(f"reference_lead: tau = {tau!r} s must be positive")
     a = arrays(grid)
@@ -330,4 +332,5 @@ def reference_lead(grid: Grid, op: OperatingPoint, I_line_now, tau: float, runni
     g = loads.Y - loads.P / op.V_r ** 2  # d I_load / dV at V_r (ZIP)
     run = np.asarray(op.active if running is None else running, bool)
     I_lead = np.where(run, B @ dI + g * V_lead - a.C_t * V_lead / tau, 0.0)
-    return ReferenceLead(V=V_lead, I=I_lead, u=V_lead + a.R_t * I_lead, tau=float(tau), residual=resid)
+    return ReferenceLead(V=V_lead, I=I_lead, u=V_lead + (a.R_t - a.L_t / tau) * I_lead, tau=float(tau),
+                         residual=resid)

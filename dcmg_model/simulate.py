@@ -193,11 +193,13 @@ class ZOHPlant:
 RAMP_STEP = 1e-3  # [s] staircase step of a ramped load event in a continuous simulation
 
 
-def _event_groups(scenario: Scenario, step: float | None = None):
+def _event_groups(scenario: Scenario, step: float | None = None, expand: bool = True):
     """[(t, [events at t])] of the events after t = 0, in time order; ramped load
     events expanded into their staircase (model.expand_ramps) with `step` [s]
-    (default RAMP_STEP)."""
-    evs = expand_ramps(scenario, RAMP_STEP if step is None else step)
+    (default RAMP_STEP), or left as they are (expand = False: the plant service expands
+    each ramp when it starts, from the loads then in force, live events included)."""
+    evs = (expand_ramps(scenario, RAMP_STEP if step is None else step) if expand
+           else sorted([e for e in scenario.events if e.t > 0], key=lambda e: e.t))
     groups: list[tuple[float, list]] = []
     for e in evs:
         if groups and abs(groups[-1][0] - e.t) <= 1e-12:

@@ -638,8 +638,9 @@ class Controller(Service):
             u_old += math.exp(-(m.tick - pl[0]) * pl[1]) * pl[3]
         u_new = law.u_local(i, m.V, m.I_t, self.ctrl.v, shares)
         k_v = law.u_local(i, m.V, m.I_t, self.ctrl.v + 1.0, shares) - u_new
-        if self._lead is not None:
-            u_new += self._lead_f(m.tick) * self._lead[3]  # the new law with its lead in force
+        f = self._lead_f(m.tick)  # (may end a lead that has decayed: read it first)
+        if f:
+            u_new += f * self._lead[3]  # the new law with its lead in force
         if abs(k_v) > 1e-12 and math.isfinite(u_old) and math.isfinite(u_new):
             if self.transfer == "feedforward" and self.transfer_ticks > 0:
                 u_new0 = u_new - k_v * self.ctrl.v  # the new law at v_i = 0 (u is affine in v_i)

@@ -150,14 +150,20 @@ def law_of(grid, d: dict):
     return HierarchicalLaw(grid, K0, k, V_r, u_s, I_t)
 
 
-def held_commands(st, absent, u_hold) -> dict:
+def held_commands(st, absent, u_hold, grid=None) -> dict:
     """{DG: held command [V]} of the DGs whose controller is gone (absent, not tripped):
     the plant holds their last command (zero-order hold), so the operating point of the
     others is chosen with each of them as the source (u, R_t) it is
     (dcmg_model.equilibrium.operating_point, held=).  Empty when no command is known."""
     if u_hold is None or len(u_hold) != len(st.tripped):
         return {}
-    return {int(j): float(u_hold[j]) for j in absent if not st.gone[j] and math.isfinite(u_hold[j])}
+    from dcmg_model.network import arrays as grid_arrays
+
+    # a leaving DG whose controller is gone is a held source too, until its breaker opens;
+    # the command as the plant applies it: clipped to [0, V_dc] (V_t = clip(u, 0, V_dc))
+    V_dc = grid_arrays(grid).V_dc if grid is not None else np.full(len(st.tripped), np.inf)
+    return {int(j): float(min(max(u_hold[j], 0.0), V_dc[j])) for j in absent
+            if not st.tripped[j] and math.isfinite(u_hold[j])}
 
 
 def redesign(grid, plant_state, last_design: dict, lost_links=(), absent=(), u_hold=None) -> dict:
@@ -172,20 +178,22 @@ def redesign(grid, plant_state, last_design: dict, lost_links=(), absent=(), u_h
     k = k.copy()
     for i, j in lost_links:
         k[i, j] = 0.0
-    for j in absent:
+    gone = set(int(j) for j in absent) | {int(j) for j in np.nonzero(plant_state.leaving)[0]}
+    for j in gone:  # absent controllers and leaving DGs leave the consensus
         k[:, j] = 0.0
         k[j, :] = 0.0
     op = operating_point(grid, plant_state.loads, plant_state.closed, ~plant_state.gone,
-                         held=held_commands(plant_state, absent, u_hold))
+                         held=held_commands(plant_state, absent, u_hold, grid))
     d = copy.deepcopy(last_design)  # gains, indices and certificate of the last design
     d["equilibrium"] = _equilibrium(op)
     d["global"]["k"] = k.tolist()
     d["global"]["links"] = _links(k)
-    if lost_links or absent:  # the gains changed: the old certificate no longer covers them
+    if lost_links or gone:  # the gains changed: the old certificate no longer covers them
         c = d.setdefault("certificate", {})
         c["valid"] = False
         c["status"] = (str(c.get("status", "")) + "; links removed by the manager "
-                       f"(lost {sorted(map(list, lost_links))}, absent {sorted(absent)}), not re-certified")
+                       f"(lost {sorted(map(list, lost_links))}, absent or leaving {sorted(gone)}), "
+                       "not re-certified")
     return d
 
 
@@ -492,7 +500,7 @@ class Redesigner:
             from dcmg_model.equilibrium import operating_point
 
             d["equilibrium"] = _equilibrium(operating_point(grid, st.loads, st.closed, ~st.gone,
-                                                            held=held_commands(st, absent, self.u_hold)))
+                                                            held=held_commands(st, absent, self.u_hold, grid)))
             cov = ["local gains K0 kept, global stage re-run" if g is not self.design0 else "the starting design"]
             cov.append(f"links forbidden: edges {[list(e) for e in edges]}" if edges else "no link lost")
             if gone:
@@ -863,7 +871,7 @@ class Manager(Service):
                                     cost=0.0, active=~st.gone, closed=st.closed.copy(), loads=st.loads.copy())
             else:
                 op = operating_point(self.grid, st.loads, st.closed, ~st.gone,
-                                     held=held_commands(st, absent, self.u_last))
+                                     held=held_commands(st, absent, self.u_last, self.grid))
             run = ~st.tripped
             run[list(absent)] = False  # no controller: no lead to follow
             return reference_lead(self.grid, op, I_now, self.lead_tau, running=run)

@@ -279,7 +279,9 @@ class Plant(Service):
         self.state = PlantState.initial(self.scenario)
         # timeline: events at the first sample at or after their time (as offline)
         self.timeline: dict[int, list] = {}
-        for t, evs in _event_groups(self.scenario, h):  # ramped load events as staircases of h
+        # ramped load events are expanded when they start (_apply_events), from the loads then
+        # in force: the same staircase as offline (expand_ramps), live events included
+        for t, evs in _event_groups(self.scenario, h, expand=False):
             if t > self.T + 1e-12:
                 continue  # beyond a shortened run
             k = min(self.n_steps, int(math.ceil(t / h - 1e-9)))

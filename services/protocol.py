@@ -41,7 +41,7 @@ import msgspec
 
 from dcmg_model.schema import DGLeaveEvent, DGTripEvent, LineEvent, LoadEvent
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: Config.lead_*, Telemetry.leaving, EventMsg dg_leave (2026-12-14)
 ROOT = "dcmg"
 
 

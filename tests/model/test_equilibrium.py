@@ -151,7 +151,13 @@ def test_reference_lead_drives_the_lines_at_rate_one_over_tau():
         dI = before.I_line - after.I_line
         assert np.max(np.abs(dI)) > 0.1  # the lead has something to do
         assert abs(lead.V.mean()) < 1e-9 * max(1.0, np.abs(lead.V).max())  # minimum norm: zero mean
-        assert np.allclose(lead.u, lead.V + a.R_t * lead.I)
+        # the converter voltage along the lead satisfies the DG filter equation
+        # L_t dI_t/dt = u - V - R_t I_t (Eq:DGEQ) with I_t(s) = I_t + I_lead e^{-s/tau}
+        for s in (0.0, 0.1):
+            e = np.exp(-s / lead.tau)
+            lhs = a.L_t * (-lead.I / lead.tau * e)
+            rhs = (after.u_s + lead.u * e) - (after.V_r + lead.V * e) - a.R_t * (after.I_t + lead.I * e)
+            assert np.allclose(lhs, rhs, atol=1e-9 * max(1.0, np.abs(lhs).max())), (g.name, s)
         tau = lead.tau
         rhs = lambda s, I: (B.T @ (after.V_r + lead.V * np.exp(-s / tau)) - a.R * I) / a.L  # noqa: E731
         sol = solve_ivp(rhs, (0, 1.0), before.I_line, rtol=1e-10, atol=1e-12, dense_output=True)

@@ -105,6 +105,12 @@ def test_reference_lead_in_the_control_law(monkeypatch):
         v += h * (48.1 - V_r - f * lV)
         assert plain.u != pytest.approx(led.u, abs=1e-6) or f < 1e-5
     assert len(runs[True]) == 400
+    # a switch to a config whose lead has already decayed (it came late): no error, a command
+    c2 = P.Config(P.SCHEMA_VERSION, 2, 0, K0, V_r, u_s, I_ref, 0.7552, [], 420, h, 3, None, "t", "t",
+                  lead_V=lV, lead_I=lI, lead_u=lu, lead_tau=0.001)
+    c.on_config(c2, None)
+    late = _run_ticks(c, range(500, 503), 48.1, 13.0)
+    assert len(late) == 3 and c.epoch == 2 and c.counters["handler_errors"] == 0
     bad = msgspec.structs.replace(_config(7), lead_tau=-1.0)
     c = Controller(scenarios.paper(), 0)
     c.defer = lambda *a: None

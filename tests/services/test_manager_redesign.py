@@ -225,6 +225,13 @@ def test_leaving_dg_is_designed_out_once_and_gets_zero_current(paper):
     assert d["equilibrium"]["I_t"][3] == 0.0 and d["equilibrium"]["u_s"][3] == d["equilibrium"]["V_r"][3]
     k = np.asarray(d["global"]["k"])
     assert not k[3].any() and not k[:, 3].any()
+    # the path without a certificate (an immediate reaction) leaves it out of the consensus too
+    from services.manager import redesign
+
+    r = redesign(sc.grid, m.plant_state, d0)
+    kr = np.asarray(r["global"]["k"])
+    assert not kr[3].any() and not kr[:, 3].any() and not r["certificate"]["valid"]
+    assert r["equilibrium"]["I_t"][3] == 0.0
     st.leaving[3] = False
     st.tripped[3] = True  # the breaker opens once the current is shed
     m.on_telemetry(_telemetry(sc, st, 400), None)

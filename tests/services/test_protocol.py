@@ -43,8 +43,12 @@ def test_wrong_kind_rejected(msg):
 
 def test_schema_version_checked():
     m = P.Share(V + 1, 1, 0, 17.0, 1)
-    with pytest.raises(P.ProtocolError, match="schema version v = 2"):
+    with pytest.raises(P.ProtocolError, match=f"schema version v = {V + 1}, expected {V}"):
         P.decode(P.encode(m), P.Share)
+    # a sample of a process of the former schema (version 1, before the lead fields)
+    old = P.Share(1, 1, 0, 17.0, 1)
+    with pytest.raises(P.ProtocolError, match="schema version v = 1"):
+        P.decode(P.encode(old), P.Share)
 
 
 @pytest.mark.parametrize("data", [b"", b"\xc1", b"garbage", P.encode(SAMPLES[0])[:-3],
