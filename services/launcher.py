@@ -223,8 +223,12 @@ def run_up(ns, hook=None) -> int:
     got_signal = []
 
     def on_signal(signum, frame):
+        # a flag only (no lock in a signal handler: the main thread may be inside
+        # stop.wait(), holding the Event's lock; Event.set() here would deadlock)
         got_signal.append(signum)
-        stop.set()
+
+    def stopping() -> bool:
+        return stop.is_set() or bool(got_signal)
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     sup = Supervisor(out / "logs")
@@ -291,7 +295,7 @@ def run_up(ns, hook=None) -> int:
                 sup.spawn("monitor", child_argv("monitor", [*common, *mesh("monitor")]))
             expected = {"recorder", "manager", "plant", *(f"controller/{i}" for i in range(N))}
             t0 = time.monotonic()
-            while not stop.is_set() and not expected <= alive:
+            while not stopping() and not expected <= alive:
                 if sup.failed():
                     raise RuntimeError("a process failed during start-up")
                 if time.monotonic() - t0 > ns.start_timeout:
@@ -303,7 +307,7 @@ def run_up(ns, hook=None) -> int:
                                        f"missing {sorted(expected - alive)}")
                 time.sleep(0.02)
             t_up = time.monotonic() - t0
-            if not stop.is_set():
+            if not stopping():
                 log(ROLE, f"all {len(expected)} processes alive after {t_up:.2f} s; starting {mode} run "
                           f"of {sc.name} ({sc.duration:g} s)")
             time.sleep(0.1)  # let the last declarations settle
@@ -312,7 +316,7 @@ def run_up(ns, hook=None) -> int:
             reported: set[str] = set()
             if hook is not None:
                 hook.started(s, sup, keys)
-            while not stop.is_set():
+            while not stopping():
                 if hook is not None:
                     hook.poll(s, sup)
                 now = time.monotonic()

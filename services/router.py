@@ -105,7 +105,7 @@ def run(config_file: str | None, listen: list[str] | None, connect: list[str] | 
         locs = locators(session)
         print(f"dcmg router: ready zid={session.info.zid()} listening on "
               f"{' '.join(locs) if locs else '(no listener)'}", file=out, flush=True)
-        while not stop.wait(0.5):
+        while not stop.wait(0.5) and not _SIGNALLED:
             pass
     finally:
         session.close()
@@ -113,9 +113,14 @@ def run(config_file: str | None, listen: list[str] | None, connect: list[str] | 
     return 0
 
 
+_SIGNALLED: list[int] = []  # SIGINT/SIGTERM received (set by the handler, polled by run)
+
+
 def _install_signals(stop: threading.Event) -> None:
     def handler(signum, frame):
-        stop.set()
+        # a flag only: Event.set() in a handler can deadlock against the main thread's own
+        # stop.wait() (the Event's lock is not reentrant); run() polls it every 0.5 s
+        _SIGNALLED.append(signum)
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, handler)

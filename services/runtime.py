@@ -231,7 +231,13 @@ class Service:
 
     def run(self) -> int:
         def on_signal(signum, frame):
-            self.stop.set()
+            # a flag only: no lock in a signal handler.  The handler runs in the main thread,
+            # which may be inside self.stop.wait() holding the Event's own (non-reentrant)
+            # lock; Event.set() here then deadlocks (seen: a controller hung at its stop, the
+            # stacks showed on_signal -> Event.set inside Event.wait).  The loop below polls it.
+            self._signalled = True
+
+        self._signalled = False
 
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
@@ -251,7 +257,7 @@ class Service:
                 # a callback of the control path by at most that
                 sys.setswitchinterval(self.switch_interval)
             nxt = time.monotonic()
-            while not self.stop.is_set():
+            while not self.stop.is_set() and not self._signalled:
                 now = time.monotonic()
                 if now >= nxt:
                     try:
@@ -261,6 +267,7 @@ class Service:
                         log(self.name, f"loop: {type(e).__name__}: {e}")
                     nxt = now + self.status_period
                 self.stop.wait(min(0.05, max(0.0, nxt - time.monotonic())))
+            self.stop.set()  # (a signal's flag: every thread sees the stop from here)
             rc = self.exit_code()
         except Exception as e:  # noqa: BLE001
             log(self.name, f"failed: {type(e).__name__}: {e}")

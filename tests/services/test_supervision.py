@@ -103,3 +103,35 @@ def test_stuck_service_dumps_its_stacks_before_sigkill(tmp_path):
     sup.stop_all(grace=0.5)
     assert c.poll() == -signal.SIGKILL
     assert "Thread" in c.log_path.read_text() or "Current thread" in c.log_path.read_text()
+
+
+def test_stop_signal_handler_takes_no_lock(monkeypatch):
+    """SIGTERM/SIGINT handlers only set a flag.  The handler runs in the main thread, which
+    may be inside stop.wait() holding the Event's own (non-reentrant) lock: an Event.set()
+    there deadlocks (seen: a controller hung at its stop; its stacks showed on_signal ->
+    Event.set inside Event.wait).  Called here while that lock is held, it must return."""
+    import threading
+
+    from services.runtime import Service
+
+    svc = Service("paper")
+    handlers = {}
+    monkeypatch.setattr(signal, "signal", lambda s, h: handlers.setdefault(s, h))
+
+    def no_session():
+        raise RuntimeError("no session in this test")
+
+    monkeypatch.setattr(svc, "open", no_session)
+    assert svc.run() == 1  # installs the handlers, then stops at open()
+    done = threading.Event()
+
+    def call():
+        with svc.stop._cond:  # what Event.wait holds in the main thread
+            handlers[signal.SIGTERM](signal.SIGTERM, None)
+        done.set()
+
+    t = threading.Thread(target=call, daemon=True)
+    t.start()
+    t.join(2.0)
+    assert done.is_set(), "the signal handler blocked on the stop Event's lock"
+    assert svc._signalled
