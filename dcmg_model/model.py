@@ -127,6 +127,11 @@ class PlantState:
 _PART_FIELDS = {"Z": ("Y",), "I": ("I",), "P": ("P",), "ZIP": ("Y", "I", "P")}
 
 
+def _event_dgs(grid: Grid, event: LoadEvent) -> np.ndarray:
+    """The DG indices a load event acts on ("*": all)."""
+    return np.arange(grid.N) if event.dg == "*" else np.array([grid.dg_index(event.dg)])
+
+
 def apply_event(grid: Grid, state: PlantState, event) -> str:
     """Apply one event to `state` (in place); returns a one-line description.
 
@@ -137,7 +142,7 @@ def apply_event(grid: Grid, state: PlantState, event) -> str:
     RampStep events first (ramp_steps, expand_ramps).
     """
     if isinstance(event, LoadEvent):
-        idx = np.arange(grid.N) if event.dg == "*" else np.array([grid.dg_index(event.dg)])
+        idx = _event_dgs(grid, event)
         if (event.scale is None) == (event.value is None):
             raise GridError(f"load event at t = {event.t}: give exactly one of scale or value")
         if event.value is not None and event.part == "ZIP":
@@ -214,11 +219,13 @@ def ramp_steps(grid: Grid, state: PlantState, event: LoadEvent, step: float) -> 
     of this staircase there (PlantState.ramps)."""
     if not step > 0:
         raise GridError(f"ramp_steps: step = {step!r} s must be positive")
+    import msgspec
+
     target = state.copy()
-    descr = apply_event(grid, target, msgspec_replace_ramp(event))
+    descr = apply_event(grid, target, msgspec.structs.replace(event, ramp=0.0))  # the end state
     n = max(1, int(np.ceil(event.ramp / step - 1e-9)))
-    fields = [f for f in _PART_FIELDS[event.part]]
-    idx = np.arange(grid.N) if event.dg == "*" else np.array([grid.dg_index(event.dg)])
+    fields = _PART_FIELDS[event.part]
+    idx = _event_dgs(grid, event)
     start = {f: getattr(state.loads, f)[idx].copy() for f in fields}
     end = {f: getattr(target.loads, f)[idx].copy() for f in fields}
     label = descr + (f" (ramp {event.ramp * 1e3:g} ms, {n} steps)" if n > 1 else "")
@@ -231,13 +238,6 @@ def ramp_steps(grid: Grid, state: PlantState, event: LoadEvent, step: float) -> 
         out.append(RampStep(t=float(event.t) + k * event.ramp / n, values=vals,
                             label=label if k == 0 else "", final=k == n - 1, first=k == 0, rid=rid))
     return out
-
-
-def msgspec_replace_ramp(event: LoadEvent) -> LoadEvent:
-    """The same load event as a step (ramp = 0)."""
-    import msgspec
-
-    return msgspec.structs.replace(event, ramp=0.0) if event.ramp else event
 
 
 def expand_ramps(scenario: Scenario, step: float) -> list:

@@ -275,12 +275,13 @@ def connected_components(n: int, edges: list[tuple[int, int]]) -> list[list[int]
     return sorted(groups.values())
 
 
-def check_ramp(ev: LoadEvent) -> None:
-    """A load event's ramp [s]: finite, >= 0, and 0 at t = 0 (GridError naming it)."""
+def check_ramp(ev: LoadEvent, live: bool = False) -> None:
+    """A load event's ramp [s]: finite, >= 0, and 0 at t = 0 in a scenario (GridError
+    naming it); live (an EventMsg: its t is ignored) the t = 0 rule does not apply."""
     r = ev.ramp
     if not (isinstance(r, (int, float)) and r == r and 0 <= r < float("inf")):
         raise GridError(f"ramp = {r!r} s must be a finite number >= 0")
-    if r > 0 and ev.t == 0:
+    if r > 0 and ev.t == 0 and not live:
         raise GridError(f"ramp = {r} s at t = 0: the initial load state has no ramp (give ramp = 0)")
 
 

@@ -38,7 +38,7 @@ from scipy.linalg import expm
 from .model import (CPL_V_MIN, ClosedLoop, PlantState, RampStep, StateIndex, _cpl, apply_event, expand_ramps, held_mask,
                     steady_state)
 from .network import arrays as grid_arrays
-from .schema import Grid, GridError, Scenario
+from .schema import DGLeaveEvent, Grid, GridError, Scenario
 
 OUTPUT_DT = 1e-3  # [s] default sample interval of the trace in continuous mode
 
@@ -270,7 +270,7 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
     do_redesign(0.0)
     x = steady_state(grid, state, law) if x0 is None else np.array(x0, float)
     for e in scenario.events:
-        if type(e).__name__ == "DGLeaveEvent":
+        if isinstance(e, DGLeaveEvent):
             raise GridError(f"scenario {scenario.name!r}: dg_leave at t = {e.t} ({e.dg}) needs the plant "
                             "service's breaker logic (dcmg up, dcmg drill); offline, use dg_trip")
     groups = _event_groups(scenario, control_period)

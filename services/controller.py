@@ -389,11 +389,9 @@ class Controller(Service):
         return (cfg.activation_tick, cfg.period / cfg.lead_tau, cfg.lead_V, du)
 
     def _lead_f(self, tick: int) -> float:
-        ld = self._lead
-        if ld is None or tick < ld[0]:
-            return 0.0
-        f = math.exp(-(tick - ld[0]) * ld[1])
-        if f < 1e-6:
+        """f of the lead in force at `tick` (0: none); a decayed lead is dropped."""
+        f = _lead_factor(self._lead, tick)
+        if self._lead is not None and f < 1e-6:
             self._lead = None  # decayed: the plain law from here on
             return 0.0
         return f
@@ -634,8 +632,8 @@ class Controller(Service):
         sh_old = np.where(np.isfinite(shares), shares, own)  # a peer no longer heard: term dropped
         u_old = old.law.u_local(i, m.V, m.I_t, old.v, sh_old)
         pl, self._prev_lead = self._prev_lead, None
-        if pl is not None and m.tick >= pl[0]:
-            u_old += math.exp(-(m.tick - pl[0]) * pl[1]) * pl[3]
+        if pl is not None:
+            u_old += _lead_factor(pl, m.tick) * pl[3]  # the old law with what is left of its lead
         u_new = law.u_local(i, m.V, m.I_t, self.ctrl.v, shares)
         k_v = law.u_local(i, m.V, m.I_t, self.ctrl.v + 1.0, shares) - u_new
         f = self._lead_f(m.tick)  # (may end a lead that has decayed: read it first)
@@ -676,6 +674,14 @@ class Controller(Service):
         finally:
             self.lock.release()
         self.publish_status(msg)
+
+
+def _lead_factor(ld, tick: int) -> float:
+    """f = exp(-(tick - activation) h / tau) of a lead (Controller._lead_of); 0 before its
+    activation tick or without one."""
+    if ld is None or tick < ld[0]:
+        return 0.0
+    return math.exp(-(tick - ld[0]) * ld[1])
 
 
 FINISH_LOCK_S = 2.0  # [s] the main thread's longest wait for the control lock (finish, status)

@@ -25,7 +25,7 @@ from typing import Union
 import msgspec
 import numpy as np
 
-from dcmg_model.schema import DGLeaveEvent, DGTripEvent, GridError, LineEvent, LoadEvent
+from dcmg_model.schema import DGLeaveEvent, Event, GridError, LineEvent, LoadEvent
 
 from . import faults as F
 from . import protocol as P
@@ -67,7 +67,7 @@ class DeferredEvent(msgspec.Struct, forbid_unknown_fields=True):
 
     after: str  # "manager" or "controller/<i>" (a ProcessFault with restart = true)
     delay: float  # [s] plant time after it is back
-    event: Union[LoadEvent, LineEvent, DGTripEvent, DGLeaveEvent]
+    event: Event
 
 
 class Criteria(msgspec.Struct, forbid_unknown_fields=True):
@@ -99,7 +99,7 @@ class Drill(msgspec.Struct, forbid_unknown_fields=True):
     margin: int | None = None  # activation margin [ticks]
     redesign_initial: bool = True  # the manager re-chooses the operating point for the t = 0 loads
     faults: list[Union[LinkFault, ProcessFault]] = []
-    events: list[Union[LoadEvent, LineEvent, DGTripEvent, DGLeaveEvent]] = []
+    events: list[Event] = []
     deferred: list[DeferredEvent] = []
     criteria: Criteria = msgspec.field(default_factory=Criteria)
 

@@ -150,7 +150,7 @@ def law_of(grid, d: dict):
     return HierarchicalLaw(grid, K0, k, V_r, u_s, I_t)
 
 
-def held_commands(st, absent, u_hold, grid=None) -> dict:
+def held_commands(st, absent, u_hold, grid) -> dict:
     """{DG: held command [V]} of the DGs whose controller is gone (absent, not tripped):
     the plant holds their last command (zero-order hold), so the operating point of the
     others is chosen with each of them as the source (u, R_t) it is
@@ -161,7 +161,7 @@ def held_commands(st, absent, u_hold, grid=None) -> dict:
 
     # a leaving DG whose controller is gone is a held source too, until its breaker opens;
     # the command as the plant applies it: clipped to [0, V_dc] (V_t = clip(u, 0, V_dc))
-    V_dc = grid_arrays(grid).V_dc if grid is not None else np.full(len(st.tripped), np.inf)
+    V_dc = grid_arrays(grid).V_dc
     return {int(j): float(min(max(u_hold[j], 0.0), V_dc[j])) for j in absent
             if not st.tripped[j] and math.isfinite(u_hold[j])}
 
@@ -851,27 +851,23 @@ class Manager(Service):
                 since[l] = self.link_since.get(l, activation) if old and p.j in old.get(i, ()) else activation
         self.link_since = since
 
-    def _lead(self, st, absent, d: dict | None = None):
+    def _lead(self, st, absent, d: dict):
         """The reference lead of a re-design (dcmg_model.equilibrium.reference_lead; docs/
         theory.md "Reference lead"): from the line currents of the latest telemetry to the
-        new equilibrium (that of design `d`, or computed for `st`) at rate 1/lead_tau; None
-        when off or nothing measured yet."""
+        equilibrium of design `d` (made for `st`: no second solve in the publish path) at
+        rate 1/lead_tau; None when off or nothing measured yet."""
         I_now = self.Il_last
         if not self.lead_tau > 0 or I_now is None:
             return None
-        from dcmg_model.equilibrium import OperatingPoint, operating_point, reference_lead
+        from dcmg_model.equilibrium import OperatingPoint, reference_lead
         from dcmg_model.schema import GridError
 
         try:
-            if d is not None:  # the design's equilibrium: no second solve in the publish path
-                eq = d["equilibrium"]
-                op = OperatingPoint(V_r=np.asarray(eq["V_r"], float), I_s=float(eq["I_s"]),
-                                    I_t=np.asarray(eq["I_t"], float), I_line=np.asarray(eq["I_line"], float),
-                                    u_s=np.asarray(eq["u_s"], float), residual=0.0, sharing_spread=0.0,
-                                    cost=0.0, active=~st.gone, closed=st.closed.copy(), loads=st.loads.copy())
-            else:
-                op = operating_point(self.grid, st.loads, st.closed, ~st.gone,
-                                     held=held_commands(st, absent, self.u_last, self.grid))
+            eq = d["equilibrium"]
+            op = OperatingPoint(V_r=np.asarray(eq["V_r"], float), I_s=float(eq["I_s"]),
+                                I_t=np.asarray(eq["I_t"], float), I_line=np.asarray(eq["I_line"], float),
+                                u_s=np.asarray(eq["u_s"], float), residual=0.0, sharing_spread=0.0,
+                                cost=0.0, active=~st.gone, closed=st.closed.copy(), loads=st.loads.copy())
             run = ~st.tripped
             run[list(absent)] = False  # no controller: no lead to follow
             return reference_lead(self.grid, op, I_now, self.lead_tau, running=run)

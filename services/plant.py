@@ -205,11 +205,9 @@ class Plant(Service):
 
         from dcmg_model.schema import DGLeaveEvent, LoadEvent, check_leave, check_ramp
 
-        import msgspec
-
         e = msg.event
         if isinstance(e, LoadEvent):
-            check_ramp(msgspec.structs.replace(e, t=1.0))  # t is ignored on the wire: the ramp alone
+            check_ramp(e, live=True)
         elif isinstance(e, DGLeaveEvent):
             check_leave(self.grid, e)
         apply_event(self.grid, PlantState.nominal(self.grid), msg.event)  # validates (raises)
@@ -365,11 +363,10 @@ class Plant(Service):
         descr = []
         for e in evs:
             if isinstance(e, LoadEvent) and e.ramp > 0:  # a live ramp: its staircase from now
-                steps = ramp_steps(self.grid, self.state, e, self.h)
+                steps = ramp_steps(self.grid, self.state, e, self.h)  # step h: one per tick
                 e = steps[0]
                 for j, s in enumerate(steps[1:], start=1):
-                    kk = k + max(j, int(math.ceil((s.t - steps[0].t) / self.h - 1e-9)))
-                    self.timeline.setdefault(kk, []).append(s)
+                    self.timeline.setdefault(k + j, []).append(s)
             d = apply_event(self.grid, self.state, e)
             if isinstance(e, DGLeaveEvent) and self.state.leaving[self.grid.dg_index(e.dg)]:
                 self.leave[self.grid.dg_index(e.dg)] = (k + max(1, int(math.ceil(e.timeout / self.h - 1e-9))),

@@ -39,7 +39,7 @@ from typing import Union
 
 import msgspec
 
-from dcmg_model.schema import DGLeaveEvent, DGTripEvent, LineEvent, LoadEvent
+from dcmg_model.schema import Event
 
 SCHEMA_VERSION = 2  # 2: Config.lead_*, Telemetry.leaving, EventMsg dg_leave (2026-12-14)
 ROOT = "dcmg"
@@ -201,7 +201,7 @@ class EventMsg(msgspec.Struct, tag="event", **_S):
     """Into the plant: apply `event` (its t is ignored) at the next tick or at `at_tick`."""
 
     v: int
-    event: Union[LoadEvent, LineEvent, DGTripEvent, DGLeaveEvent]
+    event: Event
     at_tick: int | None = None
     source: str = ""
 

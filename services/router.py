@@ -89,7 +89,7 @@ def locators(session, timeout: float = 2.0) -> list[str]:
 
 
 def run(config_file: str | None, listen: list[str] | None, connect: list[str] | None,
-        stop: threading.Event | None = None, out=None) -> int:
+        stop: threading.Event | None = None, out=None, signalled: list | None = None) -> int:
     """Open the router, print the ready line, serve until `stop` is set (SIGINT/SIGTERM)."""
     import zenoh
 
@@ -105,7 +105,7 @@ def run(config_file: str | None, listen: list[str] | None, connect: list[str] | 
         locs = locators(session)
         print(f"dcmg router: ready zid={session.info.zid()} listening on "
               f"{' '.join(locs) if locs else '(no listener)'}", file=out, flush=True)
-        while not stop.wait(0.5) and not _SIGNALLED:
+        while not stop.wait(0.5) and not signalled:
             pass
     finally:
         session.close()
@@ -113,14 +113,12 @@ def run(config_file: str | None, listen: list[str] | None, connect: list[str] | 
     return 0
 
 
-_SIGNALLED: list[int] = []  # SIGINT/SIGTERM received (set by the handler, polled by run)
-
-
-def _install_signals(stop: threading.Event) -> None:
+def _install_signals(signalled: list) -> None:
+    """SIGINT/SIGTERM append to `signalled`, which run() polls every 0.5 s: a flag only, since
+    an Event.set() in a handler can deadlock against the main thread's own stop.wait() (the
+    Event's lock is not reentrant)."""
     def handler(signum, frame):
-        # a flag only: Event.set() in a handler can deadlock against the main thread's own
-        # stop.wait() (the Event's lock is not reentrant); run() polls it every 0.5 s
-        _SIGNALLED.append(signum)
+        signalled.append(signum)
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, handler)
@@ -168,10 +166,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def cmd_router(ns) -> int:
     """The ``dcmg router`` subcommand body (argparse Namespace -> exit code)."""
-    stop = threading.Event()
-    _install_signals(stop)
+    stop, signalled = threading.Event(), []
+    _install_signals(signalled)
     try:
-        return run(ns.config, ns.listen, ns.connect, stop)
+        return run(ns.config, ns.listen, ns.connect, stop, signalled=signalled)
     except RouterError as e:
         print(f"dcmg router: error: {e}", file=sys.stderr)
         return 2

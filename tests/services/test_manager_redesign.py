@@ -251,21 +251,19 @@ def test_reference_lead_in_the_configs(paper):
     sc, d0 = paper
     m = Manager(sc, d0)
     st = PlantState.initial(sc)
-    assert m._lead(st, ()) is None  # nothing measured yet
+    d_st = m.redesigner(sc.grid, st, d0)  # a design made for st (its equilibrium: no second solve)
+    assert m._lead(st, (), d_st) is None  # nothing measured yet
     I_now = (np.arange(sc.grid.L) - 1.5).tolist()
     tel = msgspec.structs.replace(_telemetry(sc, st, 0), I_l=I_now)
     m.on_telemetry(tel, None)
-    lead = m._lead(st, absent={2})
+    lead = m._lead(st, {2}, d_st)
     want = reference_lead(sc.grid, operating_point(sc.grid, st.loads, st.closed, ~st.gone), I_now, m.lead_tau)
     assert np.allclose(lead.V, want.V) and lead.I[2] == 0.0 and np.allclose(lead.I[[0, 1, 3]], want.I[[0, 1, 3]])
-    d_st = m.redesigner(sc.grid, st, d0)  # its equilibrium is that of st: the same lead, no solve
-    lead_d = m._lead(st, {2}, d_st)
-    assert np.allclose(lead_d.V, lead.V, atol=1e-9) and np.allclose(lead_d.I, lead.I, atol=1e-9)
     cfg = m._configs(d0, 2, 100, "test", lead=lead)
     assert [c.lead_V for c in cfg.values()] == pytest.approx(lead.V.tolist())
     assert all(c.lead_tau == m.lead_tau == 0.2 for c in cfg.values())
     assert all(c.lead_tau == 0.0 for c in m._configs(d0, 3, 200, "test").values())
-    assert Manager(sc, d0, lead_tau=0.0)._lead(st, ()) is None
+    assert Manager(sc, d0, lead_tau=0.0)._lead(st, (), d_st) is None
     with pytest.raises(ValueError, match="lead_tau = -1"):
         Manager(sc, d0, lead_tau=-1.0)
 
