@@ -88,6 +88,14 @@ def test_drill_file_errors(tmp_path):
         D.load_drill(str(p))
     with pytest.raises(ValueError, match="not a file nor a built-in"):
         D.load_drill("no-such-drill")
+    p.write_text('name = "x"\nduration = 2.0\n[[faults]]\ntype = "process"\nt = 0.5\n'
+                 'process = "controller/1"\nrestart_at = 3.0\n')
+    with pytest.raises(ValueError, match="restart_at = 3.0"):
+        D.load_drill(str(p))
+    p.write_text('name = "x"\nduration = 2.0\n[[faults]]\ntype = "process"\nt = 0.5\n'
+                 'process = "controller/1"\nrestart = false\nrestart_at = 1.0\n')
+    with pytest.raises(ValueError, match="needs restart = true"):
+        D.load_drill(str(p))
     p.write_text('name = "x"\nduration = 2.0\n[[events]]\nkind = "load"\nt = 0.5\npart = "I"\n'
                  'scale = 1.0\nramp = -0.1\n')
     with pytest.raises(ValueError, match="ramp = -0.1"):

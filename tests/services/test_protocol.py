@@ -76,3 +76,36 @@ def test_keys():
     assert P.Keys.last_index("dcmg/g/cmd/12") == 12
     with pytest.raises(P.ProtocolError):
         P.Keys.last_index("dcmg/g/telemetry")
+
+
+def test_live_event_bad_ramp_or_leave_rejected_with_the_field():
+    """A live EventMsg (events key) with a bad ramp or dg_leave parameter is refused by the
+    plant's handler naming the field and value (the service counts it and goes on); a
+    ramp on a live event is fine whatever its t (t is ignored on the wire)."""
+    from dcmg_model import scenarios
+    from dcmg_model.schema import DGLeaveEvent, GridError, LoadEvent
+    from services.plant import Plant
+
+    p = Plant(scenarios.paper())
+    for ev, msg in [(LoadEvent(t=0.0, part="I", scale=1.0, ramp=-0.1), "ramp = -0.1"),
+                    (LoadEvent(t=0.0, part="I", scale=1.0, ramp=float("inf")), "ramp = inf"),
+                    (DGLeaveEvent(t=0.0, dg="DG2", I_open=-1.0), "I_open = -1.0"),
+                    (DGLeaveEvent(t=0.0, dg="DG2", timeout=0.0), "timeout = 0.0"),
+                    (DGLeaveEvent(t=0.0, dg="DG9"), "unknown DG 'DG9'")]:
+        with pytest.raises(GridError, match=msg):
+            p.on_event(P.EventMsg(V, ev), None)
+    assert p.pending_events == []
+    p.on_event(P.EventMsg(V, LoadEvent(t=0.0, part="I", scale=1.0, ramp=0.1)), None)
+    assert len(p.pending_events) == 1
+
+
+def test_config_lead_fields_checked():
+    from dcmg_model import scenarios
+    from services.controller import Controller
+
+    c = Controller(scenarios.paper(), 0)
+    c.defer = lambda *a: None
+    base = P.Config(V, 1, 0, [-2.0, -5.0, -500.0], 48.0, 48.7, 13.5, 0.7552, [], 100, 1e-3, 3)
+    for f, v in (("lead_V", float("nan")), ("lead_u", float("inf")), ("lead_tau", float("nan"))):
+        with pytest.raises(P.ProtocolError, match=f"config {f} = "):
+            c.on_config(msgspec.structs.replace(base, **{f: v}), None)
