@@ -50,11 +50,6 @@ def env() -> dict:
     return e
 
 
-def _leftovers(endpoint: str) -> list[int]:
-    """pids of processes whose command line names this run's endpoint (started by us)."""
-    return pids_with(endpoint)
-
-
 def run_one(name: str, mode: str, out: Path, limit_s: float, period: float | None = None,
             rt_priority: int = 0) -> dict:
     """One drill in its own process; its report's figures, or what went wrong."""
@@ -80,7 +75,7 @@ def run_one(name: str, mode: str, out: Path, limit_s: float, period: float | Non
                 p.kill()
                 rc = p.wait()
         finally:
-            for pid in _leftovers(ep):
+            for pid in pids_with(ep):  # processes of this run's endpoint left behind
                 try:
                     os.kill(pid, signal.SIGKILL)
                 except ProcessLookupError:

@@ -396,7 +396,7 @@ def analysis_indices(m: NetworkedModel, K0: np.ndarray, sector: Sector, solver=N
     input convention: u~ enters x~' directly), for the report: the largest rho_i with
     nu_i = -max(|nu|) chosen so the local IF-OFP LMI (Th:Local_CPL analysis form, with the
     4x4 S-procedure) is feasible.  The LMI of :func:`codesign.paper.ifofp_indices`, as one DPP
-    problem re-solved per DG (:func:`codesign.global_.ifofp_indices_dpp`)."""
+    problem re-solved per DG (:class:`codesign.global_.IfofpDPP`)."""
     from .global_ import IfofpDPP
     solver = solver or IfofpDPP()
     nu = np.zeros(m.N)

@@ -499,7 +499,3 @@ class IfofpDPP:
         return float(self.nu.value), float(self.rho.value)
 
 
-def ifofp_indices_dpp(Ah: np.ndarray, C: float, a: float, b: float, solver: "IfofpDPP | None" = None):
-    """(nu, rho) of :class:`IfofpDPP` (solver: the instance to use -- each Robust formulation
-    object keeps its own, so the problem is built once per Designer; None: a new one)."""
-    return (solver or IfofpDPP())(Ah, C, a, b)

@@ -103,7 +103,7 @@ class Controller(Service):
         self._prev_ctrl = None  # the law before a switch (bumpless transfer, _try_compute)
         self.transfer, self.transfer_ticks = transfer, int(transfer_ticks)  # _bumpless
         self._ff, self._ff_left = 0.0, 0  # the transfer's feed-forward [V] and ticks left
-        self._lead = None  # (activation tick, h/tau, lead_V, du) of the config in force (_lead_of)
+        self._lead = None  # protocol.config_lead of the config in force
         self._prev_lead = None  # ... of the law before a switch (_bumpless)
         # the shares and commands published, sent to the recorder as a ControllerLog every
         # `log_every` commands (docs/protocol.md: the recorder gets one sample, not 2 per tick)
@@ -365,7 +365,7 @@ class Controller(Service):
                 self.ctrl = self._make_law(cfg)
                 self._set_fast()
             self.config = cfg
-            self._lead = self._lead_of(cfg)
+            self._lead = P.config_lead(cfg)
             self.peer_js = [p.j for p in cfg.peers]
             self.epoch = cfg.epoch
             switched = cfg
@@ -377,20 +377,10 @@ class Controller(Service):
             self.defer(self._ack, switched, True, tick)
             self.counters["switches"] += 1
 
-    @staticmethod
-    def _lead_of(cfg: P.Config):
-        """The config's reference lead (docs/theory.md "Reference lead") as the terms it adds,
-        times f = exp(-(tick - activation_tick) h / tau): du = lead_u - k_V lead_V - k_I lead_I
-        on u_i (u_s + f lead_u, V_r + f lead_V, I_t_ref + f lead_I in Eq:Controller) and
-        -h lead_V on the integrator step (Eq:error with V_r + f lead_V)."""
-        if not cfg.lead_tau > 0:
-            return None
-        du = cfg.lead_u - cfg.K0[0] * cfg.lead_V - cfg.K0[1] * cfg.lead_I
-        return (cfg.activation_tick, cfg.period / cfg.lead_tau, cfg.lead_V, du)
-
     def _lead_f(self, tick: int) -> float:
-        """f of the lead in force at `tick` (0: none); a decayed lead is dropped."""
-        f = _lead_factor(self._lead, tick)
+        """f of the lead in force at `tick` (0: none; protocol.config_lead); a decayed lead
+        is dropped."""
+        f = P.lead_factor(self._lead, tick)
         if self._lead is not None and f < 1e-6:
             self._lead = None  # decayed: the plain law from here on
             return 0.0
@@ -472,10 +462,8 @@ class Controller(Service):
                     self._try_compute(final=True)
                     return
                 j = self._awaited(k)
-                if j is None:
+                if j is None:  # nothing awaited: every share of tick k is in (or not waited for)
                     self._try_compute(final=False)
-                    if self.done_tick < k:  # nothing awaited: compute with what is there
-                        self._try_compute(final=True)
                     return
                 if self.stop.is_set():
                     # checked under the lock: the watchdog's last look at _blocked_on (after
@@ -558,7 +546,7 @@ class Controller(Service):
         # u_i(k) (Eq:Controller, Eq:ControllerG; the term k_ij (s_i - s_j) of a stale peer is
         # dropped), then v_i(k+1) = v_i(k) + h (V_i - V_r,i) (forward Euler, Eq:error)
         u, ctrl.v = self.fast.step(m.V, m.I_t, xi, self.shares, stale)
-        if self._lead is not None:  # the reference lead of the config in force (_lead_of)
+        if self._lead is not None:  # the reference lead of the config in force (config_lead)
             f = self._lead_f(k)
             if f:
                 u += f * self._lead[3]
@@ -633,7 +621,7 @@ class Controller(Service):
         u_old = old.law.u_local(i, m.V, m.I_t, old.v, sh_old)
         pl, self._prev_lead = self._prev_lead, None
         if pl is not None:
-            u_old += _lead_factor(pl, m.tick) * pl[3]  # the old law with what is left of its lead
+            u_old += P.lead_factor(pl, m.tick) * pl[3]  # the old law with what is left of its lead
         u_new = law.u_local(i, m.V, m.I_t, self.ctrl.v, shares)
         k_v = law.u_local(i, m.V, m.I_t, self.ctrl.v + 1.0, shares) - u_new
         f = self._lead_f(m.tick)  # (may end a lead that has decayed: read it first)
@@ -674,14 +662,6 @@ class Controller(Service):
         finally:
             self.lock.release()
         self.publish_status(msg)
-
-
-def _lead_factor(ld, tick: int) -> float:
-    """f = exp(-(tick - activation) h / tau) of a lead (Controller._lead_of); 0 before its
-    activation tick or without one."""
-    if ld is None or tick < ld[0]:
-        return 0.0
-    return math.exp(-(tick - ld[0]) * ld[1])
 
 
 FINISH_LOCK_S = 2.0  # [s] the main thread's longest wait for the control lock (finish, status)

@@ -349,11 +349,13 @@ class Redesigner:
             return self.key(st, lost_links, absent)
 
     def _source(self, open_l, nx: int):
+        import msgspec
+
         from dcmg_model.schema import LoadEvent, Scenario
 
         g = self.grid
         if open_l:
-            g = msgspec_replace(g, lines=[ln for l, ln in enumerate(g.lines) if l not in open_l])
+            g = msgspec.structs.replace(g, lines=[ln for l, ln in enumerate(g.lines) if l not in open_l])
         ev = [e for e in self.scenario.events if isinstance(e, LoadEvent)]
         t = max([float(self.scenario.duration), *(e.t for e in ev)]) + 1.0
         for n, ld in enumerate(self.extra[:nx]):  # each one a load state of the timeline
@@ -597,12 +599,6 @@ def _solver_main(rd, conn, nice):
 def _public(r: dict) -> dict:
     """A reconfiguration record without its monotonic-clock stamps."""
     return {k: v for k, v in r.items() if k not in ("t_trigger", "t_redesign_done", "t_answers")}
-
-
-def msgspec_replace(struct, **kw):
-    import msgspec
-
-    return msgspec.structs.replace(struct, **kw)
 
 
 # ---------------------------------------------------------------- the service
@@ -965,13 +961,14 @@ class Manager(Service):
         V, I_t = self.VI_last
         P_n = self._nominal.P_n
         s_i = I_t[i] / P_n[i]
+        ld = P.config_lead(c)  # the law's first command includes what is left of its lead
         u0 = (c.u_s + c.K0[0] * (V[i] - c.V_r) + c.K0[1] * (I_t[i] - c.I_t_ref)
-              + sum(p.k * (s_i - I_t[p.j] / P_n[p.j]) for p in c.peers))
+              + sum(p.k * (s_i - I_t[p.j] / P_n[p.j]) for p in c.peers)
+              + (P.lead_factor(ld, self.tick) * ld[3] if ld is not None else 0.0))
         v0 = (self.u_last[i] - u0) / c.K0[2]
         if not math.isfinite(v0):
             return c
-        c = msgspec.structs.replace(c, v0=float(v0), sig=b"") if "sig" in c.__struct_fields__ else \
-            msgspec.structs.replace(c, v0=float(v0))
+        c = msgspec.structs.replace(c, v0=float(v0))  # (re-signed below when a key is set)
         master = security.load_key()
         if master is not None:
             c = security.sign(c, security.derive_key(master, security.controller_identity(i)))

@@ -37,6 +37,8 @@ from __future__ import annotations
 import re
 from typing import Union
 
+import math
+
 import msgspec
 
 from dcmg_model.schema import Event
@@ -128,6 +130,25 @@ class Config(msgspec.Struct, tag="config", **_S):
     lead_I: float = 0.0  # [A]
     lead_u: float = 0.0  # [V]
     lead_tau: float = 0.0  # [s]
+
+
+def config_lead(cfg: Config):
+    """A config's reference lead (docs/theory.md §9) as the terms it adds to DG i's law,
+    times f = lead_factor(...): du = lead_u - k_V lead_V - k_I lead_I on u_i (u_s + f lead_u,
+    V_r + f lead_V, I_t_ref + f lead_I in Eq:Controller) and V_r + f lead_V in Eq:error.
+    (activation tick, h/tau, lead_V, du), or None without a lead."""
+    if not cfg.lead_tau > 0:
+        return None
+    du = cfg.lead_u - cfg.K0[0] * cfg.lead_V - cfg.K0[1] * cfg.lead_I
+    return (cfg.activation_tick, cfg.period / cfg.lead_tau, cfg.lead_V, du)
+
+
+def lead_factor(ld, tick: int) -> float:
+    """f = exp(-(tick - activation) h / tau) of a config_lead; 0 before its activation
+    tick or without one."""
+    if ld is None or tick < ld[0]:
+        return 0.0
+    return math.exp(-(tick - ld[0]) * ld[1])
 
 
 class ConfigAck(msgspec.Struct, tag="ack", **_S):
