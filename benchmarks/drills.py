@@ -40,6 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from services import drill as D  # noqa: E402
+from services.options import DrillOptions, to_argv  # noqa: E402
 from services.runtime import pids_with  # noqa: E402
 from services.zsession import SMALL_RUNTIME, free_port  # noqa: E402
 
@@ -54,10 +55,9 @@ def run_one(name: str, mode: str, out: Path, limit_s: float, period: float | Non
             rt_priority: int = 0) -> dict:
     """One drill in its own process; its report's figures, or what went wrong."""
     ep = f"tcp/127.0.0.1:{free_port()}"
-    cmd = [sys.executable, "-m", "services.cli", "drill", name, "--mode", mode, "--out", str(out),
-           "--listen", ep] + ([] if period is None else ["--period", str(period)])
-    if rt_priority and mode == "realtime":
-        cmd += ["--rt-priority", str(rt_priority)]
+    opts = DrillOptions(drill=name, mode=mode, out=str(out), listen=ep, period=period,
+                        rt_priority=rt_priority if mode == "realtime" else 0)
+    cmd = [sys.executable, "-m", "services.cli", "drill", *to_argv(opts)]
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     with open(out / "drill.log", "wb") as logf:

@@ -52,12 +52,45 @@ class Global(msgspec.Struct, forbid_unknown_fields=True):
     links: list[list[int]]  # [i, j]: DG i listens to DG j
 
 
+class Covers(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=True):
+    """What a certificate covers (the configuration its LMI was solved for), structured:
+    `basis` is "design" (a full co-design), "redesign" (local gains K0 kept, global stage
+    re-run), "fixture" (gains given, nothing certified) or "reaction" (the certified gains
+    in force less lost/absent links: not re-certified)."""
+
+    basis: Literal["design", "redesign", "fixture", "reaction"] = "design"
+    forbidden_edges: list[list[int]] = []  # {i, j} as [min, max]: links the LMI had no variable for
+    gone_dgs: list[int] = []  # DGs without consensus (controller absent, tripped or leaving)
+    open_lines: list[str] = []  # lines left out of the model
+    extra_load_states: int = 0  # present load states added to the scenario's declared ones
+    removed_links: list[list[int]] = []  # reaction: links the manager set to 0 (not re-certified)
+
+    def text(self) -> str:
+        out = {"design": ["a full co-design"], "redesign": ["local gains K0 kept, global stage re-run"],
+               "fixture": ["fixture gains, not certified"],
+               "reaction": ["immediate reaction: the gains in force less the lost/absent links, not re-certified"]
+               }[self.basis]
+        if self.basis in ("design", "redesign"):
+            out.append(f"links forbidden: edges {self.forbidden_edges}" if self.forbidden_edges else "no link lost")
+        if self.removed_links:
+            out.append(f"links removed {self.removed_links}")
+        if self.gone_dgs:
+            out.append(f"DGs {self.gone_dgs} without consensus (each modelled running its local law)")
+        if self.open_lines:
+            out.append(f"grid without the open lines {self.open_lines}")
+        if self.basis in ("design", "redesign"):
+            out.append("load states: the scenario's declared ones"
+                       + (f" + {self.extra_load_states} present" if self.extra_load_states else ""))
+        return "; ".join(out)
+
+
 class Certificate(msgspec.Struct, forbid_unknown_fields=True):
     valid: bool
     min_eig: float
     slack_trace: float
     solver: str
-    status: str
+    status: str  # the solver's status
+    covers: Covers = msgspec.field(default_factory=Covers)
 
 
 class Verification(msgspec.Struct, forbid_unknown_fields=True):
@@ -96,6 +129,85 @@ class Design(msgspec.Struct, forbid_unknown_fields=True):
     def law(self, grid: Grid | None = None):
         """dcmg_model.model.HierarchicalLaw of this design (at its nominal operating point)."""
         return law_from_design(self, grid)
+
+    def local_law(self, i: int, h: float, lead=None, drop=()):
+        """The dcmg_model.local_law.LocalLaw of DG i (what its controller runs): K0, the
+        equilibrium's V_r, u_s, I_t, P_n of the grid, the consensus row k_i less the links to
+        the DGs in `drop`, control period h [s] and an optional Lead."""
+        from dcmg_model.local_law import LocalLaw, Peer
+        from dcmg_model.network import arrays as grid_arrays
+
+        eq, K = self.equilibrium, self.local[i].K0
+        row = self.global_.k[i]
+        drop = set(int(j) for j in drop)
+        return LocalLaw(dg=int(i), K0=(float(K[0]), float(K[1]), float(K[2])), V_r=float(eq.V_r[i]),
+                        u_s=float(eq.u_s[i]), I_t_ref=float(eq.I_t[i]),
+                        P_n=float(grid_arrays(self.grid).P_n[i]), h=float(h),
+                        peers=tuple(Peer(j, float(row[j])) for j in range(self.grid.N)
+                                    if j != i and row[j] != 0.0 and j not in drop),
+                        lead=lead)
+
+    @property
+    def certified(self) -> bool:
+        return bool(self.certificate.valid)
+
+    def with_equilibrium(self, op) -> "Design":
+        """The design at operating point `op` (dcmg_model.equilibrium.OperatingPoint)."""
+        return msgspec.structs.replace(self, equilibrium=equilibrium_of(op))
+
+    def without_links(self, lost=(), gone=()) -> "Design":
+        """The immediate reaction: k_ij = 0 for the lost links (i, j) (both directions) and
+        every link of a gone DG; the certificate is marked not valid, covers 'reaction'."""
+        k = np.array(self.global_.k, float)
+        rm = set()
+        for i, j in lost:
+            for a, b in ((i, j), (j, i)):
+                if k[a, b] != 0.0:
+                    rm.add((min(a, b), max(a, b)))
+                k[a, b] = 0.0
+        for j in gone:
+            for i in range(k.shape[0]):
+                for a, b in ((i, j), (j, i)):
+                    if k[a, b] != 0.0:
+                        rm.add((min(a, b), max(a, b)))
+            k[:, j] = 0.0
+            k[j, :] = 0.0
+        cov = Covers(basis="reaction", gone_dgs=sorted(int(j) for j in gone),
+                     removed_links=[list(e) for e in sorted(rm)])
+        cert = msgspec.structs.replace(self.certificate, valid=False, covers=cov)
+        return msgspec.structs.replace(self, global_=Global(k=k.tolist(), gamma=self.global_.gamma,
+                                                            links=links_of(k)), certificate=cert)
+
+
+def equilibrium_of(op) -> Equilibrium:
+    return Equilibrium(V_r=[float(x) for x in op.V_r], I_s=float(op.I_s), I_t=[float(x) for x in op.I_t],
+                       I_line=[float(x) for x in op.I_line], u_s=[float(x) for x in op.u_s])
+
+
+def links_of(k) -> list[list[int]]:
+    """[[i, j], ...] with k_ij != 0 (DG i listens to DG j), i != j."""
+    k = np.asarray(k, float)
+    N = k.shape[0]
+    return [[int(i), int(j)] for i in range(N) for j in range(N) if i != j and k[i, j] != 0.0]
+
+
+def fixture_design(grid: Grid, K0, k, op, *, formulation: str = "robust", graph: str = "soft") -> Design:
+    """A Design of given gains at operating point `op`, for tests and fixture runs: its
+    certificate says not certified (valid false, covers 'fixture') and the indices are
+    None / 0 - nothing here claims a co-design."""
+    N = grid.N
+    K0 = np.asarray(K0, float).reshape(N, 3)
+    k = np.asarray(k, float).reshape(N, N).copy()
+    np.fill_diagonal(k, 0.0)
+    return _check(Design(
+        schema=SCHEMA, grid=indexed_grid(grid), formulation=formulation, graph=graph,
+        equilibrium=equilibrium_of(op),
+        local=[LocalEntry(K0=[float(x) for x in K0[i]], nu=None, rho=None) for i in range(N)],
+        lines=[LineEntry(nu=0.0, rho=0.0) for _ in grid.lines],
+        global_=Global(k=k.tolist(), gamma=0.0, links=links_of(k)),
+        certificate=Certificate(valid=False, min_eig=0.0, slack_trace=0.0, solver="none",
+                                status="fixture gains, not certified", covers=Covers(basis="fixture")),
+        verification=Verification(), timing=Timing(total_s=0.0, solver_s=0.0)), "fixture design")
 
 
 def indexed_grid(grid: Grid) -> Grid:

@@ -29,7 +29,7 @@ import numpy as np
 
 from .errormodel import NetworkedModel, Sector, consensus_matrix
 from .lmi import ParamLMI, SymTerms, VarIndex, diag_scaling
-from .solve import solve
+from .solve import cold, forget_solvers, solve
 
 LINK_TOL = 1e-3  # a link exists where |k_ij| > LINK_TOL * max|k|
 
@@ -257,6 +257,10 @@ class RobustGlobal:
         self._pa = {}  # analysis problems by consensus pattern (LMI structure)
         self.n_builds = 0
 
+    def __getstate__(self):  # picklable: without Clarabel's warm-start objects
+        forget_solvers(*(st["prob"] for st in self._pa.values()))
+        return self.__dict__
+
     # -- build / refill
     def _build(self, T: SymTerms, Ps: list, lay: RobustLayout):
         x = cp.Variable(lay.vars.size)
@@ -304,16 +308,20 @@ class RobustGlobal:
         DP = [1.0 / np.array([WV[i], WI[i], Wi[i]]) for i in range(N)]
         return D, vs, DP
 
-    def _run(self, which: str, d: RobustData, gamma_base: float, settings=None, time_limit=None):
+    def _run(self, which: str, d: RobustData, gamma_base: float, settings=None, time_limit=None,
+             nonzero_only: bool = False):
         """One solve of the analysis problem (built on first use per LMI structure).
-        settings: extra Clarabel settings (e.g. codesign.solve.FAST); time_limit [s] per attempt."""
+        settings: extra Clarabel settings (e.g. codesign.solve.FAST); time_limit [s] per attempt;
+        nonzero_only: Clarabel gets the data without its explicit zeros (codesign.solve), for a
+        problem built on a superset pattern (d.k_pattern wider than the support of k)."""
         if which != "analysis":
             raise ValueError(f"RobustGlobal._run({which!r}): only 'analysis' exists")
         lay = self.lay_a
         T = robust_terms(d, lay)
         Ps = [storage_terms(d, lay, i) for i in range(self.N)]
         pat = d.pattern()
-        pkey = None if pat is None else np.packbits(pat).tobytes()
+        # one problem per structure and solver path (another solver would re-canonicalise)
+        pkey = (None if pat is None else np.packbits(pat).tobytes(), bool(nonzero_only))
         store = self._pa.get(pkey)
         if store is None:
             store = self._build(T, Ps, lay)
@@ -327,7 +335,7 @@ class RobustGlobal:
         kw = dict(settings or {})
         if time_limit is not None:
             kw["time_limit"] = float(time_limit)
-        status = solve(prob, **kw)
+        status = solve(prob, nonzero_only=nonzero_only, **kw)
         if status.startswith("solver_error"):
             return {"status": status, "x": None, "T": T, "D": D, "lay": lay, "Ps": Ps}
         xv = None if store["x"].value is None else store["x"].value * vs
@@ -341,63 +349,78 @@ class RobustGlobal:
 class ShapeSDP:
     """Communication topology with the least cost that keeps the consensus graph connected:
 
-        min sum_{i<j} c_ij w_ij  s.t.  Lap(w) + 11^T/N >= I  (algebraic connectivity >= 1),
-        w_ij = w_ji >= 0, w_ij = 0 outside the allowed pairs (hard graph: physical lines).
+        min sum_{i<j} c_ij w_ij  s.t.  Lap(m * w) + M >= I  (algebraic connectivity >= 1),
+        w_ij = w_ji >= 0, w_ij = 0 outside the candidate pairs (hard graph: physical lines).
 
-    A DPP problem (costs are Parameters).  Returns the symmetric weight matrix (max 1).
+    One DPP problem per set of candidate pairs (`pairs`, the grid's allowed pairs without any
+    forbidden link); the costs c, the mask m (0 on a forbidden edge) and M are Parameters, so
+    every forbidden-link pattern re-solves the same problem.  M = sum over the connected
+    components of the allowed graph of 11^T/n_c (2 on a DG without any allowed edge): the
+    block-diagonal form of the constraint Lap_c + 11^T/n_c >= I_c on each component with two
+    or more DGs, so that, when the allowed graph falls apart (forbidden links, a DG with every
+    link forbidden), the others keep a consensus.  Returns the symmetric weight matrix (max 1).
     The shape is symmetric, so an edge {i, j} is a candidate only if both (i, j) and (j, i)
-    are allowed: a forbidden (i, j) removes the link in both directions.  If the allowed
-    graph falls apart (forbidden links, a DG with every link forbidden), the connectivity
-    constraint is imposed on each of its connected components with two or more DGs
-    (Lap_c + 11^T/n_c >= I_c), so the others keep a consensus."""
+    are, and a forbidden (i, j) removes the link in both directions."""
 
     def __init__(self, N: int, pairs):
         import scipy.sparse as sp
-        from scipy.sparse.csgraph import connected_components
         ps = set(pairs)
         und = sorted({(min(i, j), max(i, j)) for i, j in ps if (j, i) in ps})
         self.N, self.und = N, und
-        if not und:  # no candidate edge (all forbidden): no consensus
+        self.n_builds = 0
+        if not und:  # no candidate edge: no consensus
             self.prob = None
             return
         self.w = cp.Variable(len(und), nonneg=True)
         self.c = cp.Parameter(len(und), nonneg=True)
-        ii = np.array([i for i, _ in und])
-        jj = np.array([j for _, j in und])
-        A = sp.coo_matrix((np.ones(len(und)), (ii, jj)), shape=(N, N))
-        ncomp, lab = connected_components(A, directed=False)
-        cons = [self.w <= 1e3]
-        self.components = []
-        for cidx in range(ncomp):
-            nodes = np.nonzero(lab == cidx)[0]
-            n = len(nodes)
-            if n < 2:
-                continue
-            self.components.append(nodes.tolist())
-            loc = {int(v): t for t, v in enumerate(nodes)}
-            rows, cols, vals = [], [], []
-            for t, (i, j) in enumerate(und):
-                if i in loc and j in loc:
-                    a, b = loc[i], loc[j]
-                    for (r, c_, v) in ((a, a, 1.0), (b, b, 1.0), (a, b, -1.0), (b, a, -1.0)):
-                        rows.append(r * n + c_)
-                        cols.append(t)
-                        vals.append(v)
-            S = sp.csc_matrix((vals, (rows, cols)), shape=(n * n, len(und)))
-            Lap = cp.reshape(S @ self.w, (n, n), order="C")
-            cons.append(Lap + np.ones((n, n)) / n >> np.eye(n))
-        self.prob = cp.Problem(cp.Minimize(self.c @ self.w), cons)
+        self.mask = cp.Parameter(len(und), nonneg=True)
+        self.M = cp.Parameter((N, N), symmetric=True)
+        rows, cols, vals = [], [], []
+        for t, (i, j) in enumerate(und):
+            for (r, c_, v) in ((i, i, 1.0), (j, j, 1.0), (i, j, -1.0), (j, i, -1.0)):
+                rows.append(r * N + c_)
+                cols.append(t)
+                vals.append(v)
+        S = sp.csc_matrix((vals, (rows, cols)), shape=(N * N, len(und)))
+        Lap = cp.reshape(S @ cp.multiply(self.mask, self.w), (N, N), order="C")
+        self.prob = cp.Problem(cp.Minimize(self.c @ self.w), [self.w <= 1e3, Lap + self.M >> np.eye(N)])
+        self.n_builds = 1
 
-    def solve(self, cost_und: np.ndarray) -> np.ndarray:
+    def __getstate__(self):  # picklable: without Clarabel's warm-start objects
+        forget_solvers(self.prob)
+        return self.__dict__
+
+    def components(self, allowed: np.ndarray) -> list[list[int]]:
+        """The connected components (two or more DGs) of the candidate edges where allowed."""
+        import scipy.sparse as sp
+        from scipy.sparse.csgraph import connected_components
+        ii = np.array([i for (i, _), a in zip(self.und, allowed) if a], int)
+        jj = np.array([j for (_, j), a in zip(self.und, allowed) if a], int)
+        A = sp.coo_matrix((np.ones(len(ii)), (ii, jj)), shape=(self.N, self.N))
+        _, lab = connected_components(A, directed=False)
+        comps = [np.nonzero(lab == c)[0].tolist() for c in range(lab.max() + 1)]
+        return [c for c in comps if len(c) >= 2]
+
+    def solve(self, cost_und: np.ndarray, forbidden=()) -> np.ndarray:
+        """The shape for the costs of the candidate edges (self.und), without the forbidden
+        pairs ((i, j): the edge {i, j} is not used)."""
         W = np.zeros((self.N, self.N))
-        if self.prob is None:
+        fb = {(min(i, j), max(i, j)) for i, j in forbidden}
+        allowed = np.array([e not in fb for e in self.und], bool)
+        if self.prob is None or not allowed.any():
             return W
+        M = 2.0 * np.eye(self.N)  # a DG without an allowed edge: 0 + 2 >= 1, strictly
+        for comp in self.components(allowed):
+            M[np.ix_(comp, comp)] = 1.0 / len(comp)
         self.c.value = np.asarray(cost_und, float)
-        solve(self.prob)
+        self.mask.value = allowed.astype(float)
+        self.M.value = M
+        solve(self.prob, nonzero_only=True)
         if self.w.value is None:  # e.g. the allowed graph is disconnected: no consensus
             return W
         for t, (i, j) in enumerate(self.und):
-            W[i, j] = W[j, i] = max(float(self.w.value[t]), 0.0)
+            if allowed[t]:
+                W[i, j] = W[j, i] = max(float(self.w.value[t]), 0.0)
         mx = W.max()
         return W / mx if mx > 0 else W
 
@@ -476,9 +499,18 @@ class IfofpDPP:
         self.prob = cp.Problem(cp.Maximize(rho + nu),
                                [0.5 * (M + M.T) << 0, P >> 1e-9 * I3, rho <= 1e3, nu >= -1e3])
 
+    def __getstate__(self):  # picklable (a lock is not: a new lock in the copy; no solver objects)
+        forget_solvers(self.prob)
+        return {k: v for k, v in self.__dict__.items() if k != "lock"}
+
+    def __setstate__(self, state):
+        import threading
+        self.__dict__.update(state)
+        self.lock = threading.Lock()
+
     def __call__(self, Ah: np.ndarray, C: float, a: float, b: float) -> tuple[float, float]:
         Ah = np.asarray(Ah, float)
-        key = (Ah.tobytes(), float(C), float(a), float(b))  # exact inputs -> the same LMI, same answer
+        key = (Ah.tobytes(), float(C), float(a), float(b), cold())  # exact inputs -> the same LMI, same answer
         with self.lock:
             if key in self.memo:
                 return self.memo[key]

@@ -28,7 +28,7 @@ import cvxpy as cp
 import numpy as np
 
 from .errormodel import NetworkedModel, Sector
-from .solve import solve
+from .solve import cold, forget_solvers, solve
 from .lmi import ParamLMI, SymTerms, VarIndex, diag_scaling, min_eig
 
 
@@ -137,9 +137,12 @@ def gain_ok(K0: np.ndarray, u_s: np.ndarray, V_dc: np.ndarray, dV: float, dI: np
 
 # ------------------------------------------------------------------ local LMI (robust)
 class LocalLMI:
-    """DPP problem for one DG (re-solved for every DG and every gain candidate)."""
+    """DPP problem for one DG (re-solved for every DG and every gain candidate), with a memo of
+    the exact inputs: the same DG, gains and sector give the same LMI and the same answer, so a
+    long-lived instance re-checks kept gains of an unchanged sector without a solve."""
 
     def __init__(self, structure_P: str = "free", eps: float = 1e-6):
+        self.memo = {}
         self.vars = VarIndex()
         for nm in ("P00", "P01", "P02", "P11", "P12", "P22", "tau", "g2"):
             self.vars.add(nm, 1)
@@ -149,6 +152,10 @@ class LocalLMI:
         self.x = cp.Variable(self.vars.size)
         self.eps = eps
         self.prob = None
+
+    def __getstate__(self):  # picklable: without Clarabel's warm-start objects
+        forget_solvers(self.prob)
+        return self.__dict__
 
     def terms(self, Ah, C, L, a, b) -> SymTerms:
         v = {k: s.start for k, s in self.vars.slices.items()}
@@ -182,6 +189,15 @@ class LocalLMI:
         return T
 
     def solve(self, Ah, C, L, a, b):
+        key = (np.asarray(Ah, float).tobytes(), float(C), float(L), float(a), float(b), cold())
+        if key not in self.memo:
+            if len(self.memo) > 4096:
+                self.memo.clear()
+            self.memo[key] = self._solve(Ah, C, L, a, b)
+        r = self.memo[key]
+        return None if r is None else dict(r)
+
+    def _solve(self, Ah, C, L, a, b):
         T = self.terms(Ah, C, L, a, b)
         w0 = 1.0 / np.sqrt(L * C)
         W = np.array([np.sqrt(C), np.sqrt(L), np.sqrt(C) * w0])

@@ -37,6 +37,7 @@ from .global_ import allowed_pairs, comm_costs
 from .lines import line_indices
 from .solve import solve
 from .lmi import ParamLMI, SymTerms, VarIndex, diag_scaling, min_eig
+from .problem import Formulation, Problem, Solution, link_list
 
 
 # ------------------------------------------------------------------ local analysis (indices)
@@ -187,18 +188,24 @@ class PaperW:
         return T
 
 
-class Paper:
+class Paper(Formulation):
+    """The paper's formulation (module doc): local synthesis, lines, W.  It synthesises its
+    own local gains (keeps_local_gains False: a re-design without lost links is a full
+    design) and has no re-certification for new loads (recertifies False)."""
+
     name = "paper"
+    default_structure = "pi"
 
     def __init__(self):
         self._cache = {}
 
-    def solve(self, p) -> "Solution":
-        from .formulations import Solution, _links
+    def solve(self, p: Problem, loc: dict | None = None) -> Solution:
+        if loc is not None:
+            raise self._cannot_keep()
         t0 = time.perf_counter()
         m = p.model
         o = p.options
-        structure = o.structure or "pi"
+        structure = self.structure(o)
         K0 = np.zeros((m.N, 3))
         nu = np.zeros(m.N)
         rho = np.zeros(m.N)
@@ -218,7 +225,7 @@ class Paper:
                                   f"{r['status']})", {"dg": i, "K0": K0[i].tolist()})
         t_loc = time.perf_counter() - t0
         nu_l, rho_l, _ = line_indices(m.R, m.L)
-        pairs = allowed_pairs(m.N, p.grid.endpoints(), o.graph, getattr(o, "forbidden_links", ()))
+        pairs = allowed_pairs(m.N, p.grid.endpoints(), o.graph, p.forbidden)
         key = (m.N, m.nL, tuple(map(tuple, p.grid.endpoints())), o.graph, tuple(pairs))
         Wb = self._cache.get(key) or PaperW(m.N, m.nL, pairs)
         self._cache[key] = Wb
@@ -280,7 +287,7 @@ class Paper:
         k = np.zeros((m.N, m.N))
         for t, (i, j) in enumerate(pairs):
             k[i, j] = xv[V["q"]][t] / (-xv[V["p"]][i] * nu[i])
-        links = _links(k, o.link_tol)
+        links = link_list(k, o.link_tol)
         k_out = np.zeros_like(k)
         for i, j in links:
             k_out[i, j] = k[i, j]

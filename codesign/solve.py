@@ -9,7 +9,11 @@ decomposition.  Returns the status string; never raises for a solver failure.
 
 from __future__ import annotations
 
+import threading
+
 import cvxpy as cp
+import cvxpy.settings as _s
+from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import CLARABEL
 
 # Clarabel 0.11's default clique merge ('clique_graph') can also HANG in its setup (no panic, no
 # time limit, memory growing past 4 GB): measured on the robust analysis LMI of a 32-DG random
@@ -33,14 +37,75 @@ FAST = {"equilibrate_enable": False, "tol_gap_abs": 1e-6, "tol_gap_rel": 1e-6, "
 TIME_LIMIT = 300.0  # [s] per attempt; a solve past it returns status 'user_limit' / solver_error
 
 
-def solve(prob: cp.Problem, **settings) -> str:
+class _NonzeroClarabel(CLARABEL):
+    """Clarabel on the problem data without its explicit zeros.
+
+    cvxpy keeps the sparsity pattern of a DPP problem fixed (every entry a Parameter can
+    reach is stored, zero or not), and Clarabel's chordal decomposition reads its sparsity
+    from that pattern.  An LMI built for a superset of the consensus pattern (every allowed
+    link, the absent ones Parameter values 0: one problem for every forbidden-link pattern)
+    would be decomposed as if dense (2.5x the solve time on an 8-DG grid).  Dropping the
+    explicit zeros hands Clarabel exactly the data of the problem built for the actual
+    pattern (measured: the same solution to the last bit)."""
+
+    def name(self):
+        return "CLARABEL_NONZERO"
+
+    def solve_via_data(self, data, warm_start: bool, verbose: bool, solver_opts, solver_cache=None):
+        A = data[_s.A].copy()
+        A.eliminate_zeros()
+        return super().solve_via_data({**data, _s.A: A}, warm_start, verbose, solver_opts, solver_cache)
+
+
+NONZERO_CLARABEL = _NonzeroClarabel()
+
+_state = threading.local()
+
+
+class cold_starts:
+    """Context manager: every solve inside (this thread) starts Clarabel afresh.
+
+    cvxpy's default (warm_start=True) hands a re-solved problem to the Clarabel solver object
+    of its previous solve when the sparsity allows (``update``), which keeps that solve's
+    equilibration: the result of a solve then depends, to within the tolerances, on what was
+    solved before.  Inside this context each solve depends only on its own data, so a
+    long-lived Designer gives a contingency exactly the numbers a fresh one gives (the memos
+    of exact inputs keep cold and warm answers apart, see :func:`cold`)."""
+
+    def __enter__(self):
+        self.saved = cold()
+        _state.cold = True
+        return self
+
+    def __exit__(self, *exc):
+        _state.cold = self.saved
+        return False
+
+
+def forget_solvers(*probs) -> None:
+    """Drop the Clarabel solver objects cvxpy keeps for warm starts (problem._solver_cache):
+    they cannot be pickled, and a cold start needs none (the DPP canonicalisation stays)."""
+    for prob in probs:
+        if prob is not None:
+            prob._solver_cache = {}
+
+
+def cold() -> bool:
+    """True inside :class:`cold_starts` (part of the memo keys of exact inputs)."""
+    return getattr(_state, "cold", False)
+
+
+def solve(prob: cp.Problem, nonzero_only: bool = False, **settings) -> str:
+    """Solve with Clarabel (the attempts above); nonzero_only: without the explicit zeros of
+    the problem data (:class:`_NonzeroClarabel`; for problems built on a superset pattern)."""
     last = "solver_error"
     settings.setdefault("time_limit", TIME_LIMIT)
+    solver = NONZERO_CLARABEL if nonzero_only else cp.CLARABEL
     for n, extra in enumerate(ATTEMPTS):
         if n == len(ATTEMPTS) - 1:  # without decomposition a large LMI takes minutes: cap it
             settings = {**settings, "time_limit": min(settings["time_limit"], 60.0)}
         try:
-            prob.solve(solver=cp.CLARABEL, **{**settings, **extra})
+            prob.solve(solver=solver, warm_start=not cold(), **{**settings, **extra})
             return prob.status
         except (KeyboardInterrupt, SystemExit):
             raise

@@ -107,7 +107,6 @@ def linear_checks(design: Design, scenario: Scenario | None = None) -> dict:
 
 def recertify(design: Design, scenario: Scenario | None = None) -> dict:
     """A fresh analysis LMI (network dissipation with block-diagonal storage) for the stored gains."""
-    from .formulations import Options, Problem, Robust
     from .errormodel import NetworkedModel
     from .global_ import RobustData, RobustGlobal
     from .lmi import min_eig

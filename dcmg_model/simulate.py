@@ -110,6 +110,8 @@ class DiscreteController:
         if self.index is None:
             V = np.asarray(V, float)
             I_t = np.asarray(I_t, float)
+            if hasattr(self.law, "local"):  # the per-DG laws, as the controllers run them
+                return self._step_local(V, I_t)
             u = self.law.u(V, I_t, self.v)
             self.v = self.v + self.h * self.law.dv(V, I_t, self.v)
             return u
@@ -118,6 +120,22 @@ class DiscreteController:
             shares = np.full(self.law.N, np.nan)
         u = self.law.u_local(i, float(V), float(I_t), self.v, shares)
         self.v = self.v + self.h * self.law.dv_local(i, float(V), float(I_t), self.v, shares)
+        return u
+
+    def _step_local(self, V, I_t):
+        """Every DG's dcmg_model.local_law.LocalLaw (HierarchicalLaw.local), each on its own
+        measurements and the shares of tick k: the same code as the controller service."""
+        law = self.law
+        if getattr(self, "_version", None) != law.version:
+            self._locals = [law.local(i, self.h) for i in range(law.N)]
+            self._version = law.version
+        Vl, Il, vl = V.tolist(), I_t.tolist(), self.v.tolist()
+        shares = (I_t / law.P_n).tolist()
+        u = np.empty(law.N)
+        v1 = np.empty(law.N)
+        for i, lw in enumerate(self._locals):
+            u[i], v1[i] = lw.step(Vl[i], Il[i], vl[i], shares)
+        self.v = v1
         return u
 
 

@@ -140,43 +140,6 @@ def load_scenario_arg(name: str, n: int | None = None, seed: int | None = None,
     return scenarios.get(name)
 
 
-def load_design(path: str):
-    """The co-design artifact (design.json, schema dcmg.design/1) via codesign.artifact.load_design."""
-    try:
-        from codesign.artifact import load_design as _load
-    except ImportError:
-        raise CliError(f"--design {path}: reading designs needs codesign.artifact.load_design, "
-                       "which this installation does not have yet") from None
-    p = Path(path)
-    if not p.exists():
-        raise CliError(f"--design {path}: no such file")
-    try:
-        return _load(p)
-    except (ValueError, KeyError, TypeError) as e:
-        raise CliError(f"--design {path}: {e}") from None
-
-
-def law_from_design(design, grid):
-    """A HierarchicalLaw from a design: design.law(grid), or its fields local[i].K0,
-    global.k and equilibrium (V_r, u_s, I_t / I_t_ref)."""
-    import numpy as np
-
-    from dcmg_model.model import HierarchicalLaw
-
-    if hasattr(design, "law"):
-        return design.law(grid)
-    try:
-        K0 = np.array([np.asarray(loc.K0, float).reshape(3) for loc in design.local])
-        k = np.asarray(getattr(design, "global").k, float)
-        eq = design.equilibrium
-        I_ref = getattr(eq, "I_t", None)
-        if I_ref is None:
-            I_ref = getattr(eq, "I_t_ref")
-        return HierarchicalLaw(grid, K0, k, eq.V_r, eq.u_s, I_ref)
-    except AttributeError as e:
-        raise CliError(f"design: missing field ({e})") from None
-
-
 def _progress_printer(label: str):
     tty = sys.stderr.isatty()
     last = [-1]
@@ -239,7 +202,9 @@ def cmd_simulate(ns) -> int:
 
     runs = {}
     if ns.design:
-        hier = law_from_design(load_design(ns.design), grid)
+        from codesign.artifact import load_design
+
+        hier = load_design(ns.design).law(grid)
         runs["hierarchical"] = run(hier, "hierarchical")
         # the baseline gets the same inner-loop gains as the design (a fair comparison)
         runs["droop"] = run(DroopLaw(grid, K0=hier.K0), "droop")

@@ -17,6 +17,7 @@ PR_SET_PDEATHSIG so that they die if the launcher is killed outright.  Exit code
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import signal
@@ -28,17 +29,27 @@ from pathlib import Path
 
 import numpy as np
 
+import msgspec
+
 from . import protocol as P
+from .options import (ControllerOptions, ManagerOptions, MonitorOptions, PlantOptions,
+                      RecorderOptions, ScenarioOptions, UpOptions, ZenohOptions, add_arguments,
+                      from_namespace, parser_for, to_argv, validate)
 from .runtime import log, set_pdeathsig, service_cli
-from .zsession import DEFAULT_ENDPOINT, open_session, router_config
+from .zsession import open_session, router_config
 
 ROLE = "launcher"
 
 
 class Child:
-    def __init__(self, name: str, argv: list[str], log_path: Path, env: dict):
+    """A child process; `opts` and `module`: a dcmg service started from its options."""
+
+    def __init__(self, name: str, argv: list[str], log_path: Path, env: dict, opts=None,
+                 module: str | None = None):
         self.name = name
         self.argv = argv
+        self.opts = opts
+        self.module = module
         self.log_path = log_path
         self._log = open(log_path, "wb")
         self.proc = subprocess.Popen(argv, stdout=self._log, stderr=subprocess.STDOUT, env=env,
@@ -104,6 +115,20 @@ class Supervisor:
         self.children.append(c)
         return c
 
+    def spawn_service(self, name: str, module: str, opts) -> Child:
+        """Start ``python -m services.<module>`` with the command line of its options Struct."""
+        c = Child(name, child_argv(module, to_argv(validate(opts))),
+                  self.log_dir / f"{name.replace('/', '-')}.log", self.env, opts, module)
+        self.children.append(c)
+        return c
+
+    def _endpoint(self, c: Child) -> str | None:
+        """The --listen endpoint of child `c`."""
+        z = getattr(c.opts, "zenoh", None)
+        if z is not None:
+            return z.listen
+        return c.argv[c.argv.index("--listen") + 1] if "--listen" in c.argv else None
+
     def get(self, name: str) -> Child:
         for c in self.children:
             if c.name == name:
@@ -129,22 +154,32 @@ class Supervisor:
     def restart(self, name: str, extra: list[str] = ()) -> Child:
         """(Re)start child `name` with its original arguments (killing it first if it still
         runs).  Its --mesh becomes every other child's endpoint: the children that had
-        connected to it lost that link when it died, so the new process links to all."""
+        connected to it lost that link when it died, so the new process links to all.  A
+        service started by spawn_service is restarted from its options (`extra`, e.g.
+        ["--resume"], parsed as more of its flags); any other child from its argv."""
         try:
             old = self.get(name)
             self.kill(name)
         except KeyError:
             old = next(c for c in reversed(self.retired) if c.name == name)
-        argv = list(old.argv)
-        if "--mesh" in argv:
-            eps = []
-            for c in self.children:
-                if "--listen" in c.argv:
-                    eps.append(c.argv[c.argv.index("--listen") + 1])
-            argv[argv.index("--mesh") + 1] = ",".join(eps)
-        argv += [a for a in extra if a not in argv]
+        eps = [e for e in map(self._endpoint, self.children) if e]
+        opts = old.opts
+        if opts is not None:  # a service: its options, `extra` parsed as more of its flags
+            if getattr(opts, "zenoh", None) is not None and opts.zenoh.mesh:
+                opts = msgspec.structs.replace(
+                    opts, zenoh=msgspec.structs.replace(opts.zenoh, mesh=",".join(eps)))
+            if extra:
+                cls = type(opts)
+                opts = from_namespace(cls, parser_for(cls).parse_args([*to_argv(opts), *extra]))
+            argv = child_argv(old.module, to_argv(opts))
+        else:
+            argv = list(old.argv)
+            if "--mesh" in argv:
+                argv[argv.index("--mesh") + 1] = ",".join(eps)
+            argv += [a for a in extra if a not in argv]
         n = sum(1 for c in self.retired if c.name == name)
-        c = Child(name, argv, self.log_dir / f"{name.replace('/', '-')}.restart{n}.log", self.env)
+        c = Child(name, argv, self.log_dir / f"{name.replace('/', '-')}.restart{n}.log", self.env,
+                  opts, old.module)
         self.children.append(c)
         self.restarts.append({"name": name, "pid": c.pid, "t": time.monotonic()})
         return c
@@ -185,38 +220,41 @@ def child_argv(module: str, args: list[str]) -> list[str]:
     return [sys.executable, "-m", f"services.{module}", *args]
 
 
-def run_up(ns, hook=None) -> int:
-    """hook (drills): an object with .started(session, sup, keys) called once the run has
+def run_up(opts: UpOptions, hook=None) -> int:
+    """`dcmg up` with its options (an argparse Namespace of the same flags is accepted).
+    hook (drills): an object with .started(session, sup, keys) called once the run has
     started and .poll(session, sup) called about every 20 ms while it runs."""
     from dcmg_model.schema import GridError
 
     from .manager import initial_design
-    from .runtime import scenario_from_args
 
-    sc = scenario_from_args(ns)
-    if ns.record == "essential":
+    if isinstance(opts, argparse.Namespace):
+        opts = from_namespace(UpOptions, opts)
+    validate(opts)
+    sc = opts.scenario.load()
+    record = opts.record
+    if record == "essential":
         from .recorder import ESSENTIAL
 
-        ns.record = ESSENTIAL
-    rt_priority = getattr(ns, "rt_priority", 0) or 0
-    if rt_priority and (ns.mode != "realtime" or not 1 <= rt_priority <= 99):
-        raise GridError(f"--rt-priority {rt_priority}: a SCHED_FIFO priority 1..99, for "
+        record = ESSENTIAL
+    if opts.rt_priority and opts.mode != "realtime":
+        raise GridError(f"--rt-priority {opts.rt_priority}: a SCHED_FIFO priority 1..99, for "
                         f"--mode realtime only (lockstep never sleeps: it would take the machine)")
-    if ns.duration is not None:
-        if not ns.duration > 0:
-            raise GridError(f"--duration = {ns.duration} must be positive")
-        sc.duration = float(ns.duration)
-    out = Path(ns.out)
+    if opts.duration is not None:
+        sc.duration = float(opts.duration)
+    out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
-    design = initial_design(sc, ns.design)
-    (out / "design.json").write_text(json.dumps(design, indent=2))
-    endpoint = ns.connect or ns.listen
-    scen_args = ["--scenario", ns.scenario]
-    if ns.scenario == "random":
-        scen_args += ["--n", str(ns.n or 4), "--seed", str(ns.seed or 0)]
-    if ns.scenario not in ("paper", "random") and ns.duration is not None:
-        pass  # the plant gets --duration explicitly below
-    common = [*scen_args, "--connect", endpoint]
+    design = initial_design(sc, opts.design)
+    if isinstance(design, dict):
+        (out / "design.json").write_text(json.dumps(design, indent=2))
+    else:  # a codesign.artifact.Design
+        from codesign.artifact import save_design
+
+        save_design(design, out / "design.json")
+    endpoint = opts.connect or opts.listen
+    scen = opts.scenario
+    if scen.name == "random":  # the children see the same random scenario
+        scen = ScenarioOptions(name="random", n=scen.n or 4, seed=scen.seed or 0)
     keys = P.Keys(sc.grid.name)
     N = sc.grid.N
     stop = threading.Event()
@@ -237,7 +275,7 @@ def run_up(ns, hook=None) -> int:
     wall0 = time.perf_counter()
     rc = 0
     try:
-        with open_session(router_config(ns.listen, ns.connect)) as s:
+        with open_session(router_config(opts.listen, opts.connect)) as s:
             import zenoh
 
             def on_alive(sample):
@@ -256,54 +294,49 @@ def run_up(ns, hook=None) -> int:
 
             lsub = s.liveliness().declare_subscriber(f"{keys.base}/alive/**", on_alive, history=True)
             ssub = s.declare_subscriber(keys.status("plant"), on_plant_status)
-            mode = ns.mode
+            mode = opts.mode
             stats_path = out / "plant_stats.json"
             names = ["recorder", "manager", *(f"controller/{i}" for i in range(N)), "plant"]
-            if ns.monitor:
+            if opts.monitor:
                 names.append("monitor")
             from .zsession import free_port
 
             eps = {n: f"tcp/127.0.0.1:{free_port()}" for n in names}
 
-            def mesh(name):
-                """This child's own endpoint; it connects to the children before it in `names`
-                (each pair linked once, by the later one: no simultaneous-open race) and
-                waits for links to all the others."""
+            def base(name) -> dict:
+                """The scenario and zenoh options of child `name`: its own endpoint; it connects
+                to the children before it in `names` (each pair linked once, by the later one:
+                no simultaneous-open race) and waits for links to all the others."""
                 before = names[:names.index(name)]
-                return ["--listen", eps[name], "--mesh", ",".join(eps[n] for n in before),
-                        "--mesh-size", str(len(names) - 1)]
+                return {"scenario": scen, "zenoh": ZenohOptions(
+                    connect=endpoint, listen=eps[name], mesh=",".join(eps[n] for n in before),
+                    mesh_size=len(names) - 1)}
 
-            sup.spawn("recorder", child_argv("recorder", [*common, *mesh("recorder"), "--out", str(out / "raw"),
-                                                          "--streams", ns.record]))
-            margs = [*common, *mesh("manager"), "--design", str(out / "design.json"), "--period", str(ns.period),
-                     "--out", str(out)]
-            if ns.no_redesign:
-                margs.append("--no-redesign")
-            if ns.redesign_initial:
-                margs.append("--redesign-initial")
-            if ns.margin is not None:
-                margs += ["--margin", str(ns.margin)]
-            sup.spawn("manager", child_argv("manager", margs))
-            rt = ["--rt-priority", str(rt_priority)] if rt_priority else []
+            sup.spawn_service("recorder", "recorder", RecorderOptions(
+                **base("recorder"), out=str(out / "raw"), streams=record))
+            margin = {} if opts.margin is None else {"margin": opts.margin}
+            sup.spawn_service("manager", "manager", ManagerOptions(
+                **base("manager"), design=str(out / "design.json"), period=opts.period, out=str(out),
+                redesign=opts.redesign, redesign_initial=opts.redesign_initial, **margin))
             for i in range(N):
-                sup.spawn(f"controller/{i}", child_argv("controller", [*common, *mesh(f"controller/{i}"), "--dg", str(i),
-                                                                       "--mode", mode, *rt]))
-            pargs = [*common, *mesh("plant"), "--mode", mode, "--period", str(ns.period), "--duration",
-                     str(sc.duration), "--stats-out", str(stats_path), "--timeout", str(ns.timeout), *rt]
-            plant = sup.spawn("plant", child_argv("plant", pargs))
-            if ns.monitor:
-                sup.spawn("monitor", child_argv("monitor", [*common, *mesh("monitor")]))
+                sup.spawn_service(f"controller/{i}", "controller", ControllerOptions(
+                    **base(f"controller/{i}"), dg=i, mode=mode, rt_priority=opts.rt_priority))
+            plant = sup.spawn_service("plant", "plant", PlantOptions(
+                **base("plant"), mode=mode, period=opts.period, duration=sc.duration,
+                stats_out=str(stats_path), timeout=opts.timeout, rt_priority=opts.rt_priority))
+            if opts.monitor:
+                sup.spawn_service("monitor", "monitor", MonitorOptions(**base("monitor")))
             expected = {"recorder", "manager", "plant", *(f"controller/{i}" for i in range(N))}
             t0 = time.monotonic()
             while not stopping() and not expected <= alive:
                 if sup.failed():
                     raise RuntimeError("a process failed during start-up")
-                if time.monotonic() - t0 > ns.start_timeout:
+                if time.monotonic() - t0 > opts.start_timeout:
                     for c in sup.children:  # stacks of the missing ones into their logs
                         if c.name in expected - alive and c.poll() is None:
                             os.kill(c.pid, signal.SIGUSR1)
                     time.sleep(0.5)
-                    raise RuntimeError(f"not every process came up within {ns.start_timeout} s; "
+                    raise RuntimeError(f"not every process came up within {opts.start_timeout} s; "
                                        f"missing {sorted(expected - alive)}")
                 time.sleep(0.02)
             t_up = time.monotonic() - t0
@@ -332,8 +365,8 @@ def run_up(ns, hook=None) -> int:
                     if c.name not in reported:
                         reported.add(c.name)
                         log(ROLE, f"{c.name} exited with code {c.poll()}; the run goes on")
-                if ns.wall_timeout and now - t_start > ns.wall_timeout:
-                    log(ROLE, f"wall-clock timeout {ns.wall_timeout} s")
+                if opts.wall_timeout and now - t_start > opts.wall_timeout:
+                    log(ROLE, f"wall-clock timeout {opts.wall_timeout} s")
                     rc = 1
                     break
                 stop.wait(0.02)
@@ -359,7 +392,7 @@ def run_up(ns, hook=None) -> int:
     if failed:
         rc = 1
     wall = time.perf_counter() - wall0
-    run = {"scenario": sc.name, "mode": ns.mode, "duration_s": sc.duration, "wall_s": wall,
+    run = {"scenario": sc.name, "mode": opts.mode, "duration_s": sc.duration, "wall_s": wall,
            "signal": got_signal[0] if got_signal else None,
            "children": {c.name: c.poll() for c in sup.children},
            "restarts": [{k: v for k, v in r.items() if k != "t"} for r in sup.restarts]}
@@ -382,7 +415,7 @@ def run_up(ns, hook=None) -> int:
             (out / "metrics.json").write_text(json.dumps(m, indent=2, default=_jd))
             write_figures(res, out)
             run["trace_ticks"] = int(res.t.size)
-            print(f"dcmg up {sc.name} ({ns.mode}): {res.t.size} ticks, wall {wall:.1f} s; wrote "
+            print(f"dcmg up {sc.name} ({opts.mode}): {res.t.size} ticks, wall {wall:.1f} s; wrote "
                   f"{out / 'trace.parquet'}, {out / 'metrics.json'}, figures")
         except Exception as e:  # noqa: BLE001
             log(ROLE, f"could not build the trace: {type(e).__name__}: {e}")
@@ -449,7 +482,7 @@ def build_result(streams_path, scenario, run: dict | None = None):
         V_r = np.full(N, grid.V_ref)
         for c in cfgs:
             if c.activation_tick <= tick:
-                V_r[c.dg] = c.V_r
+                V_r[c.dg] = c.law.V_r
         return V_r
     h = (t[1] - t[0]) if T > 1 else 1e-3
     events, bounds = [], [(0, "initial", tel[ticks[0]])]
@@ -475,46 +508,21 @@ def build_result(streams_path, scenario, run: dict | None = None):
 
 
 def _args(p):
-    p.add_argument("--scenario", default="paper", help="built-in name or scenario TOML file")
-    p.add_argument("--n", type=int, default=None, help="number of DGs (random scenario)")
-    p.add_argument("--seed", type=int, default=None, help="seed (random scenario)")
-    p.add_argument("--design", default=None, help="design.json (default: run the co-design)")
-    p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
-    p.add_argument("--duration", type=float, default=None, help="[s] (default: the scenario's)")
-    p.add_argument("--period", type=float, default=1e-3, help="control period [s]")
-    p.add_argument("--out", default="out/up", help="output directory")
-    p.add_argument("--listen", default=DEFAULT_ENDPOINT, metavar="ENDPOINT",
-                   help=f"the launcher's zenoh router endpoint (default {DEFAULT_ENDPOINT})")
-    p.add_argument("--connect", default=None, metavar="ENDPOINT",
-                   help="join an existing zenoh router instead of listening")
-    p.add_argument("--monitor", action="store_true", help="also start `dcmg monitor`")
-    p.add_argument("--record", default="all",
-                   help="recorder streams: 'all' or 'essential' (telemetry, configs, acks, "
-                        "events, status: meas, share and cmd are implied by telemetry) or a comma list")
-    p.add_argument("--no-redesign", action="store_true", help="the manager keeps the initial design")
-    p.add_argument("--redesign-initial", action="store_true",
-                   help="the manager re-chooses the operating point for the initial loads")
-    p.add_argument("--margin", type=int, default=None, help="activation margin [ticks]")
-    p.add_argument("--timeout", type=float, default=2.0, help="plant: lockstep command timeout [s]")
-    p.add_argument("--start-timeout", type=float, default=60.0, help="[s] to wait for every process")
-    p.add_argument("--wall-timeout", type=float, default=None, help="[s] abort the run after this")
-    p.add_argument("--rt-priority", type=int, default=0, metavar="P",
-                   help="realtime mode: plant and controllers run under SCHED_FIFO priority P "
-                        "(1..99; 0 = normal scheduling, the default)")
+    """The `dcmg up` arguments (options.UpOptions) on parser `p`."""
+    add_arguments(p, UpOptions)
 
 
-
-
-def run(ns) -> int:
-    """Run with parsed arguments (`dcmg up` calls this)."""
+def run(opts: UpOptions) -> int:
+    """Run with its options (`dcmg up` calls this)."""
     try:
-        return run_up(ns)
+        return run_up(opts)
     except (ValueError, OSError) as e:
         print(f"dcmg up: error: {e}", file=sys.stderr)
         return 2
 
 
-add_parser, main = service_cli('up', 'run the whole multi-process system on one host', __doc__, _args, run)
+add_parser, main = service_cli('up', 'run the whole multi-process system on one host', __doc__,
+                               UpOptions, run)
 
 
 if __name__ == "__main__":

@@ -15,18 +15,20 @@ import threading
 import time
 
 from . import protocol as P
-from .runtime import Service, common_args, scenario_from_args, zenoh_kw, service_cli
+from .options import MonitorOptions
+from .runtime import Service, scenario_from_args, service_cli, zenoh_kw
 
 
 class Monitor(Service):
     role = "monitor"
 
-    def __init__(self, grid, every: float = 0.5, once: bool = False, wait: float = 2.0,
-                 out=sys.stdout, **kw):
-        super().__init__(grid.name, None, status_period=every, **kw)
+    def __init__(self, grid, opts: MonitorOptions | None = None, out=sys.stdout):
+        opts = MonitorOptions() if opts is None else opts
+        super().__init__(grid.name, None, status_period=opts.every, **zenoh_kw(opts))
+        self.opts = opts
         self.grid = grid
-        self.once = once
-        self.wait = wait
+        self.once = opts.once
+        self.wait = opts.wait
         self.out = out
         self.lock = threading.Lock()
         self.tel: P.Telemetry | None = None
@@ -114,22 +116,14 @@ class Monitor(Service):
               file=self.out, flush=True)
 
 
-def _args(p):
-    common_args(p)
-    p.add_argument("--every", type=float, default=0.5, help="refresh period [s]")
-    p.add_argument("--once", action="store_true", help="print one frame and exit")
-    p.add_argument("--wait", type=float, default=2.0, help="with --once: wait this long first [s]")
+def run(opts: MonitorOptions) -> int:
+    """Run with its options (`dcmg monitor` calls this)."""
+    sc = scenario_from_args(opts)
+    return Monitor(sc.grid, opts).run()
 
 
-
-
-def run(ns) -> int:
-    """Run with parsed arguments (`dcmg monitor` calls this)."""
-    sc = scenario_from_args(ns)
-    return Monitor(sc.grid, every=ns.every, once=ns.once, wait=ns.wait, **zenoh_kw(ns)).run()
-
-
-add_parser, main = service_cli('monitor', 'live terminal view of a running system', __doc__, _args, run)
+add_parser, main = service_cli('monitor', 'live terminal view of a running system', __doc__,
+                               MonitorOptions, run)
 
 
 if __name__ == "__main__":

@@ -41,9 +41,10 @@ import math
 
 import msgspec
 
+from dcmg_model.local_law import LawError, Lead, LocalLaw, Peer  # noqa: F401 (Config's law)
 from dcmg_model.schema import Event
 
-SCHEMA_VERSION = 2  # 2: Config.lead_*, Telemetry.leaving, EventMsg dg_leave (2026-12-14)
+SCHEMA_VERSION = 3  # 3: Config carries the LocalLaw (2026-12-17); 2: Config.lead_*, Telemetry.leaving, dg_leave
 ROOT = "dcmg"
 
 
@@ -92,29 +93,21 @@ class Share(msgspec.Struct, tag="share", **_S):
     epoch: int
 
 
-class Peer(msgspec.Struct, array_like=True, forbid_unknown_fields=True):
-    j: int
-    k: float  # k_ij [V per A/kW]
-
-
 class Config(msgspec.Struct, tag="config", **_S):
-    """Manager -> controller i: the law of DG i from `activation_tick` on.
+    """Manager -> controller i: the law of DG i from `activation_tick` on, in an envelope.
 
-    u_i = u_s + K0[0] (V - V_r) + K0[1] (I_t - I_t_ref) + K0[2] v_i
-          + sum_peers k (I_t/P_n - s_j)            (Eq:Controller, Eq:ControllerG)
+    `law` is the DG's dcmg_model.local_law.LocalLaw (its gains, references, peers and
+    their k_ij, control period, reference lead): the same object the design builds
+    (codesign.artifact.Design.local_law) and the controller steps per tick.  The envelope:
+    epoch, activation tick, stale-share limit, the initial integrator state of a first
+    config, the design it comes from, and its authenticity (services/security.py).
     """
 
     v: int
     epoch: int
     dg: int
-    K0: list[float]  # [k_V, k_I, k_v]
-    V_r: float  # [V]
-    u_s: float  # [V]
-    I_t_ref: float  # [A]
-    P_n: float  # [kW]
-    peers: list[Peer]
+    law: LocalLaw
     activation_tick: int
-    period: float  # [s] control period h
     stale_ticks: int  # a peer share older than this many ticks is dropped
     v0: float | None = None  # [V s] initial integrator state (first config of a run only)
     design_id: str = ""
@@ -123,32 +116,23 @@ class Config(msgspec.Struct, tag="config", **_S):
     # manager and an HMAC-SHA256 tag over the message with sig = b"" (empty when no key is set)
     manager: str = "manager"
     sig: bytes = b""
-    # reference lead of a re-design (docs/theory.md "Reference lead"): from activation_tick on,
-    # with f = exp(-(tick - activation_tick) h / lead_tau):  V_r + f lead_V, I_t_ref + f lead_I,
-    # u_s + f lead_u  (lead_tau = 0: none)
-    lead_V: float = 0.0  # [V]
-    lead_I: float = 0.0  # [A]
-    lead_u: float = 0.0  # [V]
-    lead_tau: float = 0.0  # [s]
 
-
-def config_lead(cfg: Config):
-    """A config's reference lead (docs/theory.md §9) as the terms it adds to DG i's law,
-    times f = lead_factor(...): du = lead_u - k_V lead_V - k_I lead_I on u_i (u_s + f lead_u,
-    V_r + f lead_V, I_t_ref + f lead_I in Eq:Controller) and V_r + f lead_V in Eq:error.
-    (activation tick, h/tau, lead_V, du), or None without a lead."""
-    if not cfg.lead_tau > 0:
-        return None
-    du = cfg.lead_u - cfg.K0[0] * cfg.lead_V - cfg.K0[1] * cfg.lead_I
-    return (cfg.activation_tick, cfg.period / cfg.lead_tau, cfg.lead_V, du)
-
-
-def lead_factor(ld, tick: int) -> float:
-    """f = exp(-(tick - activation) h / tau) of a config_lead; 0 before its activation
-    tick or without one."""
-    if ld is None or tick < ld[0]:
-        return 0.0
-    return math.exp(-(tick - ld[0]) * ld[1])
+    def check(self, N: int) -> "Config":
+        """ProtocolError naming the field when the config is not a valid law of DG `dg`."""
+        if self.law.dg != self.dg:
+            raise ProtocolError(f"config for DG {self.dg} carries the law of DG {self.law.dg}")
+        if self.stale_ticks < 0:
+            raise ProtocolError(f"config stale_ticks = {self.stale_ticks} must be >= 0")
+        if self.v0 is not None and not math.isfinite(self.v0):
+            raise ProtocolError(f"config v0 = {self.v0!r} is not finite")
+        if self.law.lead is not None and self.law.lead.tick != self.activation_tick:
+            raise ProtocolError(f"config lead.tick = {self.law.lead.tick} is not its activation_tick "
+                                f"= {self.activation_tick}")
+        try:
+            self.law.check(N)
+        except LawError as e:
+            raise ProtocolError(f"config: {e}") from None
+        return self
 
 
 class ConfigAck(msgspec.Struct, tag="ack", **_S):

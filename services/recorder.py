@@ -29,7 +29,8 @@ import time
 from pathlib import Path
 
 from . import protocol as P
-from .runtime import Service, common_args, log, scenario_from_args, zenoh_kw, service_cli
+from .options import RecorderOptions
+from .runtime import Service, log, scenario_from_args, service_cli, zenoh_kw
 
 KINDS = {"meas": P.Measurement, "cmd": P.Command, "share": P.Share, "config": P.Config,
          "ack": P.ConfigAck, "telemetry": P.Telemetry, "events": P.EventMsg, "status": P.Status,
@@ -50,11 +51,11 @@ def category(key: str) -> str:
 class Recorder(Service):
     role = "recorder"
 
-    def __init__(self, grid_name: str, out: str, connect: str | None = None,
-                 streams: str = "all", listen: str | None = None, mesh=(), mesh_size=None):
-        super().__init__(grid_name, None, connect, listen=listen, mesh=mesh, mesh_size=mesh_size)
-        self.out = Path(out)
-        self.streams = streams
+    def __init__(self, grid_name: str, opts: RecorderOptions):
+        super().__init__(grid_name, None, **zenoh_kw(opts))
+        self.opts = opts
+        self.out = Path(opts.out)
+        self.streams = opts.streams
         self.rows: list[tuple[int, str, bytes]] = []
         self.lock = threading.Lock()
 
@@ -198,23 +199,14 @@ def load_streams(path) -> dict[str, list]:
     return out
 
 
-def _args(p):
-    common_args(p)
-    p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--streams", default="all",
-                   help="'all' (every key under dcmg/<grid>/) or a comma list of categories, "
-                        f"e.g. {ESSENTIAL} (meas, share and cmd are implied by telemetry)")
+def run(opts: RecorderOptions) -> int:
+    """Run with its options (`dcmg recorder` calls this)."""
+    sc = scenario_from_args(opts)
+    return Recorder(sc.grid.name, opts).run()
 
 
-
-
-def run(ns) -> int:
-    """Run with parsed arguments (`dcmg recorder` calls this)."""
-    sc = scenario_from_args(ns)
-    return Recorder(sc.grid.name, ns.out, **zenoh_kw(ns), streams=ns.streams).run()
-
-
-add_parser, main = service_cli('recorder', 'record every stream of a running system', __doc__, _args, run)
+add_parser, main = service_cli('recorder', 'record every stream of a running system', __doc__,
+                               RecorderOptions, run)
 
 
 if __name__ == "__main__":

@@ -24,13 +24,15 @@ matching KEYEXPR is alive), else 1 with the reason on stderr.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
 import sys
 import threading
 import time
+
+from .options import RouterOptions
+from .runtime import service_cli
 
 ENV_CONFIG = "DCMG_ZENOH_CONFIG"
 ENV_CONNECT = "DCMG_ZENOH_CONNECT"
@@ -88,14 +90,15 @@ def locators(session, timeout: float = 2.0) -> list[str]:
     return []
 
 
-def run(config_file: str | None, listen: list[str] | None, connect: list[str] | None,
-        stop: threading.Event | None = None, out=None, signalled: list | None = None) -> int:
+def serve(opts: RouterOptions, stop: threading.Event | None = None, out=None,
+          signalled: list | None = None) -> int:
     """Open the router, print the ready line, serve until `stop` is set (SIGINT/SIGTERM)."""
     import zenoh
 
     out = sys.stdout if out is None else out
     stop = threading.Event() if stop is None else stop
-    cfg = build_config(config_file, listen, connect, mode="router")
+    cfg = build_config(opts.config, list(opts.listen) or None, list(opts.connect) or None,
+                       mode="router")
     zenoh.try_init_log_from_env()
     try:
         session = zenoh.open(cfg)
@@ -155,56 +158,29 @@ def probe(config_file: str | None, connect: str | None, liveliness: str | None,
         s.close()
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default=None, metavar="FILE",
-                   help="Zenoh 1.x JSON5 configuration (e.g. docker/zenoh/router.json5)")
-    p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
-                   help="listen on ENDPOINT, e.g. tls/0.0.0.0:7447 (repeatable; replaces the file's)")
-    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                   help="connect to another router (repeatable; a router mesh)")
-
-
-def cmd_router(ns) -> int:
-    """The ``dcmg router`` subcommand body (argparse Namespace -> exit code)."""
-    stop, signalled = threading.Event(), []
-    _install_signals(signalled)
-    try:
-        return run(ns.config, ns.listen, ns.connect, stop, signalled=signalled)
-    except RouterError as e:
-        print(f"dcmg router: error: {e}", file=sys.stderr)
-        return 2
-
-
-def add_parser(subparsers) -> argparse.ArgumentParser:
-    """Register ``router`` on the ``dcmg`` sub-parsers (services/cli.py)."""
-    help_ = "run a Zenoh router (zenoh-python, router mode) until SIGINT/SIGTERM"
-    p = subparsers.add_parser("router", help=help_, description=help_)
-    add_arguments(p)
-    # services/cli.py conventions: ns._func(ns) -> int and ns._name; the service modules'
-    # convention ns._main(argv) -> int is offered too (main() parses the same arguments)
-    p.set_defaults(_func=cmd_router, _main=main, _name="router")
-    return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m services.router",
-                                description="a Zenoh router (zenoh-python, router mode)")
-    add_arguments(p)
-    p.add_argument("--probe", action="store_true",
-                   help="health check: open a client session and exit 0 if a router answers")
-    p.add_argument("--liveliness", default=os.environ.get(ENV_LIVELINESS) or None,
-                   metavar="KEYEXPR", help=f"with --probe: also require a live token (${ENV_LIVELINESS})")
-    p.add_argument("--timeout", type=float, default=3.0, help="with --probe: seconds")
-    ns = p.parse_args(argv)
-    if ns.probe:
+def run(opts: RouterOptions) -> int:
+    """``dcmg router`` / ``python -m services.router``: serve, or with --probe the health check."""
+    if opts.probe:
         try:
-            ok, msg = probe(ns.config, (ns.connect or [None])[0], ns.liveliness, ns.timeout)
+            ok, msg = probe(opts.config, opts.connect[0] if opts.connect else None,
+                            opts.liveliness or os.environ.get(ENV_LIVELINESS) or None, opts.timeout)
         except RouterError as e:
             ok, msg = False, str(e)
         print(f"dcmg router probe: {'ok' if ok else 'FAIL'}: {msg}",
               file=sys.stdout if ok else sys.stderr, flush=True)
         return 0 if ok else 1
-    return cmd_router(ns)
+    stop, signalled = threading.Event(), []
+    _install_signals(signalled)
+    try:
+        return serve(opts, stop, signalled=signalled)
+    except RouterError as e:
+        print(f"dcmg router: error: {e}", file=sys.stderr)
+        return 2
+
+
+add_parser, main = service_cli(
+    "router", "run a Zenoh router (zenoh-python, router mode) until SIGINT/SIGTERM", __doc__,
+    RouterOptions, run)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -292,47 +292,67 @@ class Service:
 
 def service_cli(name: str, help: str, doc: str, args, run):
     """The two entry points of a service module: ``add_parser(subparsers)`` (the ``dcmg NAME``
-    subcommand, whose ``_func`` is `run`) and ``main(argv)`` (``python -m services.NAME``);
-    `args(parser)` adds the arguments to either parser."""
+    subcommand) and ``main(argv)`` (``python -m services.NAME``).  `args` is the service's
+    options Struct (services/options.py): the parsers are built from it and `run(opts)` gets
+    the validated options (a bad value: exit 2 naming the flag); or (older services) a function
+    `args(parser)` adding the arguments, and `run(namespace)`."""
     import argparse
 
+    from .options import Options, OptionsError, add_arguments, from_namespace
+
     description = doc.split("\n")[0]
+    typed = isinstance(args, type) and issubclass(args, Options)
+    build = (lambda p: add_arguments(p, args)) if typed else args
+
+    def call(p, ns) -> int:
+        if not typed:
+            return run(ns)
+        try:
+            opts = from_namespace(args, ns)
+        except OptionsError as e:
+            p.error(str(e))
+        return run(opts)
 
     def add_parser(subparsers):
         p = subparsers.add_parser(name, help=help, description=description)
-        args(p)
-        p.set_defaults(_func=run)
+        build(p)
+        p.set_defaults(_func=lambda ns: call(p, ns))
         return p
 
     def main(argv=None) -> int:
         p = argparse.ArgumentParser(prog=f"dcmg {name}", description=description)
-        args(p)
-        return run(p.parse_args(argv))
+        build(p)
+        return call(p, p.parse_args(argv))
 
     return add_parser, main
 
 
 def common_args(p, dg: bool = False) -> None:
-    from .zsession import add_zenoh_args
+    """--scenario, --n, --seed and the zenoh options (options.ServiceOptions)."""
+    from .options import ServiceOptions, add_arguments
 
-    p.add_argument("--scenario", default="paper", help="built-in name or scenario TOML file")
-    p.add_argument("--n", type=int, default=None, help="number of DGs (random scenario)")
-    p.add_argument("--seed", type=int, default=None, help="seed (random scenario)")
-    add_zenoh_args(p)
+    add_arguments(p, ServiceOptions)
 
 
 def add_rt_args(p) -> None:
-    p.add_argument("--rt-priority", type=int, default=0, metavar="P",
-                   help="realtime mode: run under SCHED_FIFO priority P (1..99; 0 = normal, default)")
+    from .options import RT_PRIORITY_HELP
+
+    p.add_argument("--rt-priority", type=int, default=0, metavar="P", help=RT_PRIORITY_HELP)
 
 
 def zenoh_kw(ns) -> dict:
-    return {"connect": ns.connect, "listen": ns.listen, "mesh": ns.mesh, "mesh_size": ns.mesh_size}
+    """Service(...) keyword arguments from options.ZenohOptions, a Struct holding one
+    (.zenoh) or an argparse Namespace."""
+    z = getattr(ns, "zenoh", ns)
+    return {"connect": z.connect, "listen": z.listen, "mesh": z.mesh, "mesh_size": z.mesh_size}
 
 
 def scenario_from_args(ns):
-    from dcmg_model import scenarios
+    """The scenario of options.ScenarioOptions, a Struct holding one (.scenario) or an
+    argparse Namespace (--scenario, --n, --seed)."""
+    from .options import ScenarioOptions
 
-    if ns.scenario == "random":
-        return scenarios.get("random", N=ns.n or 4, seed=ns.seed or 0)
-    return scenarios.get(ns.scenario)
+    sc = getattr(ns, "scenario", ns)
+    if isinstance(sc, ScenarioOptions):
+        return sc.load()
+    return ScenarioOptions(name=ns.scenario, n=ns.n, seed=ns.seed).load()

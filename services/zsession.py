@@ -185,16 +185,3 @@ def open_session(config):
             s.close()
         except Exception:  # noqa: BLE001 - closing must not mask the real error
             pass
-
-
-def add_zenoh_args(p) -> None:
-    """--connect ENDPOINT (the launcher's router), --listen and --mesh (direct peer links)."""
-    p.add_argument("--connect", default=None, metavar="ENDPOINT",
-                   help=f"zenoh endpoint to connect to (default ${ENV_CONNECT} or {DEFAULT_ENDPOINT})")
-    p.add_argument("--listen", default=None, metavar="ENDPOINT",
-                   help="this process's own loopback endpoint (default: an ephemeral port)")
-    p.add_argument("--mesh", default="", metavar="EP,EP,...",
-                   help="endpoints of other dcmg processes to link to directly (set by `dcmg up`)")
-    p.add_argument("--mesh-size", type=int, default=None, metavar="N",
-                   help="wait for direct links to N peers before declaring liveliness "
-                        "(default: the number of --mesh endpoints)")

@@ -92,9 +92,9 @@ def test_dpp_resolve_same_as_fresh(paper_sc):
     sc2 = msgspec.structs.replace(paper_sc, grid=g2)
     D = Designer("robust", "soft")
     D.design(paper_sc)
-    builds = D.form._global[next(iter(D.form._global))][0].n_builds
+    builds = D.form.n_builds()
     d_re = D.design(sc2)
-    assert D.form._global[next(iter(D.form._global))][0].n_builds == builds  # no new problem built
+    assert D.form.n_builds() == builds  # no new problem built
     d_fresh = Designer("robust", "soft").design(sc2)
     assert d_re.global_.gamma == pytest.approx(d_fresh.global_.gamma, rel=1e-4)
     assert np.allclose(d_re.k, d_fresh.k, rtol=1e-4, atol=1e-8)  # bisection on solver output
@@ -112,10 +112,9 @@ def test_redesign_is_parameter_only_and_matches_fresh_certificate(paper_sc):
     sc2 = msgspec.structs.replace(paper_sc, grid=g2)
     D = Designer("robust", "soft")
     d1 = D.design(paper_sc)
-    G = D.form._global[next(iter(D.form._global))][0]
-    nb = G.n_builds
+    nb = D.form.n_builds()
     d2 = D.redesign(sc2)
-    assert G.n_builds == nb and D.last_solution.extra.get("recertified")
+    assert D.form.n_builds() == nb and D.last_solution.extra.get("recertified")
     assert np.array_equal(d2.k, d1.k) and np.array_equal(d2.K0, d1.K0)
     assert d2.certificate.valid
     fresh = recertify(d2, sc2)

@@ -106,43 +106,32 @@ def test_console_script_help():
     assert r.returncode == 0 and "simulate" in r.stdout
 
 
-class _Obj:
-    def __init__(self, **kw):
-        self.__dict__.update(kw)
-
-
-def _fake_design(grid):
-    """A design object with the fields of the co-design artifact (TEST FIXTURE gains)."""
+def _fixture_design(grid, path):
+    """A design.json of TEST FIXTURE gains (codesign.artifact.fixture_design: not certified)."""
     import numpy as np
 
+    from codesign.artifact import fixture_design, save_design
     from dcmg_model.equilibrium import operating_point
     from dcmg_model.network import laplacian
 
-    op = operating_point(grid)
     k = -1.0 * (laplacian(grid) != 0)
     np.fill_diagonal(k, 0.0)
-    d = _Obj(local=[_Obj(K0=[-2.5, -6.0, -600.0]) for _ in grid.dgs],
-             equilibrium=_Obj(V_r=op.V_r, u_s=op.u_s, I_t=op.I_t))
-    setattr(d, "global", _Obj(k=k))
-    return d
+    save_design(fixture_design(grid, [[-2.5, -6.0, -600.0]] * grid.N, k, operating_point(grid)), path)
+    return path
 
 
-def test_law_from_design_fields():
+def test_law_from_design_fields(tmp_path):
+    from codesign.artifact import load_design
+
     g = scenarios.paper_grid()
-    law = cli.law_from_design(_fake_design(g), g)
+    law = load_design(_fixture_design(g, tmp_path / "d.json")).law(g)
     assert law.name == "hierarchical" and law.K0.shape == (4, 3) and law.k[0, 1] == -1.0
 
 
-def test_simulate_with_design_compares_both(tmp_path, capsys, monkeypatch):
+def test_simulate_with_design_compares_both(tmp_path, capsys):
     """With --design both laws run; the droop baseline gets the design's inner-loop gains."""
-    import types
-
     g = scenarios.paper_grid()
-    fake = types.ModuleType("codesign.artifact")
-    fake.load_design = lambda path: _fake_design(g)
-    monkeypatch.setitem(sys.modules, "codesign.artifact", fake)
-    d = tmp_path / "design.json"
-    d.write_text("{}")
+    d = _fixture_design(g, tmp_path / "design.json")
     out = tmp_path / "o"
     rc, so, err = _run(capsys, "simulate", "--design", str(d), "--controller", "droop", "--out", str(out), "--quiet")
     assert rc == 0, err

@@ -40,12 +40,11 @@ def fixture_gains(grid):
 def write_fixture_design(path: Path, scenario=None) -> Path:
     from dcmg_model import scenarios
     from dcmg_model.equilibrium import operating_point
-    from services.manager import design_doc
+    from codesign.artifact import fixture_design, save_design
 
     sc = scenario or scenarios.paper()
     K0, k = fixture_gains(sc.grid)
-    d = design_doc(sc.grid, K0, k, operating_point(sc.grid))
-    path.write_text(json.dumps(d))
+    save_design(fixture_design(sc.grid, K0, k, operating_point(sc.grid)), path)
     return path
 
 

@@ -10,9 +10,13 @@ from services import security
 from services.controller import Controller
 
 
+def _law(dg: int = 0, peers=(P.Peer(1, -0.2),), lead=None, K0=(-2.0, -5.0, -500.0)) -> P.LocalLaw:
+    return P.LocalLaw(dg=dg, K0=K0, V_r=48.0, u_s=48.7, I_t_ref=13.5, P_n=0.7552, h=1e-3,
+                      peers=tuple(peers), lead=lead)
+
+
 def _config(epoch: int, manager: str = "manager", dg: int = 0) -> P.Config:
-    return P.Config(P.SCHEMA_VERSION, epoch, dg, [-2.0, -5.0, -500.0], 48.0, 48.7, 13.5, 0.7552,
-                    [P.Peer(1, -0.2)], 100, 1e-3, 3, None, "test", "test", manager=manager)
+    return P.Config(P.SCHEMA_VERSION, epoch, dg, _law(dg), 100, 3, None, "test", "test", manager=manager)
 
 
 @pytest.fixture
@@ -55,7 +59,8 @@ def test_signed_configs_with_keys(monkeypatch):
     c.on_config(good, None)
     assert c.counters["configs"] == 1
     # a tampered good config (gain changed after signing) is rejected
-    bad = msgspec.structs.replace(security.sign(_config(2), k0), K0=[-9.0, -5.0, -500.0])
+    signed = security.sign(_config(2), k0)
+    bad = msgspec.structs.replace(signed, law=msgspec.structs.replace(signed.law, K0=(-9.0, -5.0, -500.0)))
     c.on_config(bad, None)
     assert c.counters["config_rejected"] == 3
 
@@ -79,9 +84,9 @@ def _run_ticks(c, ticks, V, I_t):
 
 
 def test_reference_lead_in_the_control_law(monkeypatch):
-    """A config's reference lead (docs/theory.md): the commands equal Eq:Controller with
-    V_r + f lead_V, I_t_ref + f lead_I, u_s + f lead_u and the integrator Eq:error with
-    V_r + f lead_V, f = exp(-(k - activation) h / lead_tau); no lead: the plain law."""
+    """A config's reference lead (docs/theory.md, law.lead): the commands equal Eq:Controller
+    with V_r + f lead.V, I_t_ref + f lead.I, u_s + f lead.u and the integrator Eq:error with
+    V_r + f lead.V, f = exp(-(k - activation) h / lead.tau); no lead: the plain law."""
     import math
 
     monkeypatch.delenv("DCMG_CONFIG_KEY", raising=False)
@@ -93,8 +98,9 @@ def test_reference_lead_in_the_control_law(monkeypatch):
     for lead in (False, True):
         c = Controller(scenarios.paper(), 0, mode="realtime")
         c.defer = lambda *a: None
-        cfg = P.Config(P.SCHEMA_VERSION, 1, 0, K0, V_r, u_s, I_ref, 0.7552, [], 10, h, 3, 0.0, "t", "t",
-                       **(dict(lead_V=lV, lead_I=lI, lead_u=lu, lead_tau=tau) if lead else {}))
+        cfg = P.Config(P.SCHEMA_VERSION, 1, 0, _law(peers=(), K0=tuple(K0),
+                                                    lead=P.Lead(10, tau, lV, lI, lu) if lead else None),
+                       10, 3, 0.0, "t", "t")
         c.on_config(cfg, None)
         runs[lead] = _run_ticks(c, range(10, 410), 48.1, 13.0)
     v = 0.0
@@ -106,13 +112,13 @@ def test_reference_lead_in_the_control_law(monkeypatch):
         assert plain.u != pytest.approx(led.u, abs=1e-6) or f < 1e-5
     assert len(runs[True]) == 400
     # a switch to a config whose lead has already decayed (it came late): no error, a command
-    c2 = P.Config(P.SCHEMA_VERSION, 2, 0, K0, V_r, u_s, I_ref, 0.7552, [], 420, h, 3, None, "t", "t",
-                  lead_V=lV, lead_I=lI, lead_u=lu, lead_tau=0.001)
+    c2 = P.Config(P.SCHEMA_VERSION, 2, 0, _law(peers=(), K0=tuple(K0), lead=P.Lead(420, 0.001, lV, lI, lu)),
+                  420, 3, None, "t", "t")
     c.on_config(c2, None)
     late = _run_ticks(c, range(500, 503), 48.1, 13.0)
     assert len(late) == 3 and c.epoch == 2 and c.counters["handler_errors"] == 0
-    bad = msgspec.structs.replace(_config(7), lead_tau=-1.0)
+    bad = msgspec.structs.replace(_config(7), law=_law(lead=P.Lead(100, -1.0, lV, lI, lu)))
     c = Controller(scenarios.paper(), 0)
     c.defer = lambda *a: None
-    with pytest.raises(P.ProtocolError, match="lead_tau = -1.0"):
+    with pytest.raises(P.ProtocolError, match=r"lead.tau = -1.0"):
         c.on_config(bad, None)

@@ -335,8 +335,8 @@ def test_dockerfile(dockerfile):
             for s in srcs:
                 assert (ROOT / s).exists(), f"COPY {s}: not in the repository (context: the root)"
                 copied.add(s.rstrip("/"))
-    for pkg in py["tool"]["setuptools"]["packages"]:
-        assert pkg in copied, f"package {pkg} of pyproject.toml is not copied into the image"
+    for pkg in py["tool"]["setuptools"]["packages"]:  # a subpackage comes with its top-level folder
+        assert pkg.split(".")[0] in copied, f"package {pkg} of pyproject.toml is not copied into the image"
     readme = py["project"].get("readme")
     assert readme is None or readme in copied, f"pyproject readme {readme} not copied"
     assert any(i == "RUN" and re.search(r"pip install \.(\s|$)", a) for i, a in dockerfile)

@@ -1,5 +1,7 @@
 """Protocol round trips, schema version and kind checks, malformed payloads, key builders."""
 
+import re
+
 import msgspec
 import pytest
 
@@ -12,8 +14,9 @@ SAMPLES = [
     P.Measurement(V, 7, 0.007, 2, 47.9, 13.1, 12.0, 0b10, 123456789),
     P.Command(V, 7, 2, 48.7, -0.0012, 3, 123456789, [1]),
     P.Share(V, 7, 2, 17.8, 3),
-    P.Config(V, 3, 2, [-2.0, -5.0, -500.0], 48.0, 48.8, 14.7, 0.8256, [P.Peer(1, 1.0), P.Peer(3, 0.5)],
-             1200, 1e-3, 3, 0.01, "robust:3", "load"),
+    P.Config(V, 3, 2, P.LocalLaw(2, (-2.0, -5.0, -500.0), 48.0, 48.8, 14.7, 0.8256, 1e-3,
+                                 (P.Peer(1, 1.0), P.Peer(3, 0.5)), P.Lead(1200, 0.2, 0.4, -2.5, 0.26)),
+             1200, 3, 0.01, "robust:3", "load"),
     P.ConfigAck(V, 2, 3, 1200, True, 1201),
     P.Telemetry(V, 7, 0.007, [48.0] * 4, [13.0] * 4, [12.0] * 4, [1.0] * 4, [True] * 4, [False] * 4,
                 [0.2] * 4, [3.0] * 4, [100.0] * 4, 99, ["load I x1 at all DGs"], 6, [48.1] * 4,
@@ -99,13 +102,35 @@ def test_live_event_bad_ramp_or_leave_rejected_with_the_field():
     assert len(p.pending_events) == 1
 
 
-def test_config_lead_fields_checked():
+def test_config_fields_checked():
+    """Config.check and the controller's on_config: a ProtocolError naming the bad field
+    (of the envelope or of its law, lead included) and its value; nothing is taken."""
     from dcmg_model import scenarios
     from services.controller import Controller
 
     c = Controller(scenarios.paper(), 0)
     c.defer = lambda *a: None
-    base = P.Config(V, 1, 0, [-2.0, -5.0, -500.0], 48.0, 48.7, 13.5, 0.7552, [], 100, 1e-3, 3)
-    for f, v in (("lead_V", float("nan")), ("lead_u", float("inf")), ("lead_tau", float("nan"))):
-        with pytest.raises(P.ProtocolError, match=f"config {f} = "):
-            c.on_config(msgspec.structs.replace(base, **{f: v}), None)
+    law = P.LocalLaw(0, (-2.0, -5.0, -500.0), 48.0, 48.7, 13.5, 0.7552, 1e-3, (P.Peer(1, -0.2),))
+    base = P.Config(V, 1, 0, law, 100, 3)
+    lead = P.Lead(100, 0.2, 0.4, -2.5, 0.26)
+    R = msgspec.structs.replace
+    nan, inf = float("nan"), float("inf")
+    cases = [(R(law, lead=R(lead, V=nan)), "lead.V = nan"), (R(law, lead=R(lead, u=inf)), "lead.u = inf"),
+             (R(law, lead=R(lead, tau=nan)), "lead.tau = nan"), (R(law, lead=R(lead, tau=0.0)), "lead.tau = 0.0"),
+             (R(law, lead=R(lead, tick=99)), "lead.tick = 99"), (R(law, V_r=inf), "V_r = inf"),
+             (R(law, P_n=-1.0), "P_n = -1.0"), (R(law, h=0.0), "h = 0.0"),
+             (R(law, K0=(nan, -5.0, -500.0)), "K0 = "), (R(law, peers=(P.Peer(7, 1.0),)), "peer j = 7"),
+             (R(law, peers=(P.Peer(0, 1.0),)), "peer j = 0"), (R(law, dg=1), "carries the law of DG 1"),
+             (R(law, P_n=0.9), "P_n = 0.9 differs from the grid's 0.7552")]
+    for bad, msg in cases:
+        with pytest.raises(P.ProtocolError, match=re.escape(msg)):
+            c.on_config(R(base, law=bad), None)
+    for bad, msg in ((R(base, stale_ticks=-1), "stale_ticks = -1"), (R(base, v0=nan), "v0 = nan")):
+        with pytest.raises(P.ProtocolError, match=msg):
+            bad.check(4)
+    with pytest.raises(P.ProtocolError, match="config for DG 1 on the key of DG 0"):
+        c.on_config(R(base, dg=1, law=R(law, dg=1)), None)
+    assert c.pending == [] and c.counters["configs"] == 0
+    assert base.check(4) is base
+    c.on_config(base, None)
+    assert [x.epoch for x in c.pending] == [1]

@@ -19,6 +19,7 @@ import threading
 import time
 from pathlib import Path
 
+import msgspec
 import pytest
 
 zenoh = pytest.importorskip("zenoh")
@@ -99,8 +100,8 @@ def client(certs: Path, identity: str, endpoint: str):
 
 
 def config_msg(epoch: int = 1, dg: int = 0, manager: str = "manager", gain: float = -0.5):
-    return P.Config(P.SCHEMA_VERSION, epoch, dg, [gain, -0.1, -5.0], 48.0, 48.5, 4.0, 0.2,
-                    [P.Peer(1, 0.3)], 100, 1e-3, 5, manager=manager)
+    law = P.LocalLaw(dg, (gain, -0.1, -5.0), 48.0, 48.5, 4.0, 0.2, 1e-3, (P.Peer(1 if dg != 1 else 0, 0.3),))
+    return P.Config(P.SCHEMA_VERSION, epoch, dg, law, 100, 5, manager=manager)
 
 
 class Sink:
@@ -326,8 +327,8 @@ def test_guard_accepts_the_manager_and_rejects_everyone_else(keys):
         (S.sign(config_msg(epoch=4), k1), "signature"),  # a controller forging with its own key
         (S.sign(config_msg(epoch=4), master), "signature"),
         (config_msg(epoch=4), "signature"),  # unsigned
-        (P.Config(**{**{f: getattr(S.sign(config_msg(epoch=4), k0), f)
-                        for f in P.Config.__struct_fields__}, "K0": [9.0, 0.0, 0.0]}), "signature"),  # tampered
+        (P.Config(**{**{f: getattr(S.sign(config_msg(epoch=4), k0), f) for f in P.Config.__struct_fields__},
+                     "law": msgspec.structs.replace(config_msg().law, K0=(9.0, 0.0, 0.0))}), "signature"),  # tampered
         (S.sign(config_msg(epoch=4, dg=1), k0), "dg"),
         (S.sign(config_msg(epoch=2), k0), "stale"),
         (first, "duplicate"),

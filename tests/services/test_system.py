@@ -57,12 +57,12 @@ class Watch:
 def _offline(design_path, duration):
     from dcmg_model import scenarios
     from dcmg_model.simulate import simulate, trace_columns
-    from services.manager import law_of, read_design
+    from codesign.artifact import load_design
 
     sc = scenarios.paper()
     sc.duration = duration
     sc.events = [e for e in sc.events if e.t <= duration]
-    law = law_of(sc.grid, read_design(design_path))
+    law = load_design(design_path).law(sc.grid)
     return trace_columns(simulate(sc, law, control_period=1e-3))
 
 
@@ -138,7 +138,7 @@ def test_c_reconfiguration_changes_subscriptions(tmp_path, design_file):
             assert w.get("controller/0").text == "1"
             # report the link 0 <- 1 as lost, as controller 0 would after k stale ticks
             # (twice, LOST_AFTER_S apart: two reports at one tick that far apart, the ticks not
-            # advancing, confirm it; services/manager.py on_status)
+            # advancing, confirm it; services/manager/detect.py LostLinkDetector)
             for n in range(2):
                 if n:
                     time.sleep(LOST_AFTER_S + 0.05)

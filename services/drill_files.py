@@ -1,0 +1,166 @@
+"""Drill files (docs/drills.md): the msgspec Structs of a drill TOML (`Drill`, its
+`LinkFault` / `ProcessFault` faults, `DeferredEvent` steps and pass `Criteria`), the
+built-in drills (services/drills/*.toml), loading and checking a drill, and its
+timeline of labelled faults and events."""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+from typing import Union
+
+import msgspec
+
+from dcmg_model.schema import DGLeaveEvent, Event, LineEvent, LoadEvent
+
+
+class LinkFault(msgspec.Struct, tag="link", tag_field="type", forbid_unknown_fields=True):
+    """A message-path fault (services/faults.py) from plant time t to `until` [s]."""
+
+    t: float  # [s]
+    kind: str  # drop | loss | delay | isolate
+    dst: int = -1  # listening DG (the isolated DG for isolate); -1 every DG
+    src: int = -1  # sending DG; -1 every DG
+    p: float = 0.0  # loss probability
+    delay_ticks: int = 0
+    jitter_ticks: int = 0
+    until: float | None = None  # [s] end of the fault (None: to the end of the run)
+    seed: int = 0
+
+
+class ProcessFault(msgspec.Struct, tag="process", tag_field="type", forbid_unknown_fields=True):
+    """Kill a process at plant time t (SIGKILL: a crash) and restart it (restart = true):
+    at once, or at plant time `restart_at` (the process is away until then; e.g. a DG's
+    controller that comes online while the system runs)."""
+
+    t: float  # [s]
+    process: str  # "controller/<i>" or "manager"
+    restart: bool = True
+    restart_at: float | None = None  # [s] plant time of the restart (None: at once)
+
+
+class DeferredEvent(msgspec.Struct, forbid_unknown_fields=True):
+    """A plant event sent live (events key, at a plant tick) `delay` seconds of plant time
+    after the restarted process `after` is alive again: a drill step that must be handled
+    by the restarted process, whatever its start-up takes in wall time."""
+
+    after: str  # "manager" or "controller/<i>" (a ProcessFault with restart = true)
+    delay: float  # [s] plant time after it is back
+    event: Event
+
+
+class Criteria(msgspec.Struct, forbid_unknown_fields=True):
+    """Pass criteria; a criterion left out (None) is reported, not judged."""
+
+    band_during: float | None = 0.05  # max |V - V_r| / V_r over the whole run (V_r in force)
+    band_after: float | None = 0.01  # ... from `after_s` after each fault is handled
+    after_s: float = 1.0  # [s]
+    settling_s: float | None = None  # [s] fault -> V within band_after until the next fault
+    sharing_after: float | None = 0.02  # max_i |s_i - mean| / mean at the end of each window
+    detection_ticks: int | None = None  # longest link-fault -> stale-report time [ticks]
+    redesign_s: float | None = None  # longest trigger -> every DG active time [s wall]
+    min_redesigns: int = 0  # at least this many re-designs must happen
+    certified: bool = False  # every trigger's re-design ends certified (certificate.valid); the detection
+    # criterion then times the certified re-design without the link
+    ignore_during: list[list[float]] = []  # [t0, t1] windows excluded from band_during
+
+
+class Drill(msgspec.Struct, forbid_unknown_fields=True):
+    name: str
+    description: str = ""
+    scenario: str = "paper"
+    grid: str | None = None  # a grid TOML (relative to the drill file) replacing the scenario's grid
+    duration: float = 3.0  # [s] plant time
+    mode: str = "lockstep"
+    period: float = 1e-3  # [s]
+    design: str | None = None  # design.json (default: the co-design of the scenario)
+    keep_scenario_events: bool = True  # the scenario's own events (within duration) stay
+    margin: int | None = None  # activation margin [ticks]
+    redesign_initial: bool = True  # the manager re-chooses the operating point for the t = 0 loads
+    faults: list[Union[LinkFault, ProcessFault]] = []
+    events: list[Event] = []
+    deferred: list[DeferredEvent] = []
+    criteria: Criteria = msgspec.field(default_factory=Criteria)
+
+
+def builtin_names() -> list[str]:
+    d = resources.files("services") / "drills"
+    return sorted(p.name[:-5] for p in d.iterdir() if p.name.endswith(".toml"))
+
+
+def load_drill(name_or_file: str) -> Drill:
+    import tomllib
+
+    p = Path(name_or_file)
+    if not p.is_file():
+        cand = resources.files("services") / "drills" / f"{name_or_file}.toml"
+        if not cand.is_file():
+            raise ValueError(f"drill {name_or_file!r}: not a file nor a built-in "
+                             f"({', '.join(builtin_names())})")
+        text = cand.read_text()
+        where = f"built-in drill {name_or_file}"
+    else:
+        text = p.read_text()
+        where = str(p)
+    try:
+        raw = tomllib.loads(text)
+        d = msgspec.convert(raw, Drill)
+    except (tomllib.TOMLDecodeError, msgspec.ValidationError) as e:
+        raise ValueError(f"{where}: {e}") from None
+    check_drill(d, where)
+    if d.grid is not None and not Path(d.grid).is_absolute():
+        base = p.parent if p.is_file() else Path(str(resources.files("services") / "drills"))
+        d.grid = str(base / d.grid)
+    return d
+
+
+def check_drill(d: Drill, where: str = "drill") -> None:
+    if d.mode not in ("lockstep", "realtime"):
+        raise ValueError(f"{where}: mode = {d.mode!r}, expected lockstep or realtime")
+    if not d.duration > 0 or not d.period > 0:
+        raise ValueError(f"{where}: duration = {d.duration}, period = {d.period} must be positive")
+    for f in d.faults:
+        if not 0 <= f.t < d.duration:
+            raise ValueError(f"{where}: fault at t = {f.t} outside [0, duration = {d.duration})")
+        if isinstance(f, LinkFault):
+            if f.until is not None and f.until < f.t:
+                raise ValueError(f"{where}: fault {f.kind} until = {f.until} < t = {f.t}")
+        elif not (f.process == "manager" or f.process.startswith("controller/")):
+            raise ValueError(f"{where}: process = {f.process!r}: expected 'manager' or 'controller/<i>'")
+        elif f.restart_at is not None and not (f.restart and f.t < f.restart_at < d.duration):
+            raise ValueError(f"{where}: {f.process} restart_at = {f.restart_at}: needs restart = true "
+                             f"and t = {f.t} < restart_at < duration = {d.duration}")
+
+
+def timeline(d: Drill) -> list[tuple[float, str]]:
+    """(t, label) of every fault and event of the drill, sorted."""
+    out = []
+    for f in d.faults:
+        if isinstance(f, LinkFault):
+            lab = {"drop": f"drop link {f.src}->{f.dst}", "loss": f"loss p={f.p:g} {f.src}->{f.dst}",
+                   "delay": f"delay {f.delay_ticks}+{f.jitter_ticks} ticks {f.src}->{f.dst}",
+                   "isolate": f"isolate DG {f.dst}"}.get(f.kind, f.kind)
+            out.append((f.t, lab))
+            if f.until is not None:
+                out.append((f.until, f"end of {lab}"))
+        else:
+            if f.restart_at is not None:
+                out.append((f.t, f"kill {f.process}"))
+                out.append((f.restart_at, f"start {f.process}"))
+            else:
+                out.append((f.t, f"kill {f.process}" + (" + restart" if f.restart else "")))
+    for e in d.events:
+        out.append((e.t, event_label(e)))
+    return sorted(out, key=lambda x: x[0])
+
+
+def event_label(e) -> str:
+    """A plant event as a short label (timeline, report)."""
+    if isinstance(e, LoadEvent):
+        v = f"x{e.scale:g}" if e.scale is not None else f"={e.value:g}"
+        return f"load {e.part} {v} at {e.dg}"
+    if isinstance(e, LineEvent):
+        return f"line {e.line} {'closed' if e.closed else 'opened'}"
+    if isinstance(e, DGLeaveEvent):
+        return f"DG {e.dg} leaves (sheds its current, then its breaker opens)"
+    return f"DG {e.dg} {'recloses (joins)' if e.reclose else 'trips'}"

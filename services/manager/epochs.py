@@ -1,0 +1,167 @@
+"""The manager's book of epochs: the design in force, the per-DG configs built from it,
+the record of every reconfiguration and the acknowledgements, the saved state a
+restarted manager resumes from.  Pure bookkeeping: no Zenoh, no threads (the manager
+holds its lock around every call).
+
+From the design to the wire, one consensus gain k_ij takes these forms: the solver's
+numpy matrix (codesign Solution.k) -> the Design's ``global.k`` (JSON artifact, the
+manager's design in force) -> the DG's :class:`dcmg_model.local_law.LocalLaw` peers
+(``Design.local_law``), which is the Config's ``law`` on the wire and what the
+controller steps per tick.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import msgspec
+
+from codesign.artifact import Design
+from dcmg_model.local_law import LawError, Lead
+
+from .. import protocol as P
+from .. import records as R
+from .. import security
+
+STATE_FILE = "manager_state.json"  # in --out: the state a restarted manager resumes from
+REPORT_FILE = "manager.json"
+
+
+def sign_config(c: P.Config) -> P.Config:
+    """`c` signed with controller c.dg's key when a master key is configured."""
+    master = security.load_key()
+    if master is None:
+        return c
+    return security.sign(c, security.derive_key(master, security.controller_identity(c.dg)))
+
+
+def lead_of(lead, i: int, activation: int) -> Lead | None:
+    """DG i's part of a dcmg_model.equilibrium.ReferenceLead, from tick `activation`."""
+    if lead is None:
+        return None
+    return Lead(tick=int(activation), tau=float(lead.tau), V=float(lead.V[i]), I=float(lead.I[i]),
+                u=float(lead.u[i]))
+
+
+class EpochBook:
+    """Epochs, configs, reconfiguration records and acks of one manager."""
+
+    def __init__(self, grid, design: Design, h: float, stale_ticks: int):
+        self.grid, self.N = grid, grid.N
+        self.h, self.stale_ticks = float(h), int(stale_ticks)
+        self.design = design
+        self.epoch = 1
+        self.configs: dict[int, P.Config] = {}
+        self.reconfigs: list[R.Reconfig] = []
+        self.history: list[R.HistoryEntry] = []
+        self.acks: dict[int, dict[str, set]] = {}
+        self.clock: dict[int, dict] = {}  # epoch -> monotonic stamps: t_trigger, t_done, t_answers
+        self.n_triggers = 0
+
+    # ------------------------------------------------------------ configs
+    def make_configs(self, d: Design, epoch: int, activation: int, reason: str, v0=None, absent=(),
+                     lead=None) -> dict[int, P.Config]:
+        """DG i's Config: d.local_law(i) less the links to absent DGs, with its lead."""
+        out = {}
+        for i in range(self.N):
+            law = d.local_law(i, self.h, lead=lead_of(lead, i, activation), drop=absent)
+            out[i] = sign_config(P.Config(P.SCHEMA_VERSION, epoch, i, law, int(activation), self.stale_ticks,
+                                          None if v0 is None else float(v0[i]), f"{d.formulation}:{epoch}",
+                                          reason, manager=security.expected_manager()))
+        return out
+
+    def peers(self) -> dict[int, set[int]]:
+        return {i: set(c.law.peer_js()) for i, c in self.configs.items()}
+
+    def start(self, configs: dict[int, P.Config]) -> None:
+        self.configs = configs
+        self.history.append(R.HistoryEntry(epoch=1, activation_tick=0, reason="initial",
+                                           V_r=list(self.design.equilibrium.V_r)))
+
+    def publish(self, new: Design, activation: int, reason: str, absent, lead, rec: R.Reconfig,
+                t_trigger: float, t_answers: dict) -> dict[int, P.Config]:
+        """The next epoch: design `new` in force from `activation`; returns its configs."""
+        self.epoch += 1
+        self.design = new
+        self.configs = self.make_configs(new, self.epoch, activation, reason, absent=absent, lead=lead)
+        rec.epoch, rec.activation_tick, rec.reason = self.epoch, activation, reason
+        self.reconfigs.append(rec)
+        self.clock[self.epoch] = {"t_trigger": t_trigger, "t_done": time.monotonic(), "t_answers": t_answers}
+        self.history.append(R.HistoryEntry(epoch=self.epoch, activation_tick=activation, reason=reason,
+                                           V_r=list(new.equilibrium.V_r), certified=new.certified))
+        return self.configs
+
+    def restart_config(self, i: int, tick: int, u_held: float, V: float, I_t, P_n) -> P.Config | None:
+        """DG i's config in force with v0 such that its first command equals the command the
+        plant holds for it (bumpless restart, LocalLaw.v_for); None when it cannot be matched."""
+        c = self.configs.get(i)
+        if c is None:
+            return None
+        shares = [x / p for x, p in zip(I_t, P_n)]
+        try:
+            v0 = c.law.v_for(u_held, V, I_t[i], shares, (), tick)
+        except LawError:
+            return None
+        if not math.isfinite(v0):
+            return None
+        return sign_config(msgspec.structs.replace(c, v0=float(v0), sig=b""))
+
+    # ------------------------------------------------------------ acks
+    def ack(self, msg: P.ConfigAck, live: set[int], t: float) -> tuple[R.Reconfig | None, bool]:
+        """An acknowledgement (arrived at monotonic t).  Returns (the record completed by it,
+        whether the switch was late)."""
+        a = self.acks.setdefault(msg.epoch, {"received": set(), "active": set()})
+        a["received"].add(msg.dg)
+        late = bool(msg.active and msg.tick > msg.activation_tick)
+        if msg.active:
+            a["active"].add(msg.dg)
+        rc = next((r for r in self.reconfigs if r.epoch == msg.epoch), None)
+        if rc is None or rc.all_active_s is not None:
+            return None, late
+        if not a["active"] >= set(rc.dgs):
+            return None, late
+        ck = self.clock.get(msg.epoch, {})
+        rc.all_active_s = t - ck.get("t_trigger", t)
+        rc.all_active_s_by_trigger = {str(k): t - v for k, v in (ck.get("t_answers") or {}).items()}
+        if ck.get("t_done") is not None:
+            rc.active_after_redesign_s = t - ck["t_done"]
+        rc.ticks = msg.tick
+        return rc, late
+
+    # ------------------------------------------------------------ saved state
+    def state(self, ref, lost) -> R.ManagerState:
+        c0 = next(iter(self.configs.values()))
+        return R.ManagerState(
+            epoch=self.epoch, activation_tick=c0.activation_tick, reason=c0.reason, design=self.design,
+            lost_links=sorted(map(list, lost)),
+            ref=R.RefState(Y=ref.loads.Y.tolist(), I=ref.loads.I.tolist(), P=ref.loads.P.tolist(),
+                           closed=ref.closed.tolist(), tripped=ref.tripped.tolist(), leaving=ref.leaving.tolist()),
+            history=self.history, reconfigs=self.reconfigs, peers={i: sorted(js) for i, js in self.peers().items()})
+
+    def save(self, out, ref, lost) -> None:
+        R.write_atomic(Path(out) / STATE_FILE, self.state(ref, lost))
+
+    def resume(self, doc: R.ManagerState, ref) -> set[int]:
+        """Take over a saved state (ref: the PlantState to fill); returns the absent DGs."""
+        self.design = doc.design
+        self.epoch = doc.epoch
+        r = doc.ref
+        ref.loads.Y[:], ref.loads.I[:], ref.loads.P[:] = r.Y, r.I, r.P
+        ref.closed[:], ref.tripped[:], ref.leaving[:] = r.closed, r.tripped, r.leaving
+        peers = {int(i): set(js) for i, js in doc.peers.items()}
+        k = doc.design.k
+        absent = {j for j in range(self.N)
+                  if any(k[i, j] != 0.0 and j not in peers.get(i, set()) for i in range(self.N) if i != j)}
+        absent = {j for j in absent if all(j not in v for v in peers.values())}
+        self.configs = self.make_configs(doc.design, doc.epoch, doc.activation_tick, doc.reason or "resumed",
+                                         absent=absent)
+        self.history = list(doc.history)
+        self.reconfigs = list(doc.reconfigs)
+        self.n_triggers = max([rc.trigger for rc in self.reconfigs] + [0])
+        return absent
+
+    def report(self, counters, lost) -> R.ManagerReport:
+        return R.ManagerReport(epoch=self.epoch, reconfigs=self.reconfigs, history=self.history,
+                               counters=dict(counters), lost_links=sorted(map(list, lost)))

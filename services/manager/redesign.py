@@ -1,0 +1,416 @@
+"""The manager's re-design: the immediate reaction, the certified re-design of a
+configuration (:class:`Redesigner`, a table of certified gains keyed by the
+configuration) and the linearised check of what the plant actually runs.  No Zenoh.
+
+Configuration key ``(edges lost, DGs gone, lines open, n)``: the undirected edges
+{i, j} the manager lost, the DGs without consensus (controller absent, tripped or
+leaving), the open lines, and n = 0 when the present load state is one of the
+scenario's declared ones, else the number of present load states added so far.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from pathlib import Path
+
+import msgspec
+import numpy as np
+
+from codesign.artifact import Covers, Design
+from dcmg_model.schema import GridError
+
+from ..records import ActualCheck
+
+Key = tuple  # (edges, gone, open_l, nx)
+
+
+class RedesignInfo(msgspec.Struct, kw_only=True):
+    """How the last re-design was made (Redesigner.last_info)."""
+
+    method: str
+    certified: bool
+    covers: str
+    solve_s: float = 0.0  # [s] spent now (0 for a table hit)
+    table_solve_s: float | None = None  # [s] the solve behind a table entry
+    actual: ActualCheck | None = None
+    total_s: float = 0.0
+    key: list | None = None
+
+
+def held_commands(st, absent, u_hold, grid) -> dict:
+    """{DG: held command [V]} of the DGs whose controller is gone (absent, not tripped):
+    the plant holds their last command (zero-order hold), clipped as it applies it to
+    [0, V_dc]; the operating point of the others takes each as the source (u, R_t) it is
+    (dcmg_model.equilibrium.operating_point, held=).  Empty when no command is known."""
+    if u_hold is None or len(u_hold) != len(st.tripped):
+        return {}
+    from dcmg_model.network import arrays as grid_arrays
+
+    V_dc = grid_arrays(grid).V_dc
+    return {int(j): float(min(max(u_hold[j], 0.0), V_dc[j])) for j in absent
+            if not st.tripped[j] and math.isfinite(u_hold[j])}
+
+
+def gone_of(st, absent) -> set[int]:
+    """DGs out of the consensus: controller absent, tripped or leaving."""
+    return {int(j) for j in absent} | {int(j) for j in np.nonzero(st.gone)[0]}
+
+
+def present_operating_point(grid, st, absent=(), u_hold=None):
+    from dcmg_model.equilibrium import operating_point
+
+    return operating_point(grid, st.loads, st.closed, ~st.gone, held=held_commands(st, absent, u_hold, grid))
+
+
+def reaction(grid, st, last: Design, lost_links=(), absent=(), u_hold=None) -> Design:
+    """The re-design without codesign: the operating point of the present plant state
+    with the gains of `last`, the lost links and those of gone DGs removed (k_ij = 0),
+    marked not re-certified (covers 'reaction') when a link was removed.  Raises
+    GridError when there is no operating point."""
+    gone = gone_of(st, absent)
+    d = last.without_links(lost_links, gone) if (lost_links or gone) else last
+    return d.with_equilibrium(present_operating_point(grid, st, absent, u_hold))
+
+
+class _HeldLaw:
+    """The law as the plant runs it when some controllers are gone: the plant holds their
+    last command u_j and their integrators are frozen; every other DG runs `law`."""
+
+    def __init__(self, law, held, u_hold):
+        self.law, self.held, self.u_hold = law, np.asarray(held, int), np.asarray(u_hold, float)
+        self.V_r = law.V_r
+
+    def u(self, V, I_t, v):
+        u = np.array(self.law.u(V, I_t, v), float)
+        u[self.held] = self.u_hold[self.held]
+        return u
+
+    def dv(self, V, I_t, v):
+        d = np.array(self.law.dv(V, I_t, v), float)
+        d[self.held] = 0.0
+        return d
+
+    def jac(self):
+        du, ddv = (np.array(m, float) for m in self.law.jac())
+        du[self.held] = 0.0
+        ddv[self.held] = 0.0
+        return du, ddv
+
+
+def actual_check(grid, st, d: Design, held=(), u_hold=None) -> ActualCheck:
+    """Linearised check of what the plant actually runs with design `d` (not a
+    certificate): loads, lines and tripped DGs of `st`, the DGs in `held` on their held
+    command u_hold[j].  The largest real part of the eigenvalues [1/s] at that
+    configuration's equilibrium (frozen states left out), or why it was not computed."""
+    from dcmg_model.model import ClosedLoop, held_mask, steady_state
+    from dcmg_model.network import arrays as grid_arrays
+
+    N = grid.N
+    try:
+        law = d.law(grid)
+        law.set_active(~st.tripped)
+        a = grid_arrays(grid)
+        held = [int(j) for j in held if not st.tripped[j]]
+        if held:
+            if u_hold is None or len(u_hold) != N:
+                return ActualCheck(note="held command unknown")
+            law = _HeldLaw(law, held, u_hold)
+        cl = ClosedLoop(a, st, law)
+        extra = np.zeros(3 * N + grid.L, bool)
+        extra[[2 * N + j for j in held]] = True  # the integrator of a gone controller
+        try:
+            x = steady_state(grid, st, law, frozen=extra)
+        except GridError:
+            return ActualCheck(held=held, note="no equilibrium found")
+        keep = ~(held_mask(st) | extra)
+        ev = np.linalg.eigvals(cl.jac(0.0, x)[np.ix_(keep, keep)])
+        on = ~st.gone
+        on[held] = False  # the sharing is among the DGs under control
+        sh = x[N:2 * N][on] / a.P_n[on]
+        spread = float(np.max(np.abs(sh - sh.mean())) / sh.mean()) if sh.size and sh.mean() > 0 else None
+        return ActualCheck(max_real_eig=float(ev.real.max()), held=held, V_min=float(x[:N].min()),
+                           V_max=float(x[:N].max()), sharing_spread=spread)
+    except Exception as e:  # noqa: BLE001 - a check, reported, never fatal
+        return ActualCheck(note=f"{type(e).__name__}: {e}")
+
+
+class TableRow(msgspec.Struct):
+    key: list  # [edges, gone, open lines]
+    gains: Design
+    solve_s: float
+
+
+class TableFile(msgspec.Struct):
+    signature: list
+    table: list[TableRow]
+
+
+CERTIFIED = "certified re-design (codesign.pipeline.redesign_without)"
+
+
+class Redesigner:
+    """Certified re-designs for the configuration the plant is in, kept in a table.
+
+    Forbidden links: the lost edges {i, j} and every link of a gone DG; the grid: without
+    the open lines; the load states: the scenario's declared ones plus the present one
+    when it is not among them.  The local gains K0 of the starting design are kept and
+    re-certified per DG; the global stage (links, k_ij) and the certificate are re-run
+    by one long-lived codesign Designer, whose cached problems (DPP parameters) serve
+    every entry.  The starting configuration has the starting design's gains.  The
+    operating point is always that of the present plant state.
+
+    When the starting design is not certified (fixture gains) the re-design is
+    :func:`reaction` (links removed, not re-certified): ``enabled`` is False.  Raises
+    GridError (DesignError is one) when no certified design exists."""
+
+    def __init__(self, scenario, design0: Design):
+        from codesign.errormodel import declared_load_states
+        from codesign.pipeline import Designer
+
+        self.scenario = scenario
+        self.grid = scenario.grid
+        self.design0 = design0
+        self.cache: dict[Key, tuple] = {}  # key -> (gains Design, solve_s, how)
+        self.failed: dict[Key, str] = {}  # configurations without a certified design -> why
+        self.extra: list = []  # present load states added to the declared ones (Loads)
+        self.u_hold = None  # the plant's last applied commands (the held ones of gone controllers)
+        self.last_info: RedesignInfo | None = None
+        self.n_solved = 0
+        self._klock = threading.Lock()
+        self.enabled = design0.certified
+        self.declared = [s.loads for s in declared_load_states(scenario)] if self.enabled else []
+        self.designer = Designer(design0.formulation, design0.graph) if self.enabled else None
+
+    @staticmethod
+    def _find(states, loads) -> int:
+        for n, s in enumerate(states):
+            if np.allclose(s.Y, loads.Y) and np.allclose(s.I, loads.I) and np.allclose(s.P, loads.P):
+                return n
+        return -1
+
+    # ------------------------------------------------------------ configurations
+    def key(self, st, lost_links=(), absent=()) -> Key:
+        """(edges lost, DGs gone, lines open, number of present load states added)."""
+        with self._klock:
+            gone = tuple(sorted(gone_of(st, absent)))
+            edges = tuple(sorted({(min(int(i), int(j)), max(int(i), int(j))) for i, j in lost_links}))
+            open_l = tuple(int(l) for l in np.nonzero(~np.asarray(st.closed, bool))[0])
+            nx = 0  # the present load state is declared: the declared states cover it
+            if self._find(self.declared, st.loads) < 0:
+                if self._find(self.extra, st.loads) < 0:
+                    self.extra.append(st.loads.copy())
+                nx = len(self.extra)
+            return (edges, gone, open_l, nx)
+
+    def _source(self, open_l, nx: int):
+        from dcmg_model.schema import LoadEvent, Scenario
+
+        g = self.grid
+        if open_l:
+            g = msgspec.structs.replace(g, lines=[ln for l, ln in enumerate(g.lines) if l not in open_l])
+        ev = [e for e in self.scenario.events if isinstance(e, LoadEvent)]
+        t = max([float(self.scenario.duration), *(e.t for e in ev)]) + 1.0
+        for n, ld in enumerate(self.extra[:nx]):  # each one a load state of the timeline
+            for i in range(self.grid.N):
+                ev += [LoadEvent(t + n, i, "Z", value=float(ld.Y[i])), LoadEvent(t + n, i, "I", value=float(ld.I[i])),
+                       LoadEvent(t + n, i, "P", value=float(ld.P[i]))]
+        return Scenario(self.scenario.name, g, t + nx, ev, "manager re-design")
+
+    def gains(self, key: Key, solve: bool = True):
+        """(gains Design, solve_s, how) of a configuration: the starting design, the table,
+        or a certified re-design now (solve=True; else None when not in the table)."""
+        edges, gone, open_l, nx = key
+        if not (edges or gone or open_l or nx):
+            return self.design0, 0.0, "the starting design's gains"
+        hit = self.cache.get(key)
+        if hit is not None or not solve:
+            return hit
+        if key in self.failed:
+            raise GridError(f"no certified design for this configuration: {self.failed[key]}")
+        from codesign.pipeline import redesign_without
+
+        ts = time.perf_counter()
+        nd = redesign_without(self.designer, self._source(open_l, nx), lost_links=list(edges),
+                              previous=self.design0, absent_dgs=list(gone))
+        solve_s = time.perf_counter() - ts
+        if open_l:  # the design keeps the full grid; open lines keep the starting design's indices
+            it = iter(nd.lines)
+            nd = msgspec.structs.replace(nd, grid=self.design0.grid, lines=[
+                self.design0.lines[l] if l in open_l else next(it) for l in range(self.grid.L)])
+        cov = Covers(basis="redesign", forbidden_edges=[list(e) for e in edges], gone_dgs=list(gone),
+                     open_lines=[self.grid.lines[l].name for l in open_l], extra_load_states=nx)
+        nd = msgspec.structs.replace(nd, certificate=msgspec.structs.replace(nd.certificate, covers=cov))
+        self.n_solved += 1
+        self.cache[key] = (nd, solve_s, CERTIFIED)
+        return self.cache[key]
+
+    def neighbours(self, key: Key, kinds=("links", "dgs", "lines")) -> list:
+        """The single contingencies of a configuration: each designed link lost ("links"),
+        each DG gone or back ("dgs"), each line open or reclosed ("lines")."""
+        edges, gone, open_l, nx = key
+        base = self.gains(key, solve=False)
+        out = []
+        if base is not None and "links" in kinds:
+            und = sorted({(min(i, j), max(i, j)) for i, j in base[0].global_.links})
+            out += [(tuple(sorted({*edges, e})), gone, open_l, nx) for e in und if e not in edges]
+        if "dgs" in kinds:
+            out += [(edges, tuple(sorted({*gone, j})), open_l, nx) for j in range(self.grid.N) if j not in gone]
+            out += [(edges, tuple(j for j in gone if j != g), open_l, nx) for g in gone]
+        if "lines" in kinds:
+            out += [(edges, gone, tuple(sorted({*open_l, l})), nx) for l in range(self.grid.L) if l not in open_l]
+            out += [(edges, gone, tuple(l for l in open_l if l != o), nx) for o in open_l]
+        return out
+
+    def precompute(self, key: Key, budget_s: float | None = None, pause=None, solve=None,
+                   kinds=("links", "dgs", "lines")) -> dict:
+        """Fill the table for `key` and its single contingencies; stops after budget_s [s]
+        or when pause() is true.  solve(key) -> (gains, solve_s, how): where the SDPs run
+        (default: here; the manager passes its solver process).  Returns counts."""
+        t0 = time.perf_counter()
+        done = failed = 0
+        solve = solve or self.gains
+        known = lambda k: k in self.cache or k in self.failed  # noqa: E731
+        todo = [] if (self.gains(key, solve=False) is not None or key in self.failed) else [key]
+        if not todo:
+            todo = [k for k in self.neighbours(key, kinds) if not known(k)]
+        n = 0
+        while n < len(todo):
+            if (budget_s is not None and time.perf_counter() - t0 > budget_s) or (pause and pause()):
+                break
+            k = todo[n]
+            n += 1
+            if known(k):
+                continue
+            try:
+                self.cache[k] = solve(k)
+                done += 1
+            except Exception as e:  # noqa: BLE001 - no certified design for it: solved when it occurs
+                self.failed[k] = f"{type(e).__name__}: {e}"
+                failed += 1
+            if k == key:
+                todo += [x for x in self.neighbours(key, kinds) if not known(x)]
+        left = len([k for k in todo if not known(k)])
+        return {"solved": done, "failed": failed, "left": left, "s": time.perf_counter() - t0,
+                "table": len(self.cache)}
+
+    def _signature(self) -> list:
+        return [self.design0.global_.k, [e.K0 for e in self.design0.local]]
+
+    def save_table(self, path) -> int:
+        """The table's entries for declared load states (JSON, written atomically)."""
+        rows = [TableRow(key=[list(map(list, k[0])), list(k[1]), list(k[2])], gains=g, solve_s=sv)
+                for k, (g, sv, _) in list(self.cache.items()) if k[3] == 0]
+        p = Path(path)
+        tmp = p.with_name(p.name + ".tmp")
+        tmp.write_bytes(msgspec.json.encode(TableFile(self._signature(), rows)))
+        tmp.replace(p)
+        return len(rows)
+
+    def load_table(self, path) -> int:
+        """Entries saved by a manager of the same starting design (a restarted one)."""
+        p = Path(path)
+        if not p.exists():
+            return 0
+        try:
+            doc = msgspec.json.decode(p.read_bytes(), type=TableFile)
+        except (OSError, msgspec.DecodeError, msgspec.ValidationError):
+            return 0
+        if doc.signature != self._signature():
+            return 0
+        for r in doc.table:
+            e, g_, o = r.key
+            self.cache[(tuple(tuple(x) for x in e), tuple(g_), tuple(o), 0)] = (r.gains, r.solve_s, CERTIFIED)
+        return len(doc.table)
+
+    # ------------------------------------------------------------ the re-design
+    def __call__(self, grid, st, last: Design, lost_links=(), absent=()) -> Design:
+        """The design for the plant state `st` with `lost_links` lost and the controllers of
+        `absent` gone: certified from the table (or solved now), at the present operating
+        point; `last_info` says how.  Without a certified starting design: reaction()."""
+        t0 = time.perf_counter()
+        if not self.enabled:
+            d = reaction(grid, st, last, lost_links, absent, self.u_hold)
+            info = RedesignInfo(method="links removed by the manager" if (lost_links or absent) else "gains kept",
+                                certified=d.certified, covers=d.certificate.covers.text())
+        else:
+            key = self.key(st, lost_links, absent)
+            cached = key in self.cache
+            g, solve_s, how = self.gains(key)
+            d = g.with_equilibrium(present_operating_point(grid, st, absent, self.u_hold))
+            info = RedesignInfo(method=how + (" from the contingency table" if cached else ""),
+                                certified=d.certified, covers=d.certificate.covers.text(),
+                                solve_s=0.0 if cached else solve_s, table_solve_s=solve_s,
+                                key=[list(map(list, key[0])), list(key[1]), list(key[2]), key[3]])
+        info.actual = actual_check(grid, st, d, [j for j in absent if not st.tripped[j]], self.u_hold)
+        info.total_s = time.perf_counter() - t0
+        self.last_info = info
+        return d
+
+
+class SolverProcess:
+    """The certified re-designs of a running manager, in a process of its own at a low
+    CPU priority (nice 10): the SDPs never compete with the control loop's processes nor
+    hold the manager's GIL.  Forked at start (before the manager has a Zenoh session or
+    threads) from the Redesigner it serves, whose long-lived Designer (and its cached
+    problems) lives on in the child; it dies with the manager (PDEATHSIG)."""
+
+    def __init__(self, rd: Redesigner, nice: int = 10):
+        import multiprocessing as mp
+
+        ctx = mp.get_context("fork")
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_solver_main, args=(rd, child, nice), name="dcmg-certify", daemon=True)
+        self.proc.start()
+        child.close()
+        self.rd = rd
+        self.lock = threading.Lock()
+
+    def solve(self, key: Key):
+        """(gains, solve_s, how) of a configuration; raises GridError when it has none."""
+        with self.lock:
+            self.conn.send((key, list(self.rd.extra)))
+            _, res, err = self.conn.recv()
+        if err is not None:
+            raise GridError(err)
+        self.rd.n_solved += 1
+        return res
+
+    def close(self):
+        if self.lock.acquire(timeout=0.2):  # idle: ask it to end
+            try:
+                self.conn.send(None)
+            except (OSError, ValueError):
+                pass
+            finally:
+                self.lock.release()
+            self.proc.join(2.0)
+        if self.proc.is_alive():  # busy with a solve nobody waits for any more
+            self.proc.kill()
+            self.proc.join(2.0)
+
+
+def _solver_main(rd: Redesigner, conn, nice: int):
+    import os
+
+    from ..runtime import set_pdeathsig
+
+    set_pdeathsig()
+    try:
+        os.nice(nice)
+    except OSError:
+        pass
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        if msg is None:
+            return
+        key, extra = msg
+        rd.extra = list(extra)
+        try:
+            conn.send((key, rd.gains(key), None))
+        except Exception as e:  # noqa: BLE001 - reported to the manager
+            conn.send((key, None, f"{type(e).__name__}: {e}"))

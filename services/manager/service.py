@@ -1,0 +1,181 @@
+"""`dcmg manager`: the topology manager, which owns the design, sends each DG its config and re-designs on change.
+
+Triggers of a re-design: a load change (ChangeDetector: beyond --threshold, once the
+loads are steady --load-settle-ticks ticks), a line switched or a DG tripped/reclosed/
+leaving, a controller joining or leaving (liveliness `alive/controller/<i>`), a lost
+link (LostLinkDetector on the controllers' stale reports).  A configuration in the
+contingency table gets its certified design at once; any other an immediate reaction
+(the design in force less the lost/absent links, not re-certified) and the contingency
+thread certifies it, published as the next epoch.  Configs of epoch e+1 activate at
+tick (latest plant tick) + --margin; every controller acknowledges receipt, then its
+switch; the time from the trigger to the last 'active' ack is recorded
+(docs/architecture.md; docs/drills.md "Decided behaviour").
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from pathlib import Path
+
+from codesign.artifact import Design, dumps as design_dumps
+
+from .. import protocol as P
+from .. import records as R
+from ..options import ManagerOptions
+from ..runtime import Service, log
+from .core import ManagerCore
+from .epochs import REPORT_FILE
+
+GATHER_S = 0.002  # [s] simultaneous changes are gathered this long into one re-design
+
+
+class Manager(Service):
+    """The topology manager: Zenoh wiring around a :class:`ManagerCore`.  Thread model:
+
+    * zenoh callback threads: the subscribers (telemetry, acks, controller status,
+      liveliness) only decode and put an event on `core.events`, stamped with its
+      arrival time; the plant's 'done' status sets one flag; the queryables (design,
+      init, config) reply from the core's state under `core.lock`.
+    * the worker thread ("manager"): the only one that changes the core's state (holding
+      `core.lock` while it does): it drains the events, gathers simultaneous triggers
+      (GATHER_S) and makes and publishes the re-designs.
+    * the contingency thread (contingency.Contingencies): fills the table through the
+      forked solver process (redesign.SolverProcess); its results come back as events.
+    * the main thread (Service.run): a status every 0.5 s, read under `core.lock`.
+    """
+
+    role = "manager"
+
+    def __init__(self, scenario, design: Design, opts: ManagerOptions | None = None, redesign_fn=None):
+        opts = opts or ManagerOptions()
+        z = opts.zenoh
+        super().__init__(scenario.grid.name, None, z.connect, listen=z.listen, mesh=z.mesh, mesh_size=z.mesh_size)
+        self.core = ManagerCore(scenario, design, opts, self.counters, self.name, redesign_fn)
+
+    # ------------------------------------------------------------ setup and queries
+    def setup(self):
+        import zenoh
+
+        k, s, core = self.keys, self.session, self.core
+        self._zenoh = zenoh
+        self.q_design = s.declare_queryable(k.design, self.on_query_design)
+        self.q_init = s.declare_queryable(k.init, self.on_query_init)
+        self.q_config = s.declare_queryable(f"{k.base}/config/*", self.on_query_config)
+        pub = {i: s.declare_publisher(k.config(i), congestion_control=zenoh.CongestionControl.BLOCK)
+               for i in range(core.N)}
+        core.send = lambda cfgs: [pub[c.dg].put(P.encode(c)) for c in cfgs.values()]
+        core.say = lambda text: self.publish_status(self.status_msg(core.tick, core.epoch, text=text))
+        put = core.events.put
+        self.subscribe(k.telemetry, P.Telemetry, lambda m, _s: put((m, time.monotonic())))
+        self.subscribe(f"{k.base}/ack/*", P.ConfigAck, lambda m, _s: put((m, time.monotonic())))
+        self.subscribe(f"{k.base}/status/controller/*", P.Status, lambda m, _s: put((m, time.monotonic())))
+        self.subscribe(k.status("plant"), P.Status, self.on_plant_status)
+        self.live_sub = s.liveliness().declare_subscriber(k.alive("controller", "*"), self.on_liveliness,
+                                                         history=True)
+        self.worker = threading.Thread(target=self._work, name="manager", daemon=True)
+        self.worker.start()
+        if core.table is not None:
+            core.table.start()
+        core.send(core.book.configs)
+        core._save_state()
+        self.declare_alive()
+
+    def on_query_design(self, query):
+        with self.core.lock:
+            payload = design_dumps(self.core.design)
+        query.reply(self.keys.design, payload)
+
+    def on_query_init(self, query):
+        c = self.core
+        msg = P.InitialState(P.SCHEMA_VERSION, list(map(float, c.x0)), 1, c.opts.period, c.design.formulation)
+        query.reply(self.keys.init, P.encode(msg))
+
+    def on_query_config(self, query):
+        """The config in force; a restarted controller (seen before, not live now) gets it
+        with the v0 that continues the command the plant holds for it (bumpless restart)."""
+        try:
+            i = P.Keys.last_index(query.key_expr)
+        except P.ProtocolError:
+            return
+        core = self.core
+        with core.lock:
+            c = core.book.configs.get(i)
+            if (c is not None and i in core.seen_ctl and i not in core.live and core.u_last is not None
+                    and core.VI_last is not None):
+                V, I_t = core.VI_last
+                r = core.book.restart_config(i, core.tick, core.u_last[i], V[i], I_t, core.P_n)
+                if r is not None:
+                    c = r
+                    self.counters["bumpless_restarts"] += 1
+                    log(self.name, f"controller {i} restarts: config epoch {c.epoch} with v0 = {c.v0:.4g} V s "
+                                   f"(continues the held command {core.u_last[i]:.3f} V)")
+        if c is not None:
+            query.reply(self.keys.config(i), P.encode(c))
+
+    def on_liveliness(self, sample):
+        try:
+            i = P.Keys.last_index(sample.key_expr)
+        except P.ProtocolError:
+            return
+        self.core.events.put(("alive", i, sample.kind == self._zenoh.SampleKind.PUT, time.monotonic()))
+
+    def on_plant_status(self, msg: P.Status, sample):
+        if msg.text == "done":
+            self.core.plant_done = True  # the run is over: leaving controllers are no news (one flag)
+
+    # ------------------------------------------------------------ the worker
+    def _work(self):
+        core = self.core
+        while not self.stop.is_set():
+            try:
+                ev = core.events.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            core.handle(ev)
+            if not (core.triggers or core.cert_done):
+                continue
+            t_end = time.monotonic() + GATHER_S  # gather simultaneous changes
+            while (left := t_end - time.monotonic()) > 0:
+                try:
+                    core.handle(core.events.get(timeout=left))
+                except queue.Empty:
+                    break
+            if core.plant_done or self.stop.is_set():
+                core.triggers, core.cert_done = [], []
+                continue
+            core._busy.set()
+            try:
+                core.redesign()
+            finally:
+                core._busy.clear()
+
+    # ------------------------------------------------------------ status, end
+    def loop_once(self):
+        core = self.core
+        with core.lock:
+            last = core.book.reconfigs[-1] if core.book.reconfigs else None
+            vals = {"reconfig_s": float(last.all_active_s if last and last.all_active_s is not None else -1.0),
+                    "live": float(len(core.live))}
+            msg = self.status_msg(core.tick, core.epoch, values=vals,
+                                  text=f"epoch {core.epoch}, lost links {sorted(core.lost.lost)}")
+        self.publish_status(msg)
+
+    def finish(self):
+        # a solve still running must end before the interpreter does (a thread killed inside
+        # the solver's native code aborts the process)
+        self.stop.set()
+        core = self.core
+        if core.solver is not None:
+            core.solver.close()  # a solve still running is not waited for
+        if core.table is not None:
+            core.table.close()
+        w = getattr(self, "worker", None)
+        if w is not None and w.is_alive():
+            w.join(4.0)
+        if core.out:
+            d = Path(core.out)
+            with core.lock:
+                R.write_atomic(d / REPORT_FILE, core.book.report(self.counters, core.lost.lost))
+                (d / "design.json").write_bytes(design_dumps(core.design))

@@ -1,0 +1,144 @@
+"""What the plant sends every tick and what it measures of the answers.
+
+:class:`TickPublisher` puts the Measurement of every DG, the Telemetry row of the tick
+(on the `telemetry` key every `telemetry_every` ticks, at events and at the end) and, in
+TelemetryBatch samples, every row to the recorder; :class:`TickTimes` holds the
+publication stamp of every tick and the measurement-to-command latency of every DG.
+Neither locks: the plant calls them with its lock held (the batches are put by the
+service's I/O worker)."""
+
+from __future__ import annotations
+
+from array import array
+
+import numpy as np
+from msgspec import Raw
+
+from . import protocol as P
+
+# a TelemetryBatch is sent before its rows reach this size: the low-latency transport does
+# not fragment, and a sample larger than a zenoh batch (64 KiB) is dropped (measured: one
+# batch of 50 rows of a 16-DG grid lost, caught by the recorder's completeness check)
+TRACE_BATCH_BYTES = 32 * 1024
+
+
+def _block():
+    import zenoh
+
+    return zenoh.CongestionControl.BLOCK
+
+
+class TickPublisher:
+    """The per-tick samples of the plant (docs/protocol.md): Measurement, Telemetry and
+    TelemetryBatch, from plain floats (one tolist() per tick) and plain-list copies of the
+    plant state that only events change (:meth:`set_state`)."""
+
+    def __init__(self, N: int, h: float, telemetry_every: int, trace_batch: int, defer):
+        self.N, self.h = N, h
+        self.telemetry_every = telemetry_every
+        self.trace_batch = trace_batch
+        self.defer = defer  # runs a function on the I/O worker
+        self._rows: list = []  # Telemetry of the ticks not yet sent in a TelemetryBatch
+        self._rows_bytes = 0
+        self._batch_seq = 0
+
+    def declare(self, session, keys) -> None:
+        N = self.N
+        self.pub_meas = [session.declare_publisher(keys.meas(i), express=True, congestion_control=_block())
+                         for i in range(N)]
+        self.pub_tel = session.declare_publisher(keys.telemetry, express=True, congestion_control=_block())
+        self.pub_batch = session.declare_publisher(keys.trace, congestion_control=_block())
+        # warm-up: the first sample on a key costs zenoh its route (measured: a ~10 ms stall of
+        # the loop at the first batch); an empty batch with seq -1 (no rows; the recorder's
+        # completeness checks count seq >= 0 only) takes that cost before the run
+        self.pub_batch.put(P.encode(P.TelemetryBatchRaw(P.SCHEMA_VERSION, -1, [])))
+
+    def set_state(self, st) -> None:
+        """Plain-list copies of the plant state `st` (loads, lines, breakers) after an event."""
+        self.state = st
+        self._Y, self._I, self._P = st.loads.Y.tolist(), st.loads.I.tolist(), st.loads.P.tolist()
+        self._closed, self._tripped = st.closed.tolist(), st.tripped.tolist()
+        self._leaving = st.leaving.tolist() if st.leaving.any() else []  # (Telemetry.leaving)
+        self.tmask = sum(1 << j for j, t in enumerate(self._tripped) if t)
+
+    def publish(self, k, xp, descr, stamp, applied, resend=False, only=None, final=False) -> None:
+        """Measurements of tick k (of DGs `only`, default all; none when final) with the
+        plant state xp, and, unless a re-send, its Telemetry row with the commands
+        `applied` = (tick, u, xi) of the last step."""
+        N = self.N
+        xl = xp.tolist()
+        V, I_t = xl[:N], xl[N:2 * N]
+        Y, I, Pw = self._Y, self._I, self._P
+        try:
+            I_load = [Y[i] * V[i] + I[i] + Pw[i] / V[i] for i in range(N)]  # Loads.current
+        except ZeroDivisionError:
+            I_load = self.state.loads.current(xp[:N]).tolist()
+        t_k = k * self.h
+        enc, V_ = P.encode, P.SCHEMA_VERSION
+        if not final:
+            tmask, Meas, pubs = self.tmask, P.Measurement, self.pub_meas
+            for i in (range(N) if only is None else only):
+                pubs[i].put(enc(Meas(V_, k, t_k, i, V[i], I_t[i], I_load[i], tmask, stamp, resend)))
+        if resend:
+            return
+        ct, uu, xi = applied if applied is not None else (-1, [], [])
+        row = enc(P.Telemetry(V_, k, t_k, V, I_t, I_load, xl[2 * N:], self._closed, self._tripped,
+                              Y, I, Pw, stamp, descr, ct, uu, xi, final, self._leaving))
+        if k % self.telemetry_every == 0 or descr or final:
+            self.pub_tel.put(row)
+        rows = self._rows
+        rows.append(Raw(row))  # held as bytes: no objects for the garbage collector to walk
+        self._rows_bytes += len(row)
+        if len(rows) >= self.trace_batch or self._rows_bytes >= TRACE_BATCH_BYTES or final:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send the Telemetry rows held as one TelemetryBatch, from the I/O worker: a large
+        sample must not hold up the next tick."""
+        if self._rows:
+            self.defer(self._put_batch, P.TelemetryBatchRaw(P.SCHEMA_VERSION, self._batch_seq, self._rows))
+            self._batch_seq += 1
+            self._rows = []
+            self._rows_bytes = 0
+
+    def _put_batch(self, msg: P.TelemetryBatchRaw) -> None:
+        self.pub_batch.put(P.encode(msg))
+
+
+class TickTimes:
+    """Publication stamp [ns] of every tick and measurement-to-command latency [ns] of
+    tick k, DG i (flat int64 arrays: cheap item access on the control path)."""
+
+    def __init__(self, n_ticks: int, N: int):
+        self.N = N
+        self.lat = array("q", bytes(8 * n_ticks * N))  # [k * N + i]
+        self.stamp = array("q", bytes(8 * n_ticks))
+
+    def stamped(self, k: int, ns: int) -> None:
+        if k < len(self.stamp):
+            self.stamp[k] = ns
+
+    def answered(self, tick: int, i: int, now: int, meas_stamp: int) -> None:
+        """DG i's first answer to tick `tick` at `now` [ns]: its latency, if it answers the
+        measurement published for that tick."""
+        if 0 <= tick < len(self.stamp) and meas_stamp == self.stamp[tick]:
+            self.lat[tick * self.N + i] = now - meas_stamp
+
+    def latest_us(self, k: int) -> float:
+        """The largest latency of tick k [us] (0 outside the run)."""
+        N = self.N
+        return max(self.lat[k * N:(k + 1) * N]) / 1e3 if 0 <= k < len(self.stamp) else 0.0
+
+    def latency_ns(self, n: int) -> np.ndarray:
+        """(n x N) latencies of the first n ticks [ns] (0: no answer measured)."""
+        return np.frombuffer(self.lat, np.int64).reshape(-1, self.N)[:n]
+
+    def stamps_ns(self, n: int) -> np.ndarray:
+        return np.frombuffer(self.stamp, np.int64)[:n]
+
+
+def pct(a: np.ndarray) -> dict:
+    if a.size == 0:
+        return {"n": 0}
+    return {"n": int(a.size), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+            "max": float(a.max()), "mean": float(a.mean())}
