@@ -18,6 +18,7 @@ largest |k_a - k_b| (the results must be the same).
 from __future__ import annotations
 
 import argparse
+import os
 import json
 import platform
 import statistics
@@ -34,10 +35,8 @@ sys.path.insert(0, str(ROOT))
 
 
 def load_average() -> list[float]:
-    try:
-        return [float(x) for x in Path("/proc/loadavg").read_text().split()[:3]]
-    except OSError:
-        return []
+    """The 1, 5 and 15 min load averages (the machine is shared)."""
+    return [float(x) for x in os.getloadavg()]
 
 
 def source(sc, open_line=None):
