@@ -10,8 +10,8 @@ realtime statistics (deadline misses, late commands, measurement-to-command late
 and the wall time; then prints a table.  A drill that fails, crashes or runs out of
 time is recorded as such; the benchmark goes on with the next one.
 
-In realtime the plant time is wall time (`duration` s each, 48 s of plant time for the
-seven drills) plus the start-up of about 5-10 s per drill: a few minutes in all.
+In realtime the plant time is wall time (`duration` s each, 81.5 s of plant time for the
+nine drills) plus the start-up of about 5-10 s per drill: a few minutes in all.
 On this 2-core machine seven Python processes cannot hold 1 kHz (benchmarks/loop.py:
 most commands miss their deadline and the plant holds the previous one), so the
 realtime verdicts measure the system under that load; CI judges the drills in lockstep
@@ -108,13 +108,14 @@ def figures(rep: dict) -> dict:
     """The report's headline figures (None where the drill has no such figure)."""
     faults = rep.get("faults", [])
     ba = [f["band_after"] for f in faults if f.get("band_after") is not None]
-    sh = [f["sharing_spread"] for f in faults if f.get("redesigns") and f.get("sharing_spread") is not None]
+    sh = [f["sharing_spread"] for f in faults if f.get("sharing_spread") is not None]  # every fault's window
     det = rep.get("detection", [])
     trig = rep.get("triggers", [])
     return {
         "band_during": (rep.get("band_during") or {}).get("max"),
         "band_after": max(ba) if ba else None,
         "sharing_after": max(sh) if sh else None,
+        "sensor_noise": (rep.get("sensor_noise") or {}).get("applied"),
         "detection_ticks": [x.get("ticks") for x in det],
         "detect_to_active_s": [x.get("detect_to_active_s") for x in det],
         "detect_to_certified_active_s": [x.get("detect_to_certified_active_s") for x in det],
@@ -146,7 +147,7 @@ def _max(v):
 
 
 def table(results: list[dict]) -> str:
-    hdr = ["drill", "result", "band during", "band after", "sharing", "det. ticks", "max re-design s",
+    hdr = ["drill", "result", "noise", "band during", "band after", "sharing", "det. ticks", "max re-design s",
            "certified", "deadline misses (of commands)", "wall s"]
     rows = [hdr]
     for r in results:
@@ -156,7 +157,8 @@ def table(results: list[dict]) -> str:
         ncmd = (pl.get("ticks") or 0) * (pl.get("N") or 1)  # one command per DG and tick
         ms = "-" if miss is None else (f"{miss} ({100 * miss / ncmd:.1f}%)" if ncmd else str(miss))
         cert = f.get("certified")
-        rows.append([r["drill"], r["status"], _f(f.get("band_during"), True), _f(f.get("band_after"), True),
+        rows.append([r["drill"], r["status"], _f(f.get("sensor_noise")), _f(f.get("band_during"), True),
+                     _f(f.get("band_after"), True),
                      _f(f.get("sharing_after"), True), _f(f.get("detection_ticks")),
                      _f(_max(f.get("redesign_s")), nd=2), f"{sum(cert)}/{len(cert)}" if cert is not None else "-",
                      ms, f"{r['wall_s']:.0f}"])

@@ -190,9 +190,9 @@ def up(tmp: Path, name: str, scenario_args: list[str], mode: str, duration: floa
         "timeouts": plant["timeouts"], "latency_us": plant["latency_us"],
         "slip_s": plant.get("slip_s"), "period_s": plant["period_s"],
         "rt_priority": plant.get("rt_priority", 0),
-        "recorded_ticks": rec["telemetry_ticks"],
+        "recorded_ticks": rec["ticks"],
         # the recorder's completeness checks of the batched streams (docs/protocol.md)
-        "recorded": {"trace": rec.get("trace"),
+        "recorded": {"truth": rec.get("truth"),
                      "logs": {d: {k: v for k, v in lg.items() if k in ("commands", "shares", "missing_logs", "final")}
                               for d, lg in (rec.get("logs") or {}).items()}},
         "reconfigs": len(man.get("reconfigs", [])),

@@ -52,6 +52,35 @@ class Global(msgspec.Struct, forbid_unknown_fields=True):
     links: list[list[int]]  # [i, j]: DG i listens to DG j
 
 
+class LoadStateEntry(msgspec.Struct, forbid_unknown_fields=True):
+    """One load state a design is certified for: per DG the ZIP parts (Eq:LoadModel)."""
+
+    Y: list[float]  # [S] per DG
+    I: list[float]  # [A] per DG
+    P: list[float]  # [W] per DG
+
+
+class EstimateBand(msgspec.Struct, forbid_unknown_fields=True):
+    """The manager's load estimate a re-design covers (services/manager/estimate.py): per DG
+    the load current at V0 in [I_lo, I_hi] and the incremental conductance in [g_lo, g_hi],
+    every Z/I/P composition with those; `states` load states of that band were added to the
+    declared ones (0: the band's sector lies inside the declared states' sector)."""
+
+    V0: float  # [V] the voltage the band is stated at (the grid's V_ref)
+    I_lo: list[float]  # [A] per DG
+    I_hi: list[float]  # [A]
+    g_lo: list[float]  # [S]
+    g_hi: list[float]  # [S]
+    states: int = 0
+
+    def text(self) -> str:
+        w = max((h - l) / 2 for l, h in zip(self.I_lo, self.I_hi)) if self.I_lo else 0.0
+        how = f"{self.states} band states added" if self.states else "inside the declared states' sector"
+        return (f"the load estimate's band (load current at {self.V0:g} V within +/-{w:.3g} A, "
+                f"incremental conductance in [{min(self.g_lo, default=0):.3g}, {max(self.g_hi, default=0):.3g}] S, "
+                f"any Z/I/P composition; {how})")
+
+
 class Covers(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=True):
     """What a certificate covers (the configuration its LMI was solved for), structured:
     `basis` is "design" (a full co-design), "redesign" (local gains K0 kept, global stage
@@ -64,6 +93,7 @@ class Covers(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=True):
     open_lines: list[str] = []  # lines left out of the model
     extra_load_states: int = 0  # present load states added to the scenario's declared ones
     removed_links: list[list[int]] = []  # reaction: links the manager set to 0 (not re-certified)
+    estimate: EstimateBand | None = None  # the manager's load estimate the certificate covers
 
     def text(self) -> str:
         out = {"design": ["a full co-design"], "redesign": ["local gains K0 kept, global stage re-run"],
@@ -79,8 +109,10 @@ class Covers(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=True):
         if self.open_lines:
             out.append(f"grid without the open lines {self.open_lines}")
         if self.basis in ("design", "redesign"):
-            out.append("load states: the scenario's declared ones"
+            out.append("load states: the declared ones"
                        + (f" + {self.extra_load_states} present" if self.extra_load_states else ""))
+        if self.estimate is not None:
+            out.append(self.estimate.text())
         return "; ".join(out)
 
 
@@ -97,6 +129,24 @@ class Verification(msgspec.Struct, forbid_unknown_fields=True):
     max_real_eig: float | None = None
     hinf_norm: float | None = None
     sim: dict = msgspec.field(default_factory=dict)
+    secondary: dict = msgspec.field(default_factory=dict)  # the extended loop (codesign.verify.secondary_checks)
+
+
+class Secondary(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=True):
+    """The secondary layer of a design (codesign.secondary; issue 11 item 3): kappa (N x N,
+    symmetric, zero diagonal) [V/s per A/kW] = c x the link weights; `certified` the
+    certificate of the extended loop (Lyapunov LMI with the sector on the invariant subspace of
+    the conserved sums of delta, re-evaluated in numpy: `certificate`); `figures` the numbers
+    behind the choice (loop rate scan, predicted sharing spreads, max Re eig, sampled radius);
+    `reason` says why kappa = 0 when no magnitude was certified (an honest failure)."""
+
+    kappa: list[list[float]]  # [V/s per A/kW]
+    c: float = 0.0  # [V/s per A/kW] kappa = c * weights
+    T_p: float = 0.0  # [s] the proportional time: reference shift delta + T_p d delta/dt (Eq:secondary_pi)
+    certified: bool = False
+    certificate: dict = {}
+    figures: dict = {}
+    reason: str = ""
 
 
 class Timing(msgspec.Struct, forbid_unknown_fields=True):
@@ -116,6 +166,8 @@ class Design(msgspec.Struct, forbid_unknown_fields=True):
     certificate: Certificate
     verification: Verification
     timing: Timing
+    load_states: list[LoadStateEntry] = []  # the declared load states certified for (old files: none)
+    secondary: Secondary | None = None  # the secondary layer (codesign.secondary; old files: none)
 
     # ---------------------------------------------------------------- helpers
     @property
@@ -134,7 +186,7 @@ class Design(msgspec.Struct, forbid_unknown_fields=True):
         """The dcmg_model.local_law.LocalLaw of DG i (what its controller runs): K0, the
         equilibrium's V_r, u_s, I_t, P_n of the grid, the consensus row k_i less the links to
         the DGs in `drop`, control period h [s] and an optional Lead."""
-        from dcmg_model.local_law import LocalLaw, Peer
+        from dcmg_model.local_law import LocalLaw, Peer, design_kappa, design_tp, sec_peers
         from dcmg_model.network import arrays as grid_arrays
 
         eq, K = self.equilibrium, self.local[i].K0
@@ -145,7 +197,8 @@ class Design(msgspec.Struct, forbid_unknown_fields=True):
                         P_n=float(grid_arrays(self.grid).P_n[i]), h=float(h),
                         peers=tuple(Peer(j, float(row[j])) for j in range(self.grid.N)
                                     if j != i and row[j] != 0.0 and j not in drop),
-                        lead=lead)
+                        lead=lead, sec=(sec := sec_peers(design_kappa(self), i, drop)),
+                        sec_tp=design_tp(self) if sec else 0.0)
 
     @property
     def certified(self) -> bool:
@@ -175,8 +228,13 @@ class Design(msgspec.Struct, forbid_unknown_fields=True):
         cov = Covers(basis="reaction", gone_dgs=sorted(int(j) for j in gone),
                      removed_links=[list(e) for e in sorted(rm)])
         cert = msgspec.structs.replace(self.certificate, valid=False, covers=cov)
+        sec = self.secondary
+        if sec is not None:  # the secondary layer rides on the same links: removed with them
+            kap = np.array(sec.kappa, float) * (k != 0) * (k.T != 0)
+            sec = msgspec.structs.replace(sec, kappa=kap.tolist(), certified=False,
+                                          reason="links removed by the manager, not re-certified")
         return msgspec.structs.replace(self, global_=Global(k=k.tolist(), gamma=self.global_.gamma,
-                                                            links=links_of(k)), certificate=cert)
+                                                            links=links_of(k)), certificate=cert, secondary=sec)
 
 
 def equilibrium_of(op) -> Equilibrium:
@@ -212,8 +270,8 @@ def fixture_design(grid: Grid, K0, k, op, *, formulation: str = "robust", graph:
 
 def indexed_grid(grid: Grid) -> Grid:
     """The grid with line ends as 0-based DG indices (the artifact's convention)."""
-    lines = [Line(name=ln.name, from_=grid.dg_index(ln.from_), to=grid.dg_index(ln.to), R=ln.R, L=ln.L)
-             for ln in grid.lines]
+    lines = [Line(name=ln.name, from_=grid.dg_index(ln.from_), to=grid.dg_index(ln.to), R=ln.R, L=ln.L,
+                  meter=ln.meter) for ln in grid.lines]
     return msgspec.structs.replace(grid, lines=lines)
 
 
@@ -221,7 +279,9 @@ def law_from_design(design: Design, grid: Grid | None = None):
     from dcmg_model.model import HierarchicalLaw
     g = design.grid if grid is None else grid
     eq = design.equilibrium
-    return HierarchicalLaw(g, design.K0, design.k, np.array(eq.V_r), np.array(eq.u_s), np.array(eq.I_t))
+    from dcmg_model.local_law import design_kappa, design_tp
+    return HierarchicalLaw(g, design.K0, design.k, np.array(eq.V_r), np.array(eq.u_s), np.array(eq.I_t),
+                           kappa=design_kappa(design), T_p=design_tp(design))
 
 
 def _check(design: Design, source: str) -> Design:
@@ -243,6 +303,16 @@ def _check(design: Design, source: str) -> Design:
         raise GridError(f"{source}: global.k must be {N} x {N}")
     if any(k[i][i] != 0 for i in range(N)):
         raise GridError(f"{source}: global.k has a non-zero diagonal")
+    if design.secondary is not None:  # kappa: N x N, finite, >= 0, symmetric, zero diagonal
+        kap = design.secondary.kappa
+        if len(kap) != N or any(len(r) != N for r in kap):
+            raise GridError(f"{source}: secondary.kappa must be {N} x {N}")
+        for i in range(N):
+            for j in range(N):
+                x = kap[i][j]
+                if not (np.isfinite(x) and x >= 0 and x == kap[j][i] and (i != j or x == 0)):
+                    raise GridError(f"{source}: secondary.kappa[{i}][{j}] = {x!r}: secondary gains must be finite, "
+                                    ">= 0 [V/s per A/kW], symmetric, with a zero diagonal")
     for lk in design.global_.links:
         if len(lk) != 2 or not all(0 <= x < N for x in lk) or lk[0] == lk[1]:
             raise GridError(f"{source}: global.links entry {lk} is not a pair of distinct DG indices")

@@ -71,9 +71,24 @@ def summary_table(design) -> str:
                 f"gamma = {design.global_.gamma:.4g}")
     rows.append(f"certificate: valid = {c.valid}, min eig W = {c.min_eig:.3e}, slack = {c.slack_trace}, "
                 f"{c.solver} {c.status}; time {design.timing.total_s:.2f} s (solver {design.timing.solver_s:.2f} s)")
+    sec = getattr(design, "secondary", None)
+    if sec is not None:
+        if sec.c > 0:
+            ce = sec.certificate
+            ch = (sec.figures.get("chosen") or {})
+            rows.append(f"secondary layer: kappa = {sec.c:.4g} x link weights [V/s per A/kW], T_p = {sec.T_p:g} s, on "
+                        f"{int(np.count_nonzero(np.array(sec.kappa)) // 2)} links; extended loop certified = "
+                        f"{sec.certified} (min eig W = {ce.get('min_eig', float('nan')):.3e}, slack 0, "
+                        f"{ce.get('solver', '-')} {ce.get('status', '-')}); predicted worst spread "
+                        f"{100 * ch.get('worst', float('nan')):.3g} % 1-2 s after an event, references held")
+        else:
+            rows.append(f"secondary layer: none (kappa = 0): {sec.reason}")
     v = design.verification
     if v.hinf_norm is not None:
         rows.append(f"verification: max Re(eig) = {v.max_real_eig:.4g} 1/s, H-inf = {v.hinf_norm:.4g} (gamma {design.global_.gamma:.4g})")
+    if v.secondary:
+        rows.append(f"extended loop (delta states, invariant subspace): max Re(eig) = {v.secondary['max_real_eig']:.4g} 1/s, "
+                    f"H-inf = {v.secondary['hinf_norm']:.4g} (gamma {design.global_.gamma:.4g})")
     return "\n".join(rows)
 
 
@@ -166,6 +181,20 @@ def cmd_verify(args) -> int:
         print(f"{'PASS' if ok else 'FAIL'}  {name}")
     print(f"max Re(eig) = {v.max_real_eig:.4g} 1/s; H-inf (physical channels -> error states) = {v.hinf_norm:.5g}; "
           f"gamma = {d.global_.gamma:.5g}; recomputed certificate min eig = {rep['recertify'].get('min_eig')}")
+    sec = rep.get("secondary", {})
+    if sec.get("linear"):
+        ln = sec["linear"]
+        line = (f"extended loop (secondary layer, kappa = {sec['c']:.4g} x link weights, T_p = {sec.get('T_p', 0.0):g} s): max Re(eig) = "
+                f"{ln['max_real_eig']:.4g} 1/s on the invariant subspace; H-inf (physical channels -> error states) = "
+                f"{ln['hinf_norm']:.5g} (gamma = {ln['gamma']:.5g}); recomputed certificate min eig = "
+                f"{sec['recertify'].get('min_eig')}")
+        if "sim_held" in sec:
+            sm = sec["sim_held"]
+            line += (f"; references held: spread 1 s after an event <= {100 * sm['max_spread_after']:.3g} %, "
+                     f"stage end <= {100 * sm['max_spread_end']:.3g} %")
+        print(line)
+    elif sec.get("present"):
+        print(f"secondary layer: none (kappa = 0): {sec.get('reason')}")
     if args.report:
         Path(args.report).write_text(json.dumps(rep, indent=1, default=float))
     return 0 if rep["ok"] else 1

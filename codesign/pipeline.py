@@ -32,8 +32,8 @@ import numpy as np
 from dcmg_model import scenarios as _scenarios
 from dcmg_model.schema import Grid, GridError, Scenario
 
-from .artifact import (SCHEMA, Certificate, Covers, Design, Equilibrium, Global, LineEntry, LocalEntry, Timing,
-                       Verification, indexed_grid, law_from_design)
+from .artifact import (SCHEMA, Certificate, Covers, Design, Equilibrium, Global, LineEntry, LoadStateEntry,
+                       LocalEntry, Timing, Verification, indexed_grid, law_from_design)
 from .errormodel import DesignError, declared_load_states, load_events, tight_sector
 from .formulations import Robust, get
 from .global_ import check_forbidden
@@ -74,6 +74,7 @@ class Designer:
         self.last_problem: Problem | None = None
         self.last_report = None
         self._last_covers = Covers()
+        self._last_secondary = None  # the secondary layer of the last design (kept by redesign)
         self._states = {}  # hash of the encoded source -> (states, sector, events)
         self._lock, self._pid = threading.RLock(), os.getpid()
 
@@ -121,7 +122,7 @@ class Designer:
             src = resolve(source)
             p, s = self.solve(src)
             return self._design(src, p, s, t0, Covers(forbidden_edges=_edges(self.options.forbidden_links)),
-                                verify, simulate)
+                                verify, simulate, secondary="search")
 
     def redesign(self, source, force_solve: bool = True) -> Design:
         """Re-design after a load change on the same topology: the previous gains are kept and
@@ -139,7 +140,7 @@ class Designer:
                 s = self.form.recertify(p, self.last_solution, force_solve=force_solve)
             except DesignError:
                 return self.design(source)
-            return self._design(src, p, s, t0, self._last_covers)
+            return self._design(src, p, s, t0, self._last_covers, secondary="keep")
 
     def redesign_without(self, source, lost_links=(), previous: Design | None = None, absent_dgs=()) -> Design:
         """A certified re-design that never uses the lost communication links (see the module
@@ -170,7 +171,8 @@ class Designer:
             cov = Covers(basis="redesign" if keep else "design",
                          forbidden_edges=_edges(tuple(named) + tuple(self.options.forbidden_links)),
                          gone_dgs=sorted(set(gone)))
-            d = self._design(src, p, s, t0, cov)
+            d = self._design(src, p, s, t0, cov, secondary="search",
+                             rescale=previous.secondary if previous is not None else None)
         k = d.k
         used = [(i, j) for i, j in p.forbidden if k[i, j] != 0.0 or k[j, i] != 0.0]
         if used:  # never expected: the global stage has no variable for them
@@ -182,8 +184,17 @@ class Designer:
         return d
 
     def _design(self, src, p: Problem, s: Solution, t0: float, covers: Covers, verify: bool = False,
-                simulate: bool = False) -> Design:
+                simulate: bool = False, secondary: str | None = None, rescale=None) -> Design:
+        """secondary: "search" runs the secondary stage after the global one (codesign.secondary:
+        kappa chosen and its extended loop certified), "keep" re-certifies the last design's
+        kappa for this problem, None leaves the design without a secondary layer; `rescale` (a
+        previous design's Secondary) is tried first with "search" (codesign.secondary.rescaled)."""
         grid = indexed_grid(p.grid)
+        sec = None
+        if secondary is not None:
+            from .secondary import stage
+            sec = stage(p, s, keep=self._last_secondary if secondary == "keep" else None, rescale=rescale)
+            self._last_secondary = sec
         op = p.states[0].op  # the nominal operating point
         eq = Equilibrium(V_r=op.V_r.tolist(), I_s=float(op.I_s), I_t=op.I_t.tolist(),
                          I_line=op.I_line.tolist(), u_s=op.u_s.tolist())
@@ -200,7 +211,9 @@ class Designer:
         d = Design(schema=SCHEMA, grid=grid, formulation=self.formulation, graph=self.graph, equilibrium=eq,
                    local=local, lines=lines,
                    global_=Global(k=s.k.tolist(), gamma=float(s.gamma), links=[list(x) for x in s.links]),
-                   certificate=cert, verification=Verification(), timing=timing)
+                   certificate=cert, verification=Verification(), timing=timing, secondary=sec,
+                   load_states=[LoadStateEntry(Y=st.loads.Y.tolist(), I=st.loads.I.tolist(), P=st.loads.P.tolist())
+                                for st in p.states])  # what it is certified for (the manager's envelope)
         self.last_solution = s
         self.last_problem = p
         self._last_covers = covers

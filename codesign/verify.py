@@ -210,6 +210,131 @@ def simulation_checks(design: Design, scenario: Scenario) -> dict:
             "window_ok": md["summary"]["window_ok"]}
 
 
+def _sec_tp(design: Design) -> float:
+    from dcmg_model.local_law import design_tp
+    return design_tp(design)
+
+
+def _sec_kappa(design: Design):
+    sec = getattr(design, "secondary", None)
+    if sec is None or not sec.c > 0:
+        return None
+    return np.asarray(sec.kappa, float)
+
+
+def secondary_linear_checks(design: Design, scenario: Scenario | None = None) -> dict:
+    """The extended loop (with the delta states of the secondary layer), from the physical ODE's
+    Jacobian (dcmg_model.model.jacobian with the design's law, kappa included) restricted by
+    dcmg_model.model.reduced to the invariant subspace of the conserved sums of delta: max Re(eig)
+    and the H-inf norm from the physical channels to the physical error states [V, I_t, v, I_l],
+    at every declared state (its own reference, delta = 0) and at the equilibria with the
+    references held at the nominal operating point (delta != 0: codesign.secondary.held_equilibrium)."""
+    from dcmg_model.model import jacobian, reduced
+    from .secondary import held_equilibrium, _x_of
+    kap = _sec_kappa(design)
+    tp = _sec_tp(design)
+    grid = design.grid
+    src = scenario if scenario is not None else grid
+    states = declared_load_states(src)
+    a = arrays(grid)
+    N, L = grid.N, grid.L
+    Bw = np.vstack([physical_Bw(grid), np.zeros((N, 2 * N + L))])
+    C = np.eye(3 * N + L, 3 * N + L + N)
+    ref = states[0].op
+    out = []
+    for kind, s in [("reference", s) for s in states] + [("held", s) for s in states[1:]]:
+        if kind == "reference":
+            law = HierarchicalLaw.from_operating_point(grid, design.K0, design.k, s.op, kappa=kap, T_p=tp)
+            x = np.concatenate([s.op.V_r, s.op.I_t, np.zeros(N), s.op.I_line, np.zeros(N)])
+        else:
+            law = HierarchicalLaw.from_operating_point(grid, design.K0, design.k, ref, kappa=kap, T_p=tp)
+            try:
+                e = held_equilibrium(grid, s.loads, ref.V_r, ref.u_s, ref.I_t, design.K0, design.k, kap)
+            except ValueError as err:
+                out.append({"kind": kind, "t": s.t, "error": str(err), "max_real_eig": float("inf"),
+                            "hinf": float("inf")})
+                continue
+            x = _x_of(e)
+        st = _state_for(grid, s.loads)
+        J = jacobian(x, a, st, law)
+        Ar, T = reduced(J, law, st)
+        mx = float(np.linalg.eigvals(Ar).real.max())
+        h, w = hinf_norm(Ar, T.T @ Bw, C @ T) if mx < 0 else (float("inf"), float("nan"))
+        out.append({"kind": kind, "t": s.t, "max_real_eig": mx, "hinf": h, "peak_rad_s": w,
+                    "reduced_dim": int(Ar.shape[0])})
+    return {"states": out, "max_real_eig": max(o["max_real_eig"] for o in out),
+            "hinf_norm": max(o["hinf"] for o in out), "gamma": float(design.global_.gamma)}
+
+
+def secondary_simulation_checks(design: Design, scenario: Scenario, after_s: float = 1.0) -> dict:
+    """The scenario's load events with the references held (no re-design: the secondary layer
+    alone, sensor noise off), continuous solver: per event the sharing spread `after_s` [s] after
+    it and at the stage end, the voltages at the stage end (relative to V_ref) and the average."""
+    from dcmg_model.simulate import simulate
+    t0 = time.perf_counter()
+    res = simulate(scenario, law_from_design(design))
+    out = held_run_figures(res, design.grid, after_s)
+    out["wall_s"] = time.perf_counter() - t0
+    return out
+
+
+def held_run_figures(res, grid: Grid, after_s: float = 1.0) -> dict:
+    """Per event of a run: spread `after_s` after it, at the stage end, end-of-stage voltages."""
+    from dcmg_model.metrics import sharing_spread
+    P_n = arrays(grid).P_n
+    ev = []
+    for k, st in enumerate(res.stages):
+        t1 = st["t1"]
+        i_end = int(np.searchsorted(res.t, t1 - 1e-9)) - 1 if k < len(res.stages) - 1 else res.t.size - 1
+        act = np.asarray(st.get("active", [True] * grid.N), bool)
+        row = {"t0": st["t0"], "event": st.get("label", ""),
+               "spread_end": float(sharing_spread(res.I_t[i_end], P_n, act)),
+               "V_end_dev_rel": float(np.max(np.abs(res.V[i_end] - grid.V_ref)) / grid.V_ref),
+               "V_avg_dev_rel": float(abs(np.mean(res.V[i_end]) - grid.V_ref) / grid.V_ref)}
+        ta = st["t0"] + after_s
+        if k > 0 and ta <= t1 + 1e-9:
+            i = min(int(np.searchsorted(res.t, ta - 1e-9)), res.t.size - 1)
+            row["spread_after"] = float(sharing_spread(res.I_t[i], P_n, act))
+        ev.append(row)
+    after = [e["spread_after"] for e in ev if "spread_after" in e]
+    return {"stages": ev, "after_s": after_s, "max_spread_after": max(after, default=0.0),
+            "max_spread_end": max(e["spread_end"] for e in ev),
+            "max_V_end_dev_rel": max(e["V_end_dev_rel"] for e in ev),
+            "max_V_avg_dev_rel": max(e["V_avg_dev_rel"] for e in ev)}
+
+
+def secondary_checks(design: Design, scenario: Scenario | None, simulate: bool, rep: dict) -> dict:
+    """The extended loop's part of verify: figures into rep["secondary"], checks into rep["checks"]."""
+    from .secondary import certify_kappa
+    sec = getattr(design, "secondary", None)
+    if sec is None:
+        rep["secondary"] = {"present": False}
+        return {}
+    kap = _sec_kappa(design)
+    out = {"present": True, "c": sec.c, "T_p": sec.T_p, "certified": sec.certified, "reason": sec.reason}
+    ch = rep["checks"]
+    if kap is None:  # kappa = 0: the design says why (an honest failure is a failed check)
+        ch["secondary_layer_present"] = False
+        rep["secondary"] = out
+        return out
+    lin = secondary_linear_checks(design, scenario)
+    out["linear"] = lin
+    ch["secondary_stable_every_state"] = bool(lin["max_real_eig"] < 0)
+    ch["secondary_certificate_stored_valid"] = bool(sec.certified and (sec.certificate.get("min_eig") or 0) > 0
+                                                    and sec.certificate.get("slack_trace", 0.0) == 0.0)
+    src = scenario if scenario is not None else design.grid
+    rc = certify_kappa(design.grid, declared_load_states(src), design.K0, design.k, kap, _sec_tp(design))
+    out["recertify"] = {k: rc[k] for k in ("valid", "status", "min_eig", "P_min_eig")}
+    ch["secondary_certificate_recomputed_valid"] = bool(rc["valid"])
+    if simulate and scenario is not None:
+        sm = secondary_simulation_checks(design, scenario)
+        out["sim_held"] = sm
+        ch["secondary_sharing_2pct_1s_after_every_event"] = bool(sm["max_spread_after"] <= 0.02)
+        ch["secondary_V_end_within_1pct"] = bool(sm["max_V_end_dev_rel"] <= 0.01)
+    rep["secondary"] = out
+    return out
+
+
 def verify(design: Design, scenario: Scenario | None = None, simulate: bool = True,
            decay_rate: float | None = None) -> tuple[Verification, dict]:
     """Run every check; returns (Verification for the artifact, report with pass/fail per check).
@@ -236,6 +361,14 @@ def verify(design: Design, scenario: Scenario | None = None, simulate: bool = Tr
         rep["sim"] = s
         rep["checks"].update(s["checks"])
         sim = {"checks": s["checks"], "stages": s["stages"], "wall_s": s["wall_s"]}
-    v = Verification(max_real_eig=lin["max_real_eig"], hinf_norm=lin["hinf_norm"], sim=sim)
+    so = secondary_checks(design, scenario, simulate, rep)
+    sv = {}
+    if so.get("linear"):
+        sv = {"max_real_eig": so["linear"]["max_real_eig"], "hinf_norm": so["linear"]["hinf_norm"],
+              "certificate_recomputed_valid": so["recertify"]["valid"]}
+        if "sim_held" in so:
+            sv.update({k: so["sim_held"][k] for k in ("max_spread_after", "max_spread_end", "max_V_end_dev_rel",
+                                                      "max_V_avg_dev_rel")})
+    v = Verification(max_real_eig=lin["max_real_eig"], hinf_norm=lin["hinf_norm"], sim=sim, secondary=sv)
     rep["ok"] = all(bool(x) for x in rep["checks"].values())
     return v, rep

@@ -1,24 +1,43 @@
 """The local law of one DG: the one place where the per-DG controller is written.
 
-Per DG i, from its own measurements V_i, I_ti, its integrator state v_i and the shares
-s_j = I_tj/P_nj of the peers it listens to (Eq:Controller, Eq:ControllerG, Eq:error)::
+Contract of the secondary layer (issue 11 item 3; shared with codesign/secondary.py, C2):
+per DG i a secondary state delta_i [V], a shift of its voltage reference, driven by the
+sharing disagreement on its secondary links (kappa_ij >= 0 [V/s per A/kW], symmetric
+kappa_ij = kappa_ji, ``LocalLaw.sec``)::
 
-    u_i     = u_s,i + k_V (V_i - V_r,i) + k_I (I_ti - I_t_ref,i) + k_v v_i
+    d delta_i/dt = - sum_j kappa_ij (s_i - s_j)         s_i = I_ti / P_ni  (Eq:secondary)
+
+and delta_i enters both the primary error and the integrator: V_r,i -> V_r,i + delta_i.
+With symmetric kappa, sum_i delta_i is conserved on every connected component of the
+secondary graph (0 from a zero start): the unweighted average of the voltage references
+stays the manager's; at an equilibrium s_i = s_j on every secondary link.  The form is the
+default of the brief (no P_n weighting; docs/theory.md "Secondary layer").
+
+Per DG i, from its own measurements V_i, I_ti, its integrator state v_i, its secondary
+state delta_i and the shares s_j = I_tj/P_nj of the peers it listens to (Eq:Controller,
+Eq:ControllerG, Eq:error, Eq:secondary)::
+
+    u_i     = u_s,i + k_V (V_i - V_r,i - delta_i) + k_I (I_ti - I_t_ref,i) + k_v v_i
               + sum_j k_ij (s_i - s_j)                        s_i = I_ti / P_ni
               + f(k) (lead.u - k_V lead.V - k_I lead.I)       reference lead (theory §9)
               + transfer(k)                                   bumpless transfer (drills.md)
-    v_i(k+1) = v_i(k) + h (V_i - V_r,i - f(k) lead.V)         forward Euler of Eq:error
+    v_i(k+1)     = v_i(k) + h (V_i - V_r,i - delta_i - f(k) lead.V)   forward Euler of Eq:error
+    delta_i(k+1) = delta_i(k) - h sum_j kappa_ij (s_i - s_j)          forward Euler of Eq:secondary
 
 with f(k) = exp(-(k - lead.tick) h / lead.tau) from the lead's tick on (0 before it,
 and no lead at all when ``lead`` is None).  A peer in `skip` (a stale share, a gone
-peer) has its term dropped, as if k_ij = 0 for that tick.  A DG out of service
-(``active`` False) keeps its integrator frozen.
+peer) has its terms dropped, consensus and secondary, as if k_ij = kappa_ij = 0 for that
+tick.  A DG out of service (``active`` False) keeps its integrator and its delta frozen
+(and so does a DG whose controller is absent: nothing steps them).  Without ``sec``
+(the default) delta stays at its value (0) and the law is exactly the primary one.
 
 :class:`LocalLaw` is a frozen msgspec Struct: the same object is built from a design
 (``codesign.artifact.Design.local_law``, ``HierarchicalLaw.local``), travels on the wire
 inside the manager's Config, is stepped per tick by the controller (plain floats, no
 numpy: ~2 us a tick) and by the offline ZOH simulation, and is inverted for bumpless
-starts (:meth:`LocalLaw.v_for`, :meth:`LocalLaw.bumpless`).
+starts (:meth:`LocalLaw.v_for`, :meth:`LocalLaw.bumpless`).  Every method takes the
+secondary state as the keyword ``delta`` [V] (default 0); :meth:`LocalLaw.step` returns
+(u, v_next, delta_next).
 """
 
 from __future__ import annotations
@@ -35,7 +54,8 @@ class LawError(ValueError):
 
 
 class Peer(msgspec.Struct, **_S):
-    """A consensus link j -> i with gain k_ij [V per A/kW]."""
+    """A link j -> i with its gain: k_ij [V per A/kW] in ``peers`` (consensus), kappa_ij
+    [V/s per A/kW] in ``sec`` (secondary)."""
 
     j: int
     k: float
@@ -67,7 +87,8 @@ LEAD_OFF = 1e-6  # a lead whose factor f fell below this is over (LocalLaw.lead_
 
 class LocalLaw(msgspec.Struct, **_S):
     """The law of DG `dg` (see module doc).  Units: K0 = (k_V [V/V], k_I [V/A], k_v
-    [V/(V s)]), V_r, u_s [V], I_t_ref [A], P_n [kW], h [s], shares [A/kW]."""
+    [V/(V s)]), V_r, u_s [V], I_t_ref [A], P_n [kW], h [s], shares [A/kW]; peers k_ij
+    [V per A/kW], sec kappa_ij [V/s per A/kW] (>= 0), delta [V]."""
 
     dg: int
     K0: tuple[float, float, float]
@@ -80,6 +101,12 @@ class LocalLaw(msgspec.Struct, **_S):
     lead: Lead | None = None
     transfer: Transfer | None = None
     active: bool = True
+    sec: tuple[Peer, ...] = ()  # secondary links j -> i, kappa_ij (Eq:secondary)
+    sec_tp: float = 0.0  # [s] T_p: the integrator's reference is V_r + delta + T_p d delta/dt (Eq:secondary_pi)
+    # [V] the stepped secondary state is kept within +/- delta_max (None: no limit, the default of
+    # a design: a clamp acting at one end of a link breaks the conserved sum of delta, so it is a
+    # hard limit for a user who wants one, not part of the certified law)
+    delta_max: float | None = None
 
     # ------------------------------------------------------------ checks
     def check(self, N: int | None = None) -> "LocalLaw":
@@ -100,6 +127,17 @@ class LocalLaw(msgspec.Struct, **_S):
                 raise LawError(f"law of DG {self.dg}: peer j = {p.j}, k = {p.k!r} is not a valid link"
                                + (f" of a {N}-DG grid" if N is not None else ""))
             seen.add(p.j)
+        seen = set()
+        for p in self.sec:
+            if (p.j == self.dg or p.j in seen or p.j < 0 or (N is not None and p.j >= N)
+                    or not (math.isfinite(p.k) and p.k >= 0.0)):
+                raise LawError(f"law of DG {self.dg}: secondary peer j = {p.j}, kappa = {p.k!r} is not a valid "
+                               "link (kappa >= 0, finite)" + (f" of a {N}-DG grid" if N is not None else ""))
+            seen.add(p.j)
+        if not (math.isfinite(self.sec_tp) and self.sec_tp >= 0.0):
+            raise LawError(f"law of DG {self.dg}: sec_tp = {self.sec_tp!r} s must be finite and >= 0")
+        if self.delta_max is not None and not (math.isfinite(self.delta_max) and self.delta_max > 0.0):
+            raise LawError(f"law of DG {self.dg}: delta_max = {self.delta_max!r} V must be positive")
         ld = self.lead
         if ld is not None:
             if not (ld.tau > 0 and math.isfinite(ld.tau)):
@@ -136,10 +174,23 @@ class LocalLaw(msgspec.Struct, **_S):
                 u_g += p.k * (s_i - shares[p.j])
         return u_g
 
-    def u(self, V: float, I_t: float, v: float, shares=(), skip=(), tick: int = 0) -> float:
-        """u_i [V] (Eq:Controller + Eq:ControllerG + lead + transfer); shares[j] = s_j."""
+    def secondary(self, I_t: float, shares, skip=()) -> float:
+        """d delta_i/dt = -sum_j kappa_ij (s_i - s_j) [V/s] over the secondary peers not in
+        `skip` (Eq:secondary); 0 out of service (delta frozen)."""
+        if not self.active:
+            return 0.0
+        s_i = I_t / self.P_n
+        d = 0.0
+        for p in self.sec:
+            if p.j not in skip:
+                d -= p.k * (s_i - shares[p.j])
+        return d
+
+    def u(self, V: float, I_t: float, v: float, shares=(), skip=(), tick: int = 0, delta: float = 0.0) -> float:
+        """u_i [V] (Eq:Controller + Eq:ControllerG + lead + transfer); shares[j] = s_j;
+        delta [V] the secondary state (the reference V_r + delta)."""
         kV, kI, kv = self.K0
-        u = self.u_s + kV * (V - self.V_r) + kI * (I_t - self.I_t_ref) + kv * v
+        u = self.u_s + kV * (V - self.V_r - delta) + kI * (I_t - self.I_t_ref) + kv * v
         if self.active:  # a DG out of service leaves the consensus
             u += self.consensus(I_t, shares, skip)
         if self.lead is not None:
@@ -151,21 +202,26 @@ class LocalLaw(msgspec.Struct, **_S):
             u += self.transfer_term(tick)
         return u
 
-    def dv(self, V: float, tick: int = 0) -> float:
-        """dv_i/dt = V_i - V_r,i (- f lead.V) [V] (Eq:error); 0 out of service."""
+    def dv(self, V: float, tick: int = 0, delta: float = 0.0, I_t: float = 0.0, shares=(), skip=()) -> float:
+        """dv_i/dt = V_i - V_r,i - delta_i - T_p d delta_i/dt (- f lead.V) [V] (Eq:error,
+        Eq:secondary_pi; I_t and the shares are read only when T_p > 0); 0 out of service."""
         if not self.active:
             return 0.0
-        ref = self.V_r
+        ref = self.V_r + delta
+        if self.sec_tp and self.sec:
+            ref += self.sec_tp * self.secondary(I_t, shares, skip)
         if self.lead is not None:
             ref += self.lead_factor(tick) * self.lead.V
         return V - ref
 
-    def step(self, V: float, I_t: float, v: float, shares=(), skip=(), tick: int = 0) -> tuple[float, float]:
-        """(u_i(k), v_i(k+1)): the command of tick k and the integrator after it.  The
-        per-tick path of the controller: u and dv written out in one (the same arithmetic,
-        f computed once; ~0.9 us for 6 peers)."""
+    def step(self, V: float, I_t: float, v: float, shares=(), skip=(), tick: int = 0,
+             delta: float = 0.0) -> tuple[float, float, float]:
+        """(u_i(k), v_i(k+1), delta_i(k+1)): the command of tick k and the law's state after
+        it.  The per-tick path of the controller: u, dv and d delta written out in one (the
+        same arithmetic, f computed once; ~0.9 us for 6 peers)."""
         kV, kI, kv = self.K0
-        u = self.u_s + kV * (V - self.V_r) + kI * (I_t - self.I_t_ref) + kv * v
+        ref = self.V_r + delta
+        u = self.u_s + kV * (V - ref) + kI * (I_t - self.I_t_ref) + kv * v
         active = self.active
         if active:
             s_i = I_t / self.P_n
@@ -175,7 +231,20 @@ class LocalLaw(msgspec.Struct, **_S):
                 if j not in skip:
                     u_g += p.k * (s_i - shares[j])
             u += u_g
-        ref = self.V_r
+            if self.sec:
+                d = 0.0
+                for p in self.sec:
+                    j = p.j
+                    if j not in skip:
+                        d -= p.k * (s_i - shares[j])
+                nxt = delta + self.h * d
+                dm = self.delta_max
+                if dm is not None and not -dm <= nxt <= dm:  # anti-windup: delta stays in +-delta_max
+                    nxt = dm if nxt > dm else -dm
+                    d = (nxt - delta) / self.h
+                if self.sec_tp:
+                    ref += self.sec_tp * d  # the integrator's reference (Eq:secondary_pi)
+                delta = nxt
         ld = self.lead
         if ld is not None:
             f = self.lead_factor(tick)
@@ -184,38 +253,40 @@ class LocalLaw(msgspec.Struct, **_S):
                 ref += f * ld.V
         if self.transfer is not None:
             u += self.transfer_term(tick)
-        return u, (v + self.h * (V - ref) if active else v)
+        return u, (v + self.h * (V - ref) if active else v), delta
 
     # ------------------------------------------------------------ inverse, transfer
-    def v_for(self, u_target: float, V: float, I_t: float, shares=(), skip=(), tick: int = 0) -> float:
-        """The integrator state v_i for which u(...) = u_target (u is affine in v with slope
-        k_v).  Raises LawError when k_v = 0 or the result is not finite."""
+    def v_for(self, u_target: float, V: float, I_t: float, shares=(), skip=(), tick: int = 0,
+              delta: float = 0.0) -> float:
+        """The integrator state v_i for which u(..., delta) = u_target (u is affine in v with
+        slope k_v).  Raises LawError when k_v = 0 or the result is not finite."""
         kv = self.K0[2]
         if kv == 0.0:
             raise LawError(f"law of DG {self.dg}: k_v = 0, the integrator cannot match a command")
-        v = (u_target - self.u(V, I_t, 0.0, shares, skip, tick)) / kv
+        v = (u_target - self.u(V, I_t, 0.0, shares, skip, tick, delta)) / kv
         if not math.isfinite(v):
             raise LawError(f"law of DG {self.dg}: no finite v for u = {u_target!r} V")
         return v
 
     def bumpless(self, u_old: float, V: float, I_t: float, v: float, shares=(), skip=(), tick: int = 0,
-                 ticks: int = 50, how: str = "feedforward") -> tuple["LocalLaw", float]:
+                 ticks: int = 50, how: str = "feedforward", delta: float = 0.0) -> tuple["LocalLaw", float]:
         """Switch to this law at `tick` without a step of u (docs/drills.md, "Switch of law"):
         'feedforward' resets v to 0 and adds d = u_old - u(v = 0) as a Transfer ramping to 0
         over `ticks` ticks; 'integrator' (or ticks = 0) keeps no transfer and returns the v
-        for which u = u_old.  Returns (law, v); unchanged (self, v) when k_v = 0 or u_old is
-        not finite."""
+        for which u = u_old.  `delta` is the secondary state the new law starts with (kept
+        across the switch by the controller: u_new is evaluated with it).  Returns (law, v);
+        unchanged (self, v) when k_v = 0 or u_old is not finite."""
         if how not in ("feedforward", "integrator"):
             raise LawError(f"transfer = {how!r}: expected 'feedforward' or 'integrator'")
         base = msgspec.structs.replace(self, transfer=None) if self.transfer is not None else self
         if self.K0[2] == 0.0 or not math.isfinite(u_old):
             return base, v
         if how == "feedforward" and ticks > 0:
-            d = u_old - base.u(V, I_t, 0.0, shares, skip, tick)
+            d = u_old - base.u(V, I_t, 0.0, shares, skip, tick, delta)
             if not math.isfinite(d):
                 return base, v
             return msgspec.structs.replace(base, transfer=Transfer(int(tick), int(ticks), float(d))), 0.0
-        return base, base.v_for(u_old, V, I_t, shares, skip, tick)
+        return base, base.v_for(u_old, V, I_t, shares, skip, tick, delta)
 
     # ------------------------------------------------------------ end of the transients
     def transient_end(self) -> int | None:
@@ -243,12 +314,26 @@ class LocalLaw(msgspec.Struct, **_S):
         return msgspec.structs.replace(self, **drop) if drop else self
 
     # ------------------------------------------------------------ variants
-    def without(self, js) -> "LocalLaw":
-        """The law with the links to the DGs in `js` removed (tripped or absent peers)."""
+    def without_sec(self, js) -> "LocalLaw":
+        """The law with the secondary links to the DGs in `js` removed (the consensus kept): a
+        DG that has just (re)joined stays out of the secondary sums until its current is up
+        (services/controller_law.py, JOIN_HOLD_S); with its own index in `js` the DG's own
+        secondary state is frozen (no secondary link at all)."""
         js = set(js)
-        if not any(p.j in js for p in self.peers):
+        if self.dg in js:
+            return msgspec.structs.replace(self, sec=()) if self.sec else self
+        if not any(p.j in js for p in self.sec):
             return self
-        return msgspec.structs.replace(self, peers=tuple(p for p in self.peers if p.j not in js))
+        return msgspec.structs.replace(self, sec=tuple(p for p in self.sec if p.j not in js))
+
+    def without(self, js) -> "LocalLaw":
+        """The law with the links to the DGs in `js` removed, consensus and secondary
+        (tripped or absent peers)."""
+        js = set(js)
+        if not any(p.j in js for p in self.peers) and not any(p.j in js for p in self.sec):
+            return self
+        return msgspec.structs.replace(self, peers=tuple(p for p in self.peers if p.j not in js),
+                                       sec=tuple(p for p in self.sec if p.j not in js))
 
     def in_service(self, active: bool) -> "LocalLaw":
         return self if bool(active) == self.active else msgspec.structs.replace(self, active=bool(active))
@@ -257,4 +342,39 @@ class LocalLaw(msgspec.Struct, **_S):
         return msgspec.structs.replace(self, lead=lead)
 
     def peer_js(self) -> list[int]:
-        return [p.j for p in self.peers]
+        """The DGs whose shares this law reads: its consensus peers, then the secondary
+        peers that are not also consensus peers (the subscriptions, the lockstep wait and
+        the stale check of the controller)."""
+        js = [p.j for p in self.peers]
+        if self.sec:
+            js += [p.j for p in self.sec if p.j not in js]
+        return js
+
+
+# ---------------------------------------------------------------- secondary gains of a design
+def design_kappa(design):
+    """The secondary gains kappa (N x N nested list, [V/s per A/kW]) of a design, or None
+    when it has none: the ONE place the design's field is read (``design.secondary.kappa``,
+    added by codesign, C2; a design without the field, or with secondary = None, has no
+    secondary layer)."""
+    sec = getattr(design, "secondary", None)
+    kappa = getattr(sec, "kappa", None) if sec is not None else None
+    if kappa is None:
+        return None
+    return [[float(x) for x in row] for row in kappa]
+
+
+def design_tp(design) -> float:
+    """T_p [s] of a design's secondary layer (0 without one, or in files made before it)."""
+    sec = getattr(design, "secondary", None)
+    return float(getattr(sec, "T_p", 0.0) or 0.0) if sec is not None else 0.0
+
+
+def sec_peers(kappa, i: int, drop=()) -> tuple[Peer, ...]:
+    """DG i's secondary links Peer(j, kappa_ij) from a kappa matrix (None: none), less the
+    DGs in `drop`."""
+    if kappa is None:
+        return ()
+    row = kappa[i]
+    drop = set(int(j) for j in drop)
+    return tuple(Peer(j, float(row[j])) for j in range(len(row)) if j != i and row[j] != 0.0 and j not in drop)

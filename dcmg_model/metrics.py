@@ -11,6 +11,12 @@ For every stage [t0, t1) with the reference V_r in force during it:
 - ``sharing_spread_end`` [-]: max_i |I_ti/P_ni - mean| / mean over the DGs in service at the
   last sample; ``sharing_spread_integral`` [s]: its time integral over the stage;
   ``sharing_spread_mean`` [-] = integral / stage length;
+- ``sharing_spread_1s`` [-]: the spread at the first sample >= t0 + 1 s and
+  ``sharing_spread_from_1s`` [-] its max from then to the stage end (null for a stage
+  shorter than 1 s: the issue-11 acceptance "from 1 s after every event");
+- ``end_error_ref_rel`` [-]: max_i |V_i - V_ref| / V_ref and ``V_mean_end_rel`` [-]:
+  |mean_i V_i - V_ref| / V_ref at the stage's last sample (DGs in service; with a secondary
+  layer V_i ends at V_r,i + delta_i, not at V_r,i);
 - ``V_min``, ``V_max`` [V] over the stage and ``window_ok`` (within the grid's [V_min, V_max]).
 """
 
@@ -19,6 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 BAND = 0.01  # settling band, relative
+AFTER = 1.0  # [s] after an event, where sharing_spread_1s / sharing_spread_from_1s look
 
 
 def sharing_spread(I_t: np.ndarray, P_n: np.ndarray, active=None) -> np.ndarray:
@@ -74,6 +81,8 @@ def metrics(result, band: float = BAND) -> dict:
         s_int = np.append(spread, spread[-1]) if tt[-1] < t1 else spread
         integ = _trapz(s_int, t_int)
         length = max(t1 - t0, 1e-12)
+        late = tt >= t0 + AFTER - 1e-9
+        Vend = VV[-1][active] if active.any() else VV[-1]
         stages_out.append({
             "index": k, "t0": t0, "t1": t1, "event": st.get("label", ""),
             "V_r_mean": float(V_r.mean()),
@@ -86,6 +95,10 @@ def metrics(result, band: float = BAND) -> dict:
             "sharing_spread_end": float(spread[-1]),
             "sharing_spread_integral": integ,
             "sharing_spread_mean": integ / length,
+            "sharing_spread_1s": float(spread[late][0]) if late.any() else None,
+            "sharing_spread_from_1s": float(spread[late].max()) if late.any() else None,
+            "end_error_ref_rel": float(np.abs(Vend - g.V_ref).max() / g.V_ref),
+            "V_mean_end_rel": float(abs(Vend.mean() - g.V_ref) / g.V_ref),
             "V_min": float(VV.min()), "V_max": float(VV.max()),
             "window_ok": bool(VV.min() >= g.V_min - 1e-9 and VV.max() <= g.V_max + 1e-9),
         })
@@ -98,6 +111,10 @@ def metrics(result, band: float = BAND) -> dict:
         "all_settled": all(x is not None for x in st_times),
         "max_sharing_spread_end": max((s["sharing_spread_end"] for s in stages_out), default=None),
         "sharing_spread_integral": float(sum(s["sharing_spread_integral"] for s in stages_out)),
+        "max_sharing_spread_from_1s": max((s["sharing_spread_from_1s"] for s in stages_out
+                                           if s["sharing_spread_from_1s"] is not None), default=None),
+        "max_end_error_ref_rel": max((s["end_error_ref_rel"] for s in stages_out), default=None),
+        "max_V_mean_end_rel": max((s["V_mean_end_rel"] for s in stages_out), default=None),
         "window_ok": all(s["window_ok"] for s in stages_out),
         "mean_abs_dev_rel": float(np.mean(np.abs(V - _vr_per_sample(result)) / _vr_per_sample(result))),
     }

@@ -59,6 +59,9 @@ class Line(msgspec.Struct, forbid_unknown_fields=True):
     to: Union[int, str] = 0
     R: float = 0.0  # [ohm]
     L: float = 0.0  # [H]
+    # a current meter on the line (dcmg_model/sensors.py): its current is measured and
+    # published on telemetry; unmetered lines read NaN there (their breaker state is still seen)
+    meter: bool = True
 
 
 class Grid(msgspec.Struct, forbid_unknown_fields=True):

@@ -7,8 +7,9 @@ absolute tolerances of 1e-5 V on V, 1e-5 A on I_t and I_l, 1e-8 V s on v.
 
 Sample-and-hold mode (``control_period=h``): at every sample t_k = k h the
 :class:`DiscreteController` reads V(t_k), I_t(t_k), outputs u_k (held over
-[t_k, t_k + h)) and advances its integrator by forward Euler,
-v_{k+1} = v_k + h dv(V_k, I_t_k, v_k).  The plant between samples is propagated
+[t_k, t_k + h)) and advances its integrator (and its secondary states delta, when the
+law has them) by forward Euler, v_{k+1} = v_k + h dv(V_k, I_t_k, v_k, delta_k),
+delta_{k+1} = delta_k + h d delta(I_t_k).  The plant between samples is propagated
 by an exponential integrator: its linear part (with the CPL linearised at the
 voltages of the segment's start) exactly via expm, the remaining CPL nonlinearity
 by ETD2RK (Cox-Matthews), second order in the step.  Measured against Radau
@@ -18,7 +19,9 @@ linearisation point the error is far smaller (tests/model/test_simulate.py).  In
 this mode events take effect at the first sample instant at or after their time.
 
 The run starts from the closed-loop steady state of the t = 0 load state
-(:func:`dcmg_model.model.steady_state`).  ``redesign(grid, plant_state)`` (returns an
+(:func:`dcmg_model.model.steady_state`), with the secondary states delta held at 0
+(``frozen=secondary_frozen``: the rule shared with the plant service, whose controllers
+start with delta = 0).  ``redesign(grid, plant_state)`` (returns an
 OperatingPoint or None) is called for the initial state and after every event
 to re-choose V_r, u_s, I_t_ref of a law that has ``set_operating_point``.
 """
@@ -36,7 +39,7 @@ from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
 from .model import (CPL_V_MIN, ClosedLoop, PlantState, RampStep, StateIndex, _cpl, apply_event, expand_ramps, held_mask,
-                    steady_state)
+                    secondary_frozen, steady_state)
 from .network import arrays as grid_arrays
 from .schema import DGLeaveEvent, Grid, GridError, Scenario
 
@@ -47,7 +50,8 @@ OUTPUT_DT = 1e-3  # [s] default sample interval of the trace in continuous mode
 class SimResult:
     """A simulated run.
 
-    t (T,) [s]; x (T, 3N+L) closed-loop states [V, I_t, v, I_l]; u (T, N) [V] the
+    t (T,) [s]; x (T, 3N+L+S) closed-loop states [V, I_t, v, I_l, delta] (S = 0 without a
+    secondary layer); u (T, N) [V] the
     applied converter voltage V_t = clip(u, 0, V_dc); events: list of dicts
     {t, kind, description}; stages: list of dicts {t0, t1, V_r (N), label} (the
     reference in force between events); meta: run information.
@@ -63,7 +67,8 @@ class SimResult:
 
     @property
     def idx(self) -> StateIndex:
-        return StateIndex(self.grid.N, self.grid.L)
+        g = self.grid
+        return StateIndex(g.N, g.L, int(self.x.shape[1]) - 3 * g.N - g.L)
 
     @property
     def V(self) -> np.ndarray:
@@ -81,30 +86,41 @@ class SimResult:
     def I_l(self) -> np.ndarray:
         return self.x[:, self.idx.I_l]
 
+    @property
+    def delta(self) -> np.ndarray:
+        """(T, S) [V] the secondary states (S = 0: none)."""
+        return self.x[:, self.idx.delta]
+
 
 # ---------------------------------------------------------------- discrete controller
 class DiscreteController:
-    """The sampled controller: u_k = law.u(V_k, I_t_k, v_k); v_{k+1} = v_k + h dv_k.
+    """The sampled controller: u_k = law.u(V_k, I_t_k, v_k, delta_k); v_{k+1} = v_k + h dv_k;
+    delta_{k+1} = delta_k + h d delta_k (when the law has secondary states, ``law.S``).
 
     Vectorised (``index=None``): ``step(V, I_t)`` with length-N arrays -> u (N,).
     One DG (``index=i``): ``step(V_i, I_ti, shares)`` -> u_i, where shares is a
     length-N array of the received I_tj/P_nj (entries of DGs it does not listen to
-    are not read).  Offline ZOH simulation and the services use this same class.
+    are not read).  ``v`` and ``delta`` are the states (delta: (S,) vectorised, a float for
+    one DG; 0 without a secondary layer).  Offline ZOH simulation and the services use this
+    same class.
     """
 
-    def __init__(self, law, period: float, index: int | None = None, v0=None):
+    def __init__(self, law, period: float, index: int | None = None, v0=None, delta0=None):
         if not (period > 0 and math.isfinite(period)):
             raise GridError(f"control period = {period!r} s must be positive")
         self.law = law
         self.h = float(period)
         self.index = index
         N = law.N
+        self.S = S = int(getattr(law, "S", 0))
         if index is None:
             self.v = np.zeros(N) if v0 is None else np.array(v0, float).reshape(N)
+            self.delta = np.zeros(S) if delta0 is None or not S else np.array(delta0, float).reshape(S)
         else:
             if not 0 <= index < N:
                 raise GridError(f"DiscreteController: index {index} out of range 0..{N - 1}")
             self.v = 0.0 if v0 is None else float(v0)
+            self.delta = 0.0 if delta0 is None else float(delta0)
 
     def step(self, V, I_t, shares=None):
         if self.index is None:
@@ -112,12 +128,24 @@ class DiscreteController:
             I_t = np.asarray(I_t, float)
             if hasattr(self.law, "local"):  # the per-DG laws, as the controllers run them
                 return self._step_local(V, I_t)
+            if self.S:
+                d = self.delta
+                u = self.law.u(V, I_t, self.v, d)
+                self.v = self.v + self.h * self.law.dv(V, I_t, self.v, d)
+                self.delta = d + self.h * self.law.ddelta(V, I_t, self.v, d)
+                return u
             u = self.law.u(V, I_t, self.v)
             self.v = self.v + self.h * self.law.dv(V, I_t, self.v)
             return u
         i = self.index
         if shares is None:
             shares = np.full(self.law.N, np.nan)
+        if self.S:
+            d = self.delta
+            u = self.law.u_local(i, float(V), float(I_t), self.v, shares, d)
+            self.v = self.v + self.h * self.law.dv_local(i, float(V), float(I_t), self.v, shares, d)
+            self.delta = d + self.h * self.law.ddelta_local(i, float(I_t), shares)
+            return u
         u = self.law.u_local(i, float(V), float(I_t), self.v, shares)
         self.v = self.v + self.h * self.law.dv_local(i, float(V), float(I_t), self.v, shares)
         return u
@@ -130,12 +158,16 @@ class DiscreteController:
             self._locals = [law.local(i, self.h) for i in range(law.N)]
             self._version = law.version
         Vl, Il, vl = V.tolist(), I_t.tolist(), self.v.tolist()
+        dl = self.delta.tolist() if self.S else [0.0] * law.N
         shares = (I_t / law.P_n).tolist()
         u = np.empty(law.N)
         v1 = np.empty(law.N)
+        d1 = np.empty(law.N)
         for i, lw in enumerate(self._locals):
-            u[i], v1[i] = lw.step(Vl[i], Il[i], vl[i], shares)
+            u[i], v1[i], d1[i] = lw.step(Vl[i], Il[i], vl[i], shares, (), 0, dl[i])
         self.v = v1
+        if self.S:
+            self.delta = d1
         return u
 
 
@@ -239,29 +271,33 @@ def _describe(grid: Grid, e) -> str:
     return apply_event(grid, PlantState.nominal(grid), e)
 
 
-ATOL = {"V": 1e-5, "I_t": 1e-5, "v": 1e-8, "I_l": 1e-5}  # [V], [A], [V s], [A]
+ATOL = {"V": 1e-5, "I_t": 1e-5, "v": 1e-8, "I_l": 1e-5, "delta": 1e-7}  # [V], [A], [V s], [A], [V]
 
 
 def simulate(scenario: Scenario, law, *, control_period: float | None = None,
              redesign: Callable | None = None, progress: Callable | None = None,
              method: str = "LSODA", rtol: float = 1e-6, output_dt: float | None = None,
-             x0: np.ndarray | None = None, zoh_substeps: int = 1) -> SimResult:
+             x0: np.ndarray | None = None, zoh_substeps: int = 1, sensors=None) -> SimResult:
     """Simulate `scenario` under `law` (see module doc).
 
     progress(t, duration) is called as the run advances (about every 5 % of it).
     output_dt: trace sample interval in continuous mode [s] (default 1 ms); in
     ZOH mode the trace is sampled at every control instant.  zoh_substeps: ETD2RK
-    steps per control period for the plant (ZOH mode).
+    steps per control period for the plant (ZOH mode).  sensors: a
+    dcmg_model.sensors.SensorModel (ZOH mode only): the controllers see its readings of V
+    and I_t at tick k, as the plant service's controllers do (None: the states themselves).
     """
     grid = scenario.grid
     a = grid_arrays(grid)
     N, L = grid.N, grid.L
-    idx = StateIndex(N, L)
+    idx = StateIndex(N, L, int(getattr(law, "S", 0)))
     if redesign is not None and not hasattr(law, "set_operating_point"):
         raise GridError(f"redesign given but the {getattr(law, 'name', type(law).__name__)} law "
                         "has no operating point to re-choose")
     if control_period is not None and not (control_period > 0 and math.isfinite(control_period)):
         raise GridError(f"control_period = {control_period!r} s must be positive")
+    if sensors is not None and sensors.enabled and control_period is None:
+        raise GridError("sensors need the sampled controller (give control_period)")
     wall0 = time.perf_counter()
     T = float(scenario.duration)
     state = PlantState.initial(scenario)
@@ -286,8 +322,13 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
     if hasattr(law, "set_active"):
         law.set_active(state.active)
     do_redesign(0.0)
-    x = steady_state(grid, state, law) if x0 is None else np.array(x0, float)
+    x = steady_state(grid, state, law, frozen=secondary_frozen(grid, law)) if x0 is None else np.array(x0, float)
+    if x.size != idx.n:
+        raise GridError(f"x0 has {x.size} entries, expected {idx.n} = 3N + L + S (S = {idx.S} secondary states)")
     for e in scenario.events:
+        if not 0.0 <= e.t <= T:
+            raise GridError(f"scenario {scenario.name!r}: {type(e).__name__} at t = {e.t} s outside "
+                            f"[0, duration = {T}] s")
         if isinstance(e, DGLeaveEvent):
             raise GridError(f"scenario {scenario.name!r}: dg_leave at t = {e.t} ({e.dg}) needs the plant "
                             "service's breaker logic (dcmg up, dcmg drill); offline, use dg_trip")
@@ -298,7 +339,9 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
     ctrl = None
     if control_period is not None:
         h = float(control_period)
-        ctrl = DiscreteController(law, h, v0=x[idx.v])
+        ctrl = DiscreteController(law, h, v0=x[idx.v], delta0=x[idx.delta])
+        if sensors is not None and sensors.enabled:  # as the services' controllers start (owner A)
+            ctrl.v = _bumpless_v0(law, a, h, *_measured(sensors, 0, x[idx.V], x[idx.I_t]), ctrl.v, ctrl.delta)
         n_steps = int(round(T / h))
         step_of = [min(n_steps, int(math.ceil(b / h - 1e-9))) for b in bounds]
         step_of[-1] = n_steps
@@ -335,11 +378,11 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
             sel = (t_grid >= t0 - 1e-12) & ((t_grid < t1 - 1e-12) | (last & (t_grid <= t1 + 1e-12)))
             x, xx = _run_continuous(a, state, law, x, t0, t1, t_grid[sel], method, rtol, prog, counters)
             tt = t_grid[sel]
-            uu = law.u(xx[:, idx.V], xx[:, idx.I_t], xx[:, idx.v])
+            uu = ClosedLoop(a, state, law).u(xx)
         else:
             s0, s1 = step_of[k], step_of[k + 1]
             x, tt, xx, uu = _run_zoh(a, state, law, ctrl, x, s0, s1, h, last, prog, idx, counters,
-                                     zoh_substeps)
+                                     zoh_substeps, sensors)
         ts.append(tt)
         xs.append(xx)
         us.append(uu)
@@ -371,9 +414,9 @@ class _Progress:
             self.next = float(t) + 0.05 * self.T
 
 
-def _atol_vector(N: int, L: int) -> np.ndarray:
+def _atol_vector(N: int, L: int, S: int = 0) -> np.ndarray:
     return np.concatenate([np.full(N, ATOL["V"]), np.full(N, ATOL["I_t"]),
-                           np.full(N, ATOL["v"]), np.full(L, ATOL["I_l"])])
+                           np.full(N, ATOL["v"]), np.full(L, ATOL["I_l"]), np.full(S, ATOL["delta"])])
 
 
 def _run_continuous(a, state, law, x, t0, t1, t_eval, method, rtol, prog, counters):
@@ -390,18 +433,46 @@ def _run_continuous(a, state, law, x, t0, t1, t_eval, method, rtol, prog, counte
         fun = cl.rhs
     te = t_eval if (t_eval.size and t_eval[-1] >= t1 - 1e-12) else np.append(t_eval, t1)
     sol = solve_ivp(fun, (t0, t1), x, method=method, jac=cl.jac, rtol=rtol,
-                    atol=_atol_vector(N, L), t_eval=te)
+                    atol=_atol_vector(N, L, cl.S), t_eval=te)
     if sol.status != 0:
         raise GridError(f"integration failed at t = {sol.t[-1]:.6g} s: {sol.message}")
     counters["n_rhs"] += int(sol.nfev)
     counters["n_jac"] += int(sol.njev)
     y = sol.y.T.copy()
-    held = held_mask(state)
+    held = held_mask(state, cl.S)
     y[:, held] = x[held]  # held states (tripped I_t and v, open-line I_l) stay exactly at their values
     return y[-1].copy(), y[:t_eval.size]
 
 
-def _run_zoh(a, state, law, ctrl, x, s0, s1, h, last, prog, idx, counters, substeps=1):
+def _measured(sensors, k, V, I_t):
+    """What the controllers read of V, I_t at tick k (dcmg_model.sensors; None: the states)."""
+    if sensors is None or not sensors.enabled:
+        return V, I_t
+    return sensors.measure("V", k, V), sensors.measure("I_t", k, I_t)
+
+
+def _bumpless_v0(law, a, h, V, I_t, v, delta):
+    """The integrator states a controller starts with from its first readings V, I_t (a
+    first config without v0, services/controller_law.ConfigIntake.start): v_i such that
+    u_i = V_i + R_t,i I_ti (the filter's equilibrium command, dI_t/dt = 0); `v` where the
+    law has no per-DG form or k_v = 0."""
+    if not hasattr(law, "local"):
+        return v
+    from .local_law import LawError
+
+    v = np.array(v, float)
+    shares = (np.asarray(I_t) / law.P_n).tolist()
+    dl = np.asarray(delta, float).tolist() if np.size(delta) == law.N else [0.0] * law.N
+    for i in range(law.N):
+        try:
+            v[i] = law.local(i, h).v_for(float(V[i] + a.R_t[i] * I_t[i]), float(V[i]), float(I_t[i]),
+                                         shares, (), 0, dl[i])
+        except LawError:
+            pass
+    return v
+
+
+def _run_zoh(a, state, law, ctrl, x, s0, s1, h, last, prog, idx, counters, substeps=1, sensors=None):
     N = a.N
     n_out = s1 - s0 + (1 if last else 0)
     tt = (s0 + np.arange(n_out)) * h
@@ -418,16 +489,18 @@ def _run_zoh(a, state, law, ctrl, x, s0, s1, h, last, prog, idx, counters, subst
         xx[j, :2 * N] = xp[:2 * N]
         xx[j, idx.v] = ctrl.v
         xx[j, idx.I_l] = xp[2 * N:]
-        u = ctrl.step(V, I_t)
+        xx[j, idx.delta] = ctrl.delta
+        u = ctrl.step(*_measured(sensors, s0 + j, V, I_t))
         uu[j] = u
         xp = plant.step(xp, u)
         if (j & 255) == 0:
             prog(tt[j])
     counters["n_steps"] += nsteps
-    x_end = np.concatenate([xp[:2 * N], ctrl.v, xp[2 * N:]])
+    x_end = np.concatenate([xp[:2 * N], ctrl.v, xp[2 * N:], ctrl.delta])
     if last:
         xx[-1] = x_end
-        uu[-1] = law.u(x_end[idx.V], x_end[idx.I_t], x_end[idx.v])
+        uu[-1] = law.u(*_measured(sensors, s1, x_end[idx.V], x_end[idx.I_t]), x_end[idx.v],
+                       *((x_end[idx.delta],) if idx.S else ()))
     return x_end, tt, xx, uu
 
 
@@ -436,10 +509,11 @@ TRACE_FORMAT = "Apache Parquet (pyarrow), one row per sample"
 
 
 def trace_columns(result: SimResult) -> dict[str, np.ndarray]:
-    """Columns of the trace: t [s], V_<dg> [V], I_t_<dg> [A], v_<dg> [V s], I_<line> [A], u_<dg> [V]."""
+    """Columns of the trace: t [s], V_<dg> [V], I_t_<dg> [A], v_<dg> [V s], (delta_<dg> [V] with a
+    secondary layer), I_<line> [A], u_<dg> [V]."""
     g, idx = result.grid, result.idx
     cols: dict[str, np.ndarray] = {"t": result.t}
-    for name, sl in (("V", idx.V), ("I_t", idx.I_t), ("v", idx.v)):
+    for name, sl in (("V", idx.V), ("I_t", idx.I_t), ("v", idx.v)) + ((("delta", idx.delta),) if idx.S else ()):
         block = result.x[:, sl]
         for i, dg in enumerate(g.dgs):
             cols[f"{name}_{dg.name}"] = block[:, i]

@@ -171,6 +171,11 @@ def _progress_printer(label: str):
     arg("--redesign", action="store_true",
         help="re-choose the operating point (V_r, I_s, u_S) at every event, as the manager does "
              "(default: keep the design's operating point)"),
+    arg("--sensor-noise", choices=["on", "off"], default=None,
+        help="what the sampled controllers read (dcmg_model/sensors.py, as the plant service): "
+             "'on' = the 16-bit chain with 0.1 %% / 0.5 %% of full scale noise, 'off' = the states "
+             "(default: on with --control-period, off in continuous mode)"),
+    arg("--sensor-seed", type=int, default=0, help="seed of the sensors' noise (default: 0, the plant's)"),
     arg("--out", default="out/simulate", help="output directory"),
     arg("--quiet", action="store_true", help="no progress on stderr"),
 )
@@ -182,6 +187,11 @@ def cmd_simulate(ns) -> int:
                        "co-design); run `dcmg design` first")
     if ns.control_period is not None and not ns.control_period > 0:
         raise CliError(f"--control-period = {ns.control_period} must be positive")
+    noise = ns.sensor_noise or ("on" if ns.control_period is not None else "off")
+    if noise == "on" and ns.control_period is None:
+        raise CliError("--sensor-noise on needs --control-period (the sensors are sampled with the controller)")
+    if not 0 <= ns.sensor_seed < 2 ** 63:
+        raise CliError(f"--sensor-seed = {ns.sensor_seed} must be in 0 .. 2^63 - 1")
     from dcmg_model.equilibrium import operating_point
     from dcmg_model.figures import write_figures
     from dcmg_model.metrics import metrics
@@ -195,10 +205,16 @@ def cmd_simulate(ns) -> int:
     def redesign(g, st):
         return operating_point(g, st.loads, st.closed, ~st.tripped)
 
+    from dcmg_model.sensors import SensorModel
+
     def run(law, name):
         cb = None if ns.quiet else _progress_printer(f"simulate {scenario.name} ({name})")
         rd = redesign if (hasattr(law, "set_operating_point") and ns.redesign) else None
-        return simulate(scenario, law, control_period=ns.control_period, redesign=rd, progress=cb)
+        sens = SensorModel.for_grid(grid, noise == "on", ns.sensor_seed)  # a fresh model per run
+        res = simulate(scenario, law, control_period=ns.control_period, redesign=rd, progress=cb,
+                       sensors=sens)
+        res.meta["sensor_noise"] = noise
+        return res
 
     runs = {}
     if ns.design:
@@ -225,6 +241,12 @@ def cmd_simulate(ns) -> int:
     print(f"max deviation {100 * s['max_dev_rel']:.2f} %, worst end-of-stage error "
           f"{100 * s['max_end_error_rel']:.3f} %, worst end-of-stage sharing spread "
           f"{100 * s['max_sharing_spread_end']:.2f} %")
+    for st in m["stages"]:  # per stage: sharing 1 s after its event and at its end, voltages at its end
+        f1 = st["sharing_spread_from_1s"]
+        print(f"  stage {st['index']} t = {st['t0']:g} s ({st['event'] or 'initial'}): sharing spread "
+              + (f"from 1 s {100 * f1:.3f} %, " if f1 is not None else "")
+              + f"end {100 * st['sharing_spread_end']:.3f} %; end max |V - V_ref| {100 * st['end_error_ref_rel']:.3f} %,"
+              f" |mean V - V_ref| {100 * st['V_mean_end_rel']:.3f} %")
     print(f"wrote {out / 'trace.parquet'}, {out / 'metrics.json'}, " + ", ".join(str(f) for f in figs))
     return 0
 

@@ -3,9 +3,9 @@
 On every measurement of tick k it publishes its share s_i = I_ti/P_ni (tick k) at
 once, then steps the :class:`dcmg_model.local_law.LocalLaw` its config carries (the
 same object the design builds and the offline sample-and-hold simulation steps:
-Eq:Controller, Eq:ControllerG, forward-Euler Eq:error, the reference lead and the
-bumpless transfer) on its own measurement and the shares of the peers the law names,
-and publishes the command.
+Eq:Controller, Eq:ControllerG, forward-Euler Eq:error and Eq:secondary, the reference
+lead and the bumpless transfer) on its own measurement and the shares of the peers the
+law names (consensus and secondary), and publishes the command (with v_i and delta_i).
 
 * lockstep: u_i of tick k uses the peers' shares of tick k; it waits for them
   (they come a hop behind the measurement) up to `--peer-timeout` seconds.
@@ -17,7 +17,8 @@ measurement's thread takes them (docs/protocol.md, "The control path").  What th
 controller publishes also goes to the recorder in ControllerLog batches.
 
 Stale peer: a peer whose newest share is more than `stale_ticks` ticks old has its
-term dropped from u_i (as if k_ij = 0 for that tick); the command lists it and the status
+terms dropped from u_i and from d delta_i (as if k_ij = kappa_ij = 0 for that tick); the
+command lists it and the status
 reports it (a lost link, for the manager).  Tripped DGs (Measurement.tripped_mask): the law
 in force is ``cfg.law.without(tripped peers).in_service(own DG not tripped)``.
 
@@ -27,7 +28,8 @@ controller switches law (bumpless: LocalLaw.bumpless from the old law's command 
 that tick) and undeclares the subscribers of peers it no longer listens to, then
 acknowledges active.  Declarations and status run on an I/O worker: the control path
 (callbacks) never waits on them.  Pieces: :class:`PeerLinks` (share intake, lockstep wait),
-:class:`ConfigIntake` (configs up to the law in force), :class:`LogBatch` (the recorder's
+:class:`services.controller_law.ConfigIntake` (configs up to the law in force, the law's
+state v_i, delta_i, bumpless switch and start), :class:`LogBatch` (the recorder's
 ControllerLog), wired by :class:`Controller` (its docstring: the thread model).
 """
 
@@ -45,13 +47,9 @@ import sys
 import threading
 import time
 
-import msgspec
-
-from dcmg_model.local_law import LawError, LocalLaw
-
 from . import faults as F
 from . import protocol as P
-from . import security
+from .controller_law import ConfigIntake
 from .options import ControllerOptions, validate
 from .runtime import Service, log, scenario_from_args, service_cli, set_rt_priority, zenoh_kw
 
@@ -59,7 +57,6 @@ FINISH_LOCK_S = 2.0  # [s] the main thread's longest wait for the control lock (
 SHARE_RING = 64  # shares kept per peer between two looks of the control path (newest kept)
 WAKE = b"dcmg/wake"  # attachment of the local sample that wakes a blocked wait (PeerLinks.wake)
 LOG_MAX = 200  # commands per ControllerLog at most (~12 kB with their shares and stale lists)
-NEVER = 1 << 62  # a tick that never comes (ConfigIntake.settle_at without a transient)
 
 
 class PeerLinks:
@@ -266,125 +263,6 @@ class PeerLinks:
             self.wake(j)
 
 
-class ConfigIntake:
-    """The configs from the manager up to the law in force: checks, the authenticity guard,
-    the pending configs (sorted by activation tick), the switch at the activation tick, the
-    bumpless transfer at the first command after it, the tripped DGs, and the integrator
-    state v_i.  Called with the controller's lock held (check: without)."""
-
-    def __init__(self, dg: int, N: int, P_n: float, transfer: str, transfer_ticks: int, counters,
-                 name: str):
-        if transfer not in ("feedforward", "integrator"):
-            raise ValueError(f"transfer = {transfer!r}: expected 'feedforward' or 'integrator'")
-        if not 0 <= int(transfer_ticks) <= 100000:
-            raise ValueError(f"transfer_ticks = {transfer_ticks!r}: expected 0..100000 ticks")
-        self.dg, self.N, self.P_n, self.counters, self.name = dg, N, P_n, counters, name
-        self.transfer, self.transfer_ticks = transfer, int(transfer_ticks)
-        # config authenticity (services/security.py): only the manager's identity, an epoch
-        # newer than the last accepted one and, when a key is configured, a valid HMAC tag
-        self.guard = security.ConfigGuard(security.expected_manager(), security.load_key(), dg=dg)
-        self.config: P.Config | None = None  # in force
-        self.pending: list[P.Config] = []  # received, not yet in force
-        self.epoch = 0
-        self.base: LocalLaw | None = None  # config.law, with the Transfer of its switch
-        self.law: LocalLaw | None = None  # the law stepped: base less tripped peers, own DG in/out
-        self.v = 0.0  # [V s] the integrator state v_i of the next command
-        self.tmask = 0  # tripped DGs (bit j)
-        self.prev: tuple[LocalLaw, int] | None = None  # (base, stale_ticks) before a switch
-        self.settle_at = NEVER  # the tick to look whether the lead / transfer are over
-
-    def check(self, msg: P.Config) -> None:
-        """ProtocolError naming the field of a config that is not a valid law of this DG."""
-        if msg.dg != self.dg:
-            raise P.ProtocolError(f"config for DG {msg.dg} on the key of DG {self.dg}")
-        msg.check(self.N)
-        if abs(msg.law.P_n - self.P_n) > 1e-9 * max(1.0, abs(self.P_n)):
-            raise P.ProtocolError(f"config law P_n = {msg.law.P_n} differs from the grid's {self.P_n}")
-
-    def offer(self, msg: P.Config) -> bool:
-        """Take a checked config as pending unless a duplicate, stale or not authentic."""
-        known = {c.epoch for c in self.pending} | ({self.config.epoch} if self.config else set())
-        if msg.epoch in known or (self.config is not None and msg.epoch < self.config.epoch):
-            self.counters["config_duplicates"] += 1
-            return False
-        ok, why = self.guard.accept(msg)
-        if not ok:
-            self.counters["config_rejected"] += 1
-            log(self.name, f"config epoch {msg.epoch} from {msg.manager!r} rejected: {why}")
-            return False
-        self.pending.append(msg)
-        self.pending.sort(key=lambda c: (c.activation_tick, c.epoch))
-        return True
-
-    def activate_due(self, tick: int) -> P.Config | None:
-        """Switch to every pending config whose activation tick is <= tick; a controller
-        (re)started mid-run takes the config in force at once.  The last one switched to."""
-        switched = None
-        while self.pending and (self.pending[0].activation_tick <= tick or self.config is None):
-            cfg = self.pending.pop(0)
-            if self.config is None:
-                self.v = cfg.v0 or 0.0
-            elif self.prev is None:  # bumpless transfer at the next command, from this law
-                self.prev = (self.base, self.config.stale_ticks)
-            self.config, self.epoch = cfg, cfg.epoch
-            self._put(cfg.law)
-            switched = cfg
-            if cfg.activation_tick < tick:
-                self.counters["late_switch"] += 1
-        if switched is not None:
-            self.counters["switches"] += 1
-        return switched
-
-    def in_force(self, base: LocalLaw) -> LocalLaw:
-        """`base` less the links to tripped peers, out of service if this DG is tripped."""
-        m = self.tmask
-        law = base.without([p.j for p in base.peers if (m >> p.j) & 1]) if m else base
-        return law.in_service(not (m >> self.dg) & 1)
-
-    def _put(self, base: LocalLaw) -> None:
-        self.base, self.law = base, self.in_force(base)
-        end = base.transient_end()
-        self.settle_at = NEVER if end is None else end
-
-    def set_tripped(self, mask: int) -> None:
-        self.tmask = mask
-        if self.base is not None:
-            self.law = self.in_force(self.base)
-
-    def settle(self, tick: int) -> None:
-        """Drop the lead / transfer that are over (the plain law's cost from here on)."""
-        base = self.base.settle(tick)
-        if base is self.base:
-            self.settle_at = tick + 1  # not over yet (f is checked, not assumed)
-        else:
-            self._put(base)
-
-    def bumpless(self, m: P.Measurement, shares, share_tick, stale) -> None:
-        """Bumpless transfer (docs/drills.md, "Switch of law") at the first command after a
-        switch: the new law matches u_old, the old law's command of this tick (with what is
-        left of its lead and transfer), by LocalLaw.bumpless: 'feedforward' (v_i = 0, d =
-        u_old - u_new(v = 0) ramped out over `transfer_ticks`; measured offline: sharing
-        spread 1 s after a re-design 3.4 % -> 0.9 %) or 'integrator' (v_i absorbs d)."""
-        (old_base, old_stale), self.prev = self.prev, None
-        k, V, I_t = m.tick, m.V, m.I_t
-        old = self.in_force(old_base)
-        skip = [j for j in old.peer_js() if share_tick[j] < k - old_stale or share_tick[j] < 0]
-        u_old = old.u(V, I_t, self.v, shares, skip, k)
-        new = self.law
-        if new.K0[2] == 0.0 or not math.isfinite(u_old):
-            return  # no integrator to match u_old with (k_v = 0), or no old command
-        try:
-            law, v = new.bumpless(u_old, V, I_t, self.v, shares, stale, k, ticks=self.transfer_ticks,
-                                  how=self.transfer)
-        except LawError:  # no finite integrator state matches u_old: no transfer
-            return
-        if self.transfer == "feedforward" and self.transfer_ticks > 0 and law.transfer is None:
-            return  # d not finite
-        self.v = v
-        self._put(msgspec.structs.replace(self.base, transfer=law.transfer))
-        self.counters["bumpless"] += 1
-
-
 class LogBatch:
     """The shares and commands published, sent to the recorder as a ControllerLog every
     `every` commands (docs/protocol.md: the recorder gets one sample, not 2 per tick).
@@ -451,8 +329,9 @@ class Controller(Service):
         super().__init__(grid.name, dg, **zenoh_kw(opts))
         from dcmg_model.network import arrays
 
-        self.cfgs = ConfigIntake(dg, grid.N, float(arrays(grid).P_n[dg]), opts.transfer,
-                                 opts.transfer_ticks, self.counters, self.name)
+        arr = arrays(grid)
+        self.cfgs = ConfigIntake(dg, grid.N, float(arr.P_n[dg]), opts.transfer, opts.transfer_ticks,
+                                 self.counters, self.name, R_t=float(arr.R_t[dg]))
         validate(opts)  # (after ConfigIntake: its messages name the transfer options as before)
         self.opts, self.grid, self.N, self.mode = opts, grid, grid.N, opts.mode
         self.switch_interval = 0.0005  # Service.run: the GIL within 0.5 ms (default 5 ms)
@@ -581,8 +460,10 @@ class Controller(Service):
                 self.defer(links.undeclare, set(links.peers))
                 self.defer(self._ack, switched, True, msg.tick)
             if msg.tripped_mask != cfgs.tmask:
-                cfgs.set_tripped(msg.tripped_mask)
+                cfgs.set_tripped(msg.tripped_mask, msg.tick)
                 links.tmask = msg.tripped_mask
+            elif msg.tick >= cfgs.hold_end:
+                cfgs.refresh(msg.tick)
             self.last_meas = msg
             sh = P.Share(P.SCHEMA_VERSION, msg.tick, self.dg, msg.I_t / cfgs.law.P_n, cfgs.epoch)
             self.batch.shares.append(sh)
@@ -624,12 +505,14 @@ class Controller(Service):
                                                             text="stale change"))
         if cfgs.prev is not None:
             cfgs.bumpless(m, links.shares, share_tick, stale)
+        elif cfgs.starting:
+            cfgs.start(m, links.shares, stale)
         if k >= cfgs.settle_at:
             cfgs.settle(k)
-        xi = cfgs.v
-        # u_i(k) (the term k_ij (s_i - s_j) of a stale peer dropped), v_i(k+1)
-        u, cfgs.v = cfgs.law.step(m.V, m.I_t, xi, links.shares, stale, k)
-        c = P.Command(P.SCHEMA_VERSION, k, self.dg, u, xi, cfgs.epoch, m.stamp, stale)
+        xi, dl = cfgs.v, cfgs.delta
+        # u_i(k) (the terms k_ij, kappa_ij of a stale peer dropped), v_i(k+1), delta_i(k+1)
+        u, cfgs.v, cfgs.delta = cfgs.law.step(m.V, m.I_t, xi, links.shares, stale, k, dl)
+        c = P.Command(P.SCHEMA_VERSION, k, self.dg, u, xi, cfgs.epoch, m.stamp, stale, dl)
         cmd = self.last_cmd = P.encode(c)
         self.pub_cmd.put(cmd)
         self.done_tick = k
@@ -670,7 +553,8 @@ class Controller(Service):
             return
         try:
             msg = self.status_msg(self.done_tick, self.cfgs.epoch, stale_peers=list(self.stale_now),
-                                  values={"v": float(self.cfgs.v) if self.cfgs.law is not None else 0.0},
+                                  values={"v": float(self.cfgs.v) if self.cfgs.law is not None else 0.0,
+                                          "delta": float(self.cfgs.delta)},
                                   text=",".join(str(j) for j in sorted(self.links.subs)))
         finally:
             self.lock.release()

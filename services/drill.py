@@ -29,14 +29,14 @@ from pathlib import Path
 from . import faults as F
 from . import protocol as P
 from .drill_files import (Criteria, DeferredEvent, Drill, LinkFault, ProcessFault, builtin_names,
-                          check_drill, event_label, load_drill, timeline)
+                          check_drill, event_label, fault_ends, load_drill, timeline)
 from .drill_judge import analyse
 from .drill_report import write_report
 from .drill_run import ROLE, Injector, run_drill, scenario_for
 from .options import DrillOptions, OptionsError, add_arguments, from_namespace
 
 __all__ = ["Criteria", "DeferredEvent", "Drill", "LinkFault", "ProcessFault", "builtin_names", "check_drill",
-           "event_label", "load_drill", "timeline", "analyse", "write_report", "ROLE", "Injector", "run_drill",
+           "event_label", "fault_ends", "load_drill", "timeline", "analyse", "write_report", "ROLE", "Injector", "run_drill",
            "scenario_for", "add_parser", "run", "run_fault", "main"]
 
 
@@ -95,6 +95,19 @@ def run_fault(ns) -> int:
     return 0
 
 
+def with_overrides(d: Drill, opts: DrillOptions) -> Drill:
+    """The drill `d` with the command line's --mode, --period and --sensor-noise on|off."""
+    if opts.mode:
+        d.mode = opts.mode
+    sn = getattr(opts, "sensor_noise", None)
+    if sn is not None:
+        d.sensor_noise = sn in (True, "on")
+    if opts.period is not None:
+        d.period = opts.period
+        check_drill(d, f"drill {d.name} with --period {opts.period}")
+    return d
+
+
 def run(ns) -> int:
     """`dcmg drill` with parsed arguments (a DrillOptions, or the Namespace of its parser)."""
     try:
@@ -111,12 +124,7 @@ def run(ns) -> int:
               file=sys.stderr)
         return 2
     try:
-        d = load_drill(opts.drill)
-        if opts.mode:
-            d.mode = opts.mode
-        if opts.period is not None:
-            d.period = opts.period
-            check_drill(d, f"drill {d.name} with --period {opts.period}")
+        d = with_overrides(load_drill(opts.drill), opts)
         out = Path(opts.out or f"out/drill/{d.name}")
         rep = run_drill(d, out, listen=opts.listen, timeout=opts.timeout, rt_priority=opts.rt_priority)
     except (ValueError, OSError) as e:

@@ -77,6 +77,7 @@ class Drill(msgspec.Struct, forbid_unknown_fields=True):
     keep_scenario_events: bool = True  # the scenario's own events (within duration) stay
     margin: int | None = None  # activation margin [ticks]
     redesign_initial: bool = True  # the manager re-chooses the operating point for the t = 0 loads
+    sensor_noise: bool = True  # the plant's sensor model on every published measurement (dcmg up --sensor-noise)
     faults: list[Union[LinkFault, ProcessFault]] = []
     events: list[Event] = []
     deferred: list[DeferredEvent] = []
@@ -154,11 +155,24 @@ def timeline(d: Drill) -> list[tuple[float, str]]:
     return sorted(out, key=lambda x: x[0])
 
 
+def fault_ends(d: Drill) -> dict[float, float]:
+    """{t: when the faults and events at plant time t are over [s]}: t + ramp for a load
+    switched through a soft start (the latest at that t), t for everything else (a link
+    fault is a regime from t on, judged while it lasts)."""
+    out: dict[float, float] = {}
+    for t, _ in timeline(d):
+        out.setdefault(t, t)
+    for e in d.events:
+        if isinstance(e, LoadEvent) and e.ramp > 0:
+            out[e.t] = max(out.get(e.t, e.t), e.t + e.ramp)
+    return out
+
+
 def event_label(e) -> str:
     """A plant event as a short label (timeline, report)."""
     if isinstance(e, LoadEvent):
         v = f"x{e.scale:g}" if e.scale is not None else f"={e.value:g}"
-        return f"load {e.part} {v} at {e.dg}"
+        return f"load {e.part} {v} at {e.dg}" + (f" (ramp {e.ramp:g} s)" if e.ramp > 0 else "")
     if isinstance(e, LineEvent):
         return f"line {e.line} {'closed' if e.closed else 'opened'}"
     if isinstance(e, DGLeaveEvent):

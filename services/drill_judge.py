@@ -2,6 +2,11 @@
 and the manager's record (manager.json, else manager_state.json, decoded as the typed
 services.records Structs) measured against the drill's criteria.
 
+The judge works on the physics: the plant's ground-truth rows (noiseless V, I_t, breaker
+states; `plant_rows`), never on the noisy measurements the control side sees.  Every
+fault of the timeline is judged on its own window (`judge_faults`): the voltage band and
+the current-sharing spread hold there whether or not the manager re-designed.
+
 `analyse` returns the report as a dict (what report.json holds, plus the plotted series
 under ``_series``); each criterion is ``{"name", "value", "limit", "pass", "note"}``.
 """
@@ -15,7 +20,7 @@ import msgspec
 import numpy as np
 
 from . import records as R
-from .drill_files import Criteria, Drill, LinkFault, timeline
+from .drill_files import Criteria, Drill, LinkFault, fault_ends, timeline
 
 
 def _crit(name, value, limit, ok, note=""):
@@ -24,7 +29,7 @@ def _crit(name, value, limit, ok, note=""):
 
 @dataclass
 class Series:
-    """The run per recorded plant tick (telemetry sorted by tick)."""
+    """The run per recorded plant tick (the plant's truth rows sorted by tick)."""
 
     ticks: np.ndarray  # plant ticks
     t: np.ndarray  # [s] plant time
@@ -33,23 +38,33 @@ class Series:
     devmax: np.ndarray  # max_i |V - V_r| / V_r per tick (tripped DGs left out)
     share: np.ndarray  # I_t / P_n (ticks x N)
     gone: np.ndarray  # tripped or leaving: out of the sharing (ticks x N)
+    devavg: np.ndarray | None = None  # devmax of V's SMOOTH_S trailing mean (the steady band, ripple out)
+
+    @property
+    def band(self) -> np.ndarray:
+        """The deviation the band after a fault is judged on (devavg; devmax without it)."""
+        return self.devmax if self.devavg is None else self.devavg
 
 
 def series(grid, tel, cfgs, h: float) -> Series:
-    """The Series of the telemetry `tel` under the configs `cfgs` (sorted by activation)."""
+    """The Series of the plant rows `tel` (truth: V [V], I_t [A], tripped, leaving per DG)
+    under the configs `cfgs` (sorted by activation)."""
     N = grid.N
     ticks = np.array([m.tick for m in tel])
     V = np.array([m.V for m in tel])
     It = np.array([m.I_t for m in tel])
     tripped = np.array([m.tripped for m in tel], bool)
-    gone = tripped | np.array([m.leaving or [False] * N for m in tel], bool)
+    gone = tripped | np.array([getattr(m, "leaving", None) or [False] * N for m in tel], bool)
     Vr = np.full((ticks.size, N), np.nan)
     for m in cfgs:
         Vr[ticks >= m.activation_tick, m.dg] = m.law.V_r
     Vr = np.where(np.isnan(Vr), grid.V_ref, Vr)
     dev = np.where(tripped, 0.0, np.abs(V - Vr) / Vr)
+    Va = _moving_mean(V, max(1, int(round(SMOOTH_S / h)))) if V.size else V
+    dev_avg = np.where(tripped, 0.0, np.abs(Va - Vr) / Vr)
     P_n = np.array([g.P_n for g in grid.dgs])
-    return Series(ticks, ticks * h, V, Vr, dev.max(axis=1), It / P_n, gone)
+    return Series(ticks, ticks * h, V, Vr, dev.max(axis=1), It / P_n, gone,
+                  dev_avg.max(axis=1) if V.size else None)
 
 
 def manager_record(run_dir: Path):
@@ -71,41 +86,97 @@ def manager_record(run_dir: Path):
     return [], none, None
 
 
-def judge_faults(d: Drill, ser: Series, recs: list[R.Reconfig], tl) -> list[dict]:
-    """Per fault time of the timeline `tl`: when it was handled (the last activation
-    before the next fault), the window from `after_s` after that to the next fault, the
-    worst deviation and the sharing spread in it, and the settling time."""
-    c, h, t, N = d.criteria, d.period, ser.t, ser.V.shape[1]
-    acts = sorted(r.activation_tick for r in recs if r.activation_tick is not None)
+def _moving_mean(x: np.ndarray, m: int) -> np.ndarray:
+    """The trailing mean of `x` (ticks x N) over `m` ticks (fewer at the start)."""
+    if m <= 1 or x.shape[0] == 0:
+        return x
+    c = np.cumsum(np.vstack([np.zeros((1, x.shape[1])), x]), axis=0)
+    k = np.arange(1, x.shape[0] + 1)
+    lo = np.maximum(k - m, 0)
+    return (c[k] - c[lo]) / (k - lo)[:, None]
+
+
+def spread(share: np.ndarray, act: np.ndarray) -> np.ndarray:
+    """The current-sharing spread per tick, max_i |s_i - mean(s)| / mean(s) over the DGs
+    under control (`act`, ticks x N); 0 where fewer than two are or the mean is <= 0."""
+    n = act.sum(axis=1)
+    s = np.where(act, share, 0.0)
+    mean = s.sum(axis=1) / np.maximum(n, 1)
+    dev = np.where(act, np.abs(share - mean[:, None]), 0.0).max(axis=1)
+    ok = (n >= 2) & (mean > 0)
+    return np.where(ok, dev / np.where(ok, mean, 1.0), 0.0)
+
+
+def under_control(ser: Series, recs: list[R.Reconfig]) -> np.ndarray:
+    """(ticks x N) the DGs under control at each tick: not tripped, not leaving, and not
+    absent in the epoch in force (the manager's `absent`: their controller is gone, the
+    plant holds their command)."""
+    act = ~ser.gone.copy()
+    N = act.shape[1]
+    for r in sorted((r for r in recs if r.activation_tick is not None), key=lambda r: r.activation_tick):
+        rows = ser.ticks >= r.activation_tick
+        act[rows] = ~ser.gone[rows]
+        bad = [j for j in r.absent if 0 <= j < N]
+        if bad:
+            act[np.ix_(rows, bad)] = False
+    return act
+
+
+SMOOTH_S = 0.1  # [s] trailing mean of V and of the shares before the band after a fault and the
+# sharing spread are taken: steady-state quantities, as a DC power-quality meter averages them;
+# the physical currents and voltages carry the jitter that the sensor noise puts into the
+# commands (ripple), reported on its own (`ripple_after`) and bounded by the band during
+# (instantaneous) - docs/drills.md
+
+
+def sharing_series(ser: Series, act: np.ndarray, h: float) -> np.ndarray:
+    """The sharing spread per tick of the shares' SMOOTH_S trailing mean over the DGs
+    under control `act` (under_control)."""
+    return spread(_moving_mean(ser.share, max(1, int(round(SMOOTH_S / h)))), act)
+
+
+def judge_faults(d: Drill, ser: Series, recs: list[R.Reconfig], tl, ends: dict | None = None) -> list[dict]:
+    """Per fault time of the timeline `tl` (t > 0): when it was handled (the last
+    re-design activated between it and the next fault whose trigger came after it), its window (docs/drills.md:
+    from `after_s` after the fault is over - `ends`: the end of a ramp - or after it was
+    handled, whichever is later, to the next fault), and in that window the worst voltage
+    deviation, the worst current-sharing spread (of the shares' SMOOTH_S trailing mean,
+    over the DGs under control) and its value at the end; the settling time.  Every
+    fault is judged the same, whether or not a re-design happened."""
+    c, h, t = d.criteria, d.period, ser.t
+    ends = ends or {}
+    # (activation, trigger tick) of every epoch; a re-design triggered before a fault (a late
+    # certified epoch of an earlier trigger) does not handle it: it is judged in its window
+    acts = [(r.activation_tick, r.tick_trigger) for r in recs if r.activation_tick is not None]
     times = sorted({tt for tt, _ in tl if tt > 0})
+    act = under_control(ser, recs)
+    sp = sharing_series(ser, act, h)
     out = []
     for n, tf in enumerate(times):
         t_next = times[n + 1] if n + 1 < len(times) else t[-1] + h
         k_f, k_next = int(round(tf / h)), int(round(t_next / h))
-        handled = [a for a in acts if k_f <= a < k_next]
+        handled = [a for a, trig in acts if k_f <= a < k_next and (trig is None or trig >= k_f)]
         t_h = (max(handled) * h) if handled else tf
-        w0 = t_h + c.after_s
-        win = (t >= w0) & (t < t_next)
-        ent = {"t": tf, "what": [w for tt, w in tl if tt == tf], "handled_t": t_h,
+        t_end = max(tf, ends.get(tf, tf))
+        w0 = max(t_end, t_h) + c.after_s
+        win = (t >= w0 - 1e-6 * h) & (t < t_next)
+        ent = {"t": tf, "what": [w for tt, w in tl if tt == tf], "over_t": t_end, "handled_t": t_h,
                "redesigns": len(handled), "window": [w0, t_next]}
         if win.any():
-            ent["band_after"] = float(ser.devmax[win].max())
-            act = ~ser.gone[win][-1]
-            # the sharing is among the DGs under control: not those whose controller is gone
-            # (the manager's `absent` of the epoch in force; the plant holds their command)
-            k_end = int(ser.ticks[win][-1])
-            in_force = [r for r in recs if r.activation_tick is not None and r.activation_tick <= k_end]
-            if in_force:
-                act[[j for j in in_force[-1].absent if 0 <= j < N]] = False
-            sh = ser.share[win][-max(1, int(0.1 * win.sum())):].mean(axis=0)[act]
-            ent["sharing_spread"] = float(np.max(np.abs(sh - sh.mean())) / sh.mean()) if sh.mean() > 0 else 0.0
+            ent["band_after"] = float(ser.band[win].max())
+            ent["ripple_after"] = float(ser.devmax[win].max())
+            ent["sharing_spread"] = float(sp[win].max())
+            ent["t_sharing_max"] = float(t[win][np.argmax(sp[win])])
+            # the former figure: the spread of the mean shares over the window's last 10 %
+            last = np.nonzero(win)[0][-max(1, int(0.1 * win.sum())):]
+            a = act[last[-1]]
+            ent["sharing_end"] = float(spread(ser.share[last].mean(axis=0)[None], a[None])[0])
         else:
-            ent["band_after"] = None
-            ent["sharing_spread"] = None
+            ent["band_after"] = ent["ripple_after"] = ent["sharing_spread"] = ent["sharing_end"] = None
         # settling: from the fault, the first time after which V stays in band_after until t_next
         seg = (t >= tf) & (t < t_next)
         if c.band_after is not None and seg.any():
-            bad = np.nonzero(ser.devmax[seg] > c.band_after)[0]
+            bad = np.nonzero(ser.band[seg] > c.band_after)[0]
             ts = t[seg]
             ent["settling_s"] = 0.0 if bad.size == 0 else (float(ts[bad[-1]] + h - tf)
                                                            if bad[-1] + 1 < ts.size else None)
@@ -114,31 +185,51 @@ def judge_faults(d: Drill, ser: Series, recs: list[R.Reconfig], tl) -> list[dict
 
 
 def fault_criteria(c: Criteria, faults: list[dict]) -> list[dict]:
-    """The band-after, settling and sharing criteria over the per-fault entries."""
+    """The band-after, settling and sharing criteria over the per-fault entries: each
+    holds in every fault's window; a fault without a window fails both, named."""
     out = []
+    empty = [f["t"] for f in faults if f["band_after"] is None]
+    why = (f"no window after the faults at {empty} (the next one came before {c.after_s:g} s "
+           "after it was over and handled)") if empty else ""
     if c.band_after is not None:
         vals = [f["band_after"] for f in faults if f["band_after"] is not None]
-        empty = [f["t"] for f in faults if f["band_after"] is None]
         worst = max(vals) if vals else None
         out.append(_crit(f"band {c.after_s:g} s after each fault is handled", worst, c.band_after,
                          worst is not None and worst <= c.band_after and not empty,
-                         f"no window after the faults at {empty} (the next one came "
-                         f"before {c.after_s:g} s after it was handled)" if empty else ""))
+                         why or ("" if faults else "no fault after t = 0")))
     if c.settling_s is not None:
         vals = [f.get("settling_s") for f in faults]
         worst = None if any(v is None for v in vals) else max(vals, default=0.0)
         out.append(_crit("settling time [s]", worst, c.settling_s, worst is not None and worst <= c.settling_s))
     if c.sharing_after is not None:
-        vals = [f["sharing_spread"] for f in faults if f["redesigns"] and f["sharing_spread"] is not None]
-        if not vals:  # no re-design: judge the end of the run
-            vals = [f["sharing_spread"] for f in faults[-1:] if f["sharing_spread"] is not None]
+        vals = [f["sharing_spread"] for f in faults if f["sharing_spread"] is not None]
         worst = max(vals) if vals else None
-        unjudged = [f["t"] for f in faults if f["redesigns"] and f["sharing_spread"] is None]
-        out.append(_crit("sharing spread after re-design", worst, c.sharing_after,
-                         worst is not None and worst <= c.sharing_after and not unjudged,
-                         f"not judged after the re-designs of the faults at {unjudged} "
-                         "(no window)" if unjudged else ""))
+        at = [f["t"] for f in faults if f["sharing_spread"] is not None and f["sharing_spread"] > c.sharing_after]
+        out.append(_crit(f"sharing spread {c.after_s:g} s after each fault is handled", worst, c.sharing_after,
+                         worst is not None and worst <= c.sharing_after and not empty,
+                         why or (f"above the limit in the windows of the faults at {at}" if at else "")
+                         or ("" if faults else "no fault after t = 0")))
     return out
+
+
+def restarts(injector_log) -> list[dict]:
+    """The restarted processes (the drill's kill-and-restart faults, from the Injector's
+    log) and whether each was alive again before the end of the run."""
+    out = []
+    for e in injector_log:
+        if not str(e.get("what", "")).startswith("killed ") or not (e.get("restarted") or "restart_at" in e):
+            continue
+        out.append({"process": e["what"][len("killed "):], "killed_tick": e.get("tick"),
+                    "restarted": bool(e.get("restarted")), "back_tick": e.get("back_tick")})
+    return out
+
+
+def restart_criterion(rs: list[dict]) -> list[dict]:
+    if not rs:
+        return []
+    missing = [r["process"] for r in rs if r["back_tick"] is None]
+    return [_crit("every restarted process back", len(rs) - len(missing), len(rs), not missing,
+                  f"not alive again before the end of the run: {missing}" if missing else "")]
 
 
 def detection(d: Drill, N: int, cfgs, stats, recs: list[R.Reconfig], stamp: dict) -> list[dict]:
@@ -242,8 +333,26 @@ def redesign_criteria(c: Criteria, det: list[dict], trig: list[dict], recs: list
     return out
 
 
-def analyse(d: Drill, sc, run_dir: Path, injector_log=()) -> dict:
-    """Measure the recorded run against the drill's criteria."""
+def plant_rows(st: dict) -> list:
+    """The plant's per-tick ground truth (`truth`: TruthRow, noiseless states, sorted by
+    tick, the closing row left out).  The judge never judges on the readings the control
+    side sees (`telemetry`, `meas`: noisy)."""
+    return sorted((m for m in st.get("truth", []) if not m.final), key=lambda m: m.tick)
+
+
+def stamps(st: dict, rows) -> dict:
+    """{plant tick: the plant's wall stamp [ns]} from the rows that carry one."""
+    for src in (rows, st.get("telemetry", [])):
+        out = {m.tick: m.stamp for m in src if getattr(m, "stamp", None) is not None}
+        if out:
+            return out
+    return {}
+
+
+def analyse(d: Drill, sc, run_dir: Path, injector_log=(), sensor_noise: dict | None = None) -> dict:
+    """Measure the recorded run against the drill's criteria (`sensor_noise`: what the run
+    was asked for and given, from drill_run.up_options; reported, and a failed criterion
+    when the drill's setting could not be applied)."""
     import pandas as pd
 
     from .recorder import load_streams
@@ -253,6 +362,11 @@ def analyse(d: Drill, sc, run_dir: Path, injector_log=()) -> dict:
     rep: dict = {"drill": d.name, "scenario": sc.name, "mode": d.mode, "duration_s": d.duration,
                  "timeline": [{"t": t, "what": w} for t, w in timeline(d)], "injector": list(injector_log),
                  "criteria": [], "faults": []}
+    if sensor_noise is not None:
+        rep["sensor_noise"] = sensor_noise
+        if sensor_noise.get("applied") != sensor_noise.get("requested"):
+            rep["criteria"].append(_crit("sensor noise as the drill asks", sensor_noise.get("applied"),
+                                         sensor_noise.get("requested"), False, sensor_noise.get("note", "")))
     trace = run_dir / "trace.parquet"
     streams = run_dir / "raw" / "streams.parquet"
     if not trace.exists() or not streams.exists():
@@ -261,21 +375,23 @@ def analyse(d: Drill, sc, run_dir: Path, injector_log=()) -> dict:
         return rep
     tr = pd.read_parquet(trace)
     st = load_streams(streams)
-    tel = sorted((m for m in st.get("telemetry", []) if not m.final), key=lambda m: m.tick)
+    tel, stream = plant_rows(st), "truth"
     n_exp = int(round(d.duration / h)) + 1
     if not tel:
-        rep["ticks"] = {"expected": n_exp, "telemetry": 0, "trace_rows": int(len(tr)), "contiguous": False}
-        rep["criteria"].append(_crit("every plant tick recorded", 0, n_exp, False, "no telemetry recorded"))
+        rep["ticks"] = {"expected": n_exp, "stream": stream, "recorded": 0, "trace_rows": int(len(tr)),
+                        "contiguous": False}
+        rep["criteria"].append(_crit("every plant tick recorded", 0, n_exp, False,
+                                     "no truth row recorded"))
         rep["passed"] = False
         return rep
     uniq = np.unique([m.tick for m in tel])
     u_cols = [f"u_{g.name}" for g in grid.dgs]
-    rep["ticks"] = {"expected": n_exp, "telemetry": int(uniq.size), "trace_rows": int(len(tr)),
+    rep["ticks"] = {"expected": n_exp, "stream": stream, "recorded": int(uniq.size), "trace_rows": int(len(tr)),
                     "contiguous": bool(uniq.size > 0 and uniq[0] == 0 and np.all(np.diff(uniq) == 1)),
                     "missing_commands": int(np.isnan(tr[u_cols].to_numpy()).sum())
                     if all(col in tr for col in u_cols) else None}
     ok_ticks = uniq.size == n_exp == len(tr) and rep["ticks"]["contiguous"]
-    rep["criteria"].append(_crit("every plant tick recorded", int(uniq.size), n_exp, ok_ticks))
+    rep["criteria"].append(_crit("every plant tick recorded", int(uniq.size), n_exp, ok_ticks, f"{stream} rows"))
     cfgs = sorted({(m.epoch, m.dg): m for m in st.get("config", [])}.values(),
                   key=lambda m: (m.activation_tick, m.epoch))
     ser = series(grid, tel, cfgs, h)
@@ -299,15 +415,22 @@ def analyse(d: Drill, sc, run_dir: Path, injector_log=()) -> dict:
     # per fault: handled time, window, settling, sharing
     tl = sorted(timeline(d) + [(e["event_t"], e["what"]) for e in injector_log if "event_t" in e],
                 key=lambda x: x[0])
+    ends = fault_ends(d)
+    for e in injector_log:
+        if "event_t" in e:
+            ends[e["event_t"]] = max(ends.get(e["event_t"], e["event_t"]), e["event_t"] + e.get("ramp", 0.0))
     rep["timeline"] = [{"t": tt, "what": w} for tt, w in tl]
-    rep["faults"] = judge_faults(d, ser, recs, tl)
+    rep["faults"] = judge_faults(d, ser, recs, tl, ends)
     rep["criteria"] += fault_criteria(c, rep["faults"])
+    rep["restarts"] = restarts(injector_log)
+    rep["criteria"] += restart_criterion(rep["restarts"])
     stats = [m for m in st.get("status", []) if m.role == "controller"]
-    rep["detection"] = detection(d, N, cfgs, stats, recs, {m.tick: m.stamp for m in tel})
+    rep["detection"] = detection(d, N, cfgs, stats, recs, stamps(st, tel))
     rep["triggers"] = triggers(recs)
     rep["redesign_s"] = [t_["react_s"] for t_ in rep["triggers"]]
     rep["criteria"] += redesign_criteria(c, rep["detection"], rep["triggers"], recs)
     rep["manager"] = summary
     rep["passed"] = all(x["pass"] for x in rep["criteria"])
-    rep["_series"] = {"t": t, "dev": ser.devmax, "V": ser.V, "Vr": ser.Vr, "share": ser.share}
+    rep["_series"] = {"t": t, "dev": ser.devmax, "V": ser.V, "Vr": ser.Vr, "share": ser.share,
+                      "spread": sharing_series(ser, under_control(ser, recs), h), "faults": rep["faults"]}
     return rep

@@ -18,7 +18,9 @@ def write_report(rep: dict, d: Drill, out: Path) -> None:
     ser = rep.pop("_series", None)
     (out / "report.json").write_text(json.dumps(rep, indent=2, default=_jd))
     lines = [f"# drill {d.name}: {'PASS' if rep['passed'] else 'FAIL'}", "", d.description.strip(), "",
-             f"scenario `{rep['scenario']}`, {rep['mode']}, {d.duration:g} s, wall {rep.get('wall_s', 0):.1f} s",
+             f"scenario `{rep['scenario']}`, {rep['mode']}, {d.duration:g} s, wall {rep.get('wall_s', 0):.1f} s, "
+             f"sensor noise {_noise(rep.get('sensor_noise'))}; judged on the plant's `{rep.get('ticks', {}).get('stream')}` "
+             "rows (the physics, not the measurements)",
              "", "| criterion | value | limit | result | note |", "|---|---|---|---|---|"]
     for c in rep["criteria"]:
         v = c["value"]
@@ -27,9 +29,17 @@ def write_report(rep: dict, d: Drill, out: Path) -> None:
     lines += ["", "## Timeline", ""] + [f"* t = {x['t']:g} s: {x['what']}" for x in rep["timeline"]]
     lines += ["", "## Per fault", ""]
     for f in rep["faults"]:
-        lines.append(f"* t = {f['t']:g} s {', '.join(f['what'])}: handled at {f['handled_t']:.3f} s "
-                     f"({f['redesigns']} re-design(s)); max dev after {f['band_after']}, "
-                     f"sharing spread {f['sharing_spread']}, settling {f.get('settling_s')} s")
+        w0, w1 = f["window"]
+        lines.append(f"* t = {f['t']:g} s {', '.join(f['what'])}: over at {f.get('over_t', f['t']):.3f} s, handled at "
+                     f"{f['handled_t']:.3f} s ({f['redesigns']} re-design(s)); window [{w0:.3f}, {w1:.3f}) s: "
+                     f"max dev {_pct(f['band_after'])} (100 ms mean; instantaneous {_pct(f.get('ripple_after'))}), sharing spread max {_pct(f['sharing_spread'])} "
+                     f"(at {_t(f.get('t_sharing_max'))} s), at the end {_pct(f.get('sharing_end'))}; "
+                     f"settling {_s(f.get('settling_s'))} s")
+    if rep.get("restarts"):
+        lines += ["", "## Restarted processes", ""] + [
+            f"* {r['process']}: killed at tick {r['killed_tick']}, "
+            + (f"alive again at tick {r['back_tick']}" if r["back_tick"] is not None else "NOT back before the end")
+            for r in rep["restarts"]]
     if rep.get("detection"):
         lines += ["", "## Detection", ""] + [
             f"* link {x['link'][0]}<-{x['link'][1]}: detected {x['ticks']} ticks after the fault; "
@@ -52,6 +62,22 @@ def write_report(rep: dict, d: Drill, out: Path) -> None:
             log(ROLE, f"figure failed: {e}")
 
 
+def _t(v) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
+def _pct(v) -> str:
+    return "- (no window)" if v is None else f"{100 * v:.3f} %"
+
+
+def _noise(sn) -> str:
+    if not sn:
+        return "-"
+    return ("on" if sn["applied"] else "off") + ("" if sn["applied"] == sn["requested"]
+                                                 else f" (the drill asks {'on' if sn['requested'] else 'off'}: "
+                                                      f"{sn.get('note', '')})")
+
+
 def _s(v) -> str:
     return "-" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))
 
@@ -63,7 +89,8 @@ def _figure(ser, rep, path, h: float = 1e-3):
     import matplotlib.pyplot as plt
 
     t = ser["t"]
-    fig, ax = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    sp = ser.get("spread")
+    fig, ax = plt.subplots(2 if sp is None else 3, 1, figsize=(9, 6 if sp is None else 8), sharex=True)
     for i in range(ser["V"].shape[1]):
         ax[0].plot(t, ser["V"][:, i], lw=0.8, label=f"V {i}")
     ax[0].plot(t, ser["Vr"][:, 0], "k--", lw=0.6, label="V_r (DG 0)")
@@ -72,7 +99,15 @@ def _figure(ser, rep, path, h: float = 1e-3):
     ax[1].axhline(5, color="r", lw=0.6)
     ax[1].axhline(1, color="orange", lw=0.6)
     ax[1].set_ylabel("max |V-V_r|/V_r [%]")
-    ax[1].set_xlabel("t [s]")
+    if sp is not None:
+        ax[2].plot(t, 100 * sp, lw=0.8)
+        ax[2].axhline(2, color="orange", lw=0.6)
+        for f in ser.get("faults", []):  # the judged windows
+            if f.get("sharing_spread") is not None:
+                ax[2].axvspan(f["window"][0], f["window"][1], color="g", alpha=0.08)
+        ax[2].set_ylabel("sharing spread [%]")
+        ax[2].set_ylim(0, max(5.0, min(50.0, 100 * float(np.nanmax(sp)) if sp.size else 5.0)))
+    ax[-1].set_xlabel("t [s]")
     for x in rep["timeline"]:
         for a in ax:
             a.axvline(x["t"], color="grey", ls=":", lw=0.8)
@@ -81,7 +116,8 @@ def _figure(ser, rep, path, h: float = 1e-3):
         if r.get("activation_tick") is not None and r.get("reason") != "initial":
             ax[1].axvline(r["activation_tick"] * h, color="g", lw=0.6)
     ax[0].legend(fontsize=6, loc="lower right")
-    fig.suptitle(f"drill {rep['drill']} ({'PASS' if rep['passed'] else 'FAIL'}); green: re-design active")
+    fig.suptitle(f"drill {rep['drill']} ({'PASS' if rep['passed'] else 'FAIL'}); green: re-design active"
+                 + ("" if sp is None else ", judged windows shaded"))
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

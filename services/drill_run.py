@@ -9,6 +9,7 @@ import threading
 import time
 from pathlib import Path
 
+import msgspec
 from dcmg_model.schema import GridError
 
 from . import faults as F
@@ -89,7 +90,7 @@ class Injector:
                 at = back[de.after] + int(round(de.delay / self.d.period)) + 1
                 s.put(self.keys.events, P.encode(P.EventMsg(P.SCHEMA_VERSION, de.event, at, "drill")))
                 self.log.append({"what": event_label(de.event), "event_t": at * self.d.period, "tick": tick,
-                                 "after": de.after})
+                                 "after": de.after, "ramp": getattr(de.event, "ramp", 0.0)})
                 log(ROLE, f"tick {tick}: {event_label(de.event)} sent for tick {at}")
         for item in [x for x in self.later if tick >= x[0]]:
             self.later.remove(item)
@@ -150,10 +151,24 @@ def _check_rt_priority(d: Drill, rt_priority: int) -> None:
                         f"(mode is {d.mode!r})")
 
 
+def sensor_noise(on: bool) -> tuple[dict, dict]:
+    """The `dcmg up` option that sets the plant's sensor noise (`UpOptions.sensor_noise`,
+    on|off or a bool) for a drill's `sensor_noise`, and what the report says of it:
+    ({field: value}, {"requested", "applied", "option" | "note"}).  The one place that
+    knows the option's form; a `dcmg up` without it runs a plant without sensors."""
+    f = next((f for f in msgspec.structs.fields(UpOptions) if f.name == "sensor_noise"), None)
+    if f is None:
+        return {}, {"requested": bool(on), "applied": False,
+                    "note": "this dcmg up has no --sensor-noise: its plant publishes noiseless measurements"}
+    val = bool(on) if isinstance(f.default, bool) else ("on" if on else "off")
+    return {"sensor_noise": val}, {"requested": bool(on), "applied": bool(on), "option": val}
+
+
 def up_options(d: Drill, sc_path: Path, out: Path, listen: str | None = None, timeout: float = 2.0,
                wall_timeout: float | None = 90.0, rt_priority: int = 0) -> UpOptions:
     """The `dcmg up` options of drill `d` (its scenario file `sc_path`, the run in out/run;
-    the recorder keeps the essential streams; a free loopback port unless `listen`)."""
+    the recorder keeps the essential streams; a free loopback port unless `listen`; the
+    drill's sensor noise)."""
     _check_rt_priority(d, rt_priority)
     if not listen:
         from .zsession import free_port
@@ -162,7 +177,8 @@ def up_options(d: Drill, sc_path: Path, out: Path, listen: str | None = None, ti
     return UpOptions(scenario=ScenarioOptions(name=str(sc_path)), mode=d.mode, period=d.period,
                      duration=d.duration, out=str(out / "run"), record="essential", timeout=timeout,
                      listen=listen, design=d.design, margin=d.margin, redesign_initial=d.redesign_initial,
-                     wall_timeout=wall_timeout or None, rt_priority=int(rt_priority))
+                     wall_timeout=wall_timeout or None, rt_priority=int(rt_priority),
+                     **sensor_noise(d.sensor_noise)[0])
 
 
 def run_drill(d: Drill, out: Path, listen: str | None = None, timeout: float = 2.0,
@@ -181,7 +197,7 @@ def run_drill(d: Drill, out: Path, listen: str | None = None, timeout: float = 2
     wall = time.monotonic() - t0
     for e in inj.log:
         e.pop("_t", None)
-    rep = analyse(d, sc, out / "run", injector_log=inj.log)
+    rep = analyse(d, sc, out / "run", injector_log=inj.log, sensor_noise=sensor_noise(d.sensor_noise)[1])
     rep["launcher_rc"] = rc
     rep["wall_s"] = wall
     if rc != 0:

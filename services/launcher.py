@@ -8,7 +8,8 @@ launcher joins an existing router instead and the children connect there.
 
 Sequence: spawn; wait for every liveliness token (alive/<role>[/<i>]); send
 `start`; wait for the plant to finish the scenario; stop the others (SIGTERM, then
-SIGKILL after a grace period); build the trace from the recorder's streams and
+SIGKILL after a grace period); build the trace from the recorder's streams (the plant's
+`truth` rows: the physics, noiseless) and
 write trace.parquet, metrics.json, figures (as `dcmg simulate`), run.json.
 SIGINT/SIGTERM on the launcher stops every child the same way.  Children also get
 PR_SET_PDEATHSIG so that they die if the launcher is killed outright.  Exit code
@@ -323,7 +324,8 @@ def run_up(opts: UpOptions, hook=None) -> int:
                     **base(f"controller/{i}"), dg=i, mode=mode, rt_priority=opts.rt_priority))
             plant = sup.spawn_service("plant", "plant", PlantOptions(
                 **base("plant"), mode=mode, period=opts.period, duration=sc.duration,
-                stats_out=str(stats_path), timeout=opts.timeout, rt_priority=opts.rt_priority))
+                stats_out=str(stats_path), timeout=opts.timeout, rt_priority=opts.rt_priority,
+                sensor_noise=opts.sensor_noise, sensor_seed=opts.sensor_seed))
             if opts.monitor:
                 sup.spawn_service("monitor", "monitor", MonitorOptions(**base("monitor")))
             expected = {"recorder", "manager", "plant", *(f"controller/{i}" for i in range(N))}
@@ -435,8 +437,9 @@ def _jd(o):
 
 
 def build_result(streams_path, scenario, run: dict | None = None):
-    """A dcmg_model SimResult from a recorder's streams: per plant tick, V, I_t, I_l from
-    telemetry and v (integrator), u from the controllers' commands of that tick."""
+    """A dcmg_model SimResult from a recorder's streams: per plant tick, the ground truth
+    (the plant's TruthRows on `truth`: noiseless V, I_t, I_l, the events), v (integrator),
+    u and delta (when the controllers send it) from the commands the plant applied."""
     from dcmg_model.model import StateIndex
     from dcmg_model.network import arrays as grid_arrays
     from dcmg_model.simulate import SimResult
@@ -445,11 +448,13 @@ def build_result(streams_path, scenario, run: dict | None = None):
 
     grid = scenario.grid
     N, L = grid.N, grid.L
-    idx = StateIndex(N, L)
     st = load_streams(streams_path)
-    tel = {m.tick: m for m in st.get("telemetry", []) if not m.final}
+    rows = st.get("truth", [])
+    tel = {m.tick: m for m in rows if not m.final}
     if not tel:
-        raise RuntimeError(f"{streams_path}: no telemetry recorded")
+        raise RuntimeError(f"{streams_path}: no truth rows recorded (the plant's `truth` stream)")
+    S = N if any(len(m.delta) == N for m in rows) else 0  # the secondary states, when reported
+    idx = StateIndex(N, L, S) if S else StateIndex(N, L)
     ticks = np.array(sorted(tel))
     pos = {k: n for n, k in enumerate(ticks)}
     T = ticks.size
@@ -461,18 +466,22 @@ def build_result(streams_path, scenario, run: dict | None = None):
         x[n, idx.V] = m.V
         x[n, idx.I_t] = m.I_t
         x[n, idx.I_l] = m.I_l
-    # u and v: the commands the plant applied (carried by the next telemetry sample) ...
-    for m in st.get("telemetry", []):
+    # u, v, delta: the commands the plant applied (carried by the next truth row) ...
+    for m in rows:
         n = pos.get(m.cmd_tick)
         if n is not None and len(m.u) == N:
             u[n] = m.u
             x[n, idx.v] = m.xi
+            if S and len(m.delta) == N:
+                x[n, idx.delta] = m.delta
     # ... or, where that is missing, the command stream
     for c in st.get("cmd", []):
         n = pos.get(c.tick)
         if n is not None and 0 <= c.dg < N and np.isnan(u[n, c.dg]):
             x[n, 2 * N + c.dg] = c.xi
             u[n, c.dg] = c.u
+            if S and getattr(c, "delta", None) is not None:
+                x[n, idx.delta.start + c.dg] = c.delta
     V_dc = grid_arrays(grid).V_dc
     u = np.minimum(np.maximum(u, 0.0), V_dc)
     # events and stages; V_r of a stage: the one in force at its end (after any re-design)

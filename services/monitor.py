@@ -1,6 +1,8 @@
 """`dcmg monitor`: a live terminal view of a running system.
 
-Shows per DG the PCC voltage, converter current, share I_t/P_n, the config epoch
+Part of the control side: it reads only what instruments give (the `telemetry` readings,
+statuses, commands; never the `truth` stream - the router's ACL denies it, services/security.py).
+Shows per DG the PCC voltage, converter current (readings), share I_t/P_n, the config epoch
 in force, the peers it listens to, its stale peers (lost links) and malformed
 samples, and for the plant the tick, plant time, timing mode counters and the
 measurement-to-command latency of the last tick.  Refreshes every `--every`

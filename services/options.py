@@ -67,14 +67,21 @@ def group(cls):
 # ---------------------------------------------------------------- shared values
 Mode = Literal["lockstep", "realtime"]
 MODE: Mode = "lockstep"
+OnOff = Literal["on", "off"]
+SENSOR_NOISE_HELP = ("the plant's instruments (dcmg_model/sensors.py): 'on' = a 16-bit chain with "
+                     "Gaussian noise of 0.1 % (voltages) / 0.5 % (currents) of full scale; "
+                     "'off' = ideal readings")
+SensorNoise = opt(OnOff, SENSOR_NOISE_HELP)
+SensorSeed = opt(int, "seed of the sensors' noise (a function of seed, channel, index, tick)",
+                 ge=0, le=2 ** 63 - 1)
 PERIOD = 1e-3  # [s] the control period h
 PLANT_TIMEOUT = 2.0  # [s] the plant's lockstep command timeout
 RT_PRIORITY_HELP = ("realtime mode: run under SCHED_FIFO priority P (1..99; 0 = normal "
                     "scheduling); dcmg up / drill: the plant and the controllers")
 RtPriority = opt(int, RT_PRIORITY_HELP, metavar="P", ge=0, le=99)
-CONTINGENCY_KINDS = ("links", "dgs", "lines")
-_KINDS_EXPECT = "a comma list of links, dgs, lines; or none"
-_KINDS_RE = r"^\s*((none|links|dgs|lines)\s*(,\s*(none|links|dgs|lines)\s*)*)?$"
+CONTINGENCY_KINDS = ("links", "dgs", "lines", "loads")
+_KINDS_EXPECT = "a comma list of links, dgs, lines, loads; or none"
+_KINDS_RE = r"^\s*((none|links|dgs|lines|loads)\s*(,\s*(none|links|dgs|lines|loads)\s*)*)?$"
 
 
 def kinds(text: str) -> tuple[str, ...]:
@@ -82,7 +89,7 @@ def kinds(text: str) -> tuple[str, ...]:
     out = tuple(k for k in (x.strip() for x in text.split(",")) if k and k != "none")
     bad = [k for k in out if k not in CONTINGENCY_KINDS]
     if bad:
-        raise OptionsError(f"{text!r}: unknown {bad} (links, dgs, lines, none)")
+        raise OptionsError(f"{text!r}: unknown {bad} (links, dgs, lines, loads, none)")
     return out
 
 
@@ -133,10 +140,13 @@ class PlantOptions(ServiceOptions, kw_only=True):
     timeout: opt(float, "lockstep command timeout [s]", gt=0) = PLANT_TIMEOUT
     wait_start: opt(bool, "start once every controller is alive (no `start` command)") = True
     stats_out: opt(str | None, "write timing statistics JSON here") = None
-    telemetry_every: opt(int, "the `telemetry` key every n ticks (and at events); the recorder "
-                              "gets every tick in TelemetryBatch samples", ge=1) = 5
-    trace_batch: opt(int, "ticks per TelemetryBatch sample", ge=1) = 50
+    telemetry_every: opt(int, "the `telemetry` key every n ticks (and when a breaker changes); "
+                              "the recorder gets the truth of every tick in TruthBatch samples",
+                         ge=1) = 5
+    trace_batch: opt(int, "ticks per TruthBatch sample", ge=1) = 50
     rt_priority: RtPriority = 0
+    sensor_noise: SensorNoise = "on"
+    sensor_seed: SensorSeed = 0
 
 
 class ControllerOptions(ServiceOptions, kw_only=True):
@@ -155,15 +165,20 @@ class ManagerOptions(ServiceOptions, kw_only=True):
     design: opt(str | None, "design.json (schema dcmg.design/1; default: run the co-design)") = None
     period: opt(float, "control period h [s]", gt=0) = PERIOD
     margin: opt(int, "activation tick margin [ticks]", ge=0) = 50
-    threshold: opt(float, "relative load change that triggers a re-design", ge=0) = 0.05
+    threshold: opt(float, "load change that triggers a re-design, relative to the DG's nominal load "
+                          "current: the measured load current at V_ref (mean of 20 ticks) against the "
+                          "reference, or 5 sigma of the sensor noise if larger", ge=0) = 0.05
     lead_tau: opt(float, "[s] reference lead of a re-design: the line currents move to the new "
                          "equilibrium with this time constant instead of the lines' L/R (0: off)",
                   ge=0) = 0.2
-    load_settle_ticks: opt(int, "a load change triggers a re-design once the loads have been "
-                                "steady this many plant ticks (a ramped load at its end; bounded "
-                                "after it began); 0: at once", ge=0) = 10
+    load_settle_ticks: opt(int, "a load change triggers a re-design once the measured loads have "
+                                "been steady this many plant ticks (a ramped load at its end; at most "
+                                "500 ticks after it began); a step is designed for about this + 10 "
+                                "ticks after it; 0: at the first sample beyond the threshold",
+                           ge=0) = 50
     stale_ticks: opt(int, "a share older than this is stale", ge=1) = 3
-    redesign_initial: opt(bool, "re-choose the operating point for the initial load state") = False
+    redesign_initial: opt(bool, "re-choose the operating point once the first load estimate is "
+                                "made (100 ticks of telemetry)") = False
     redesign: opt(bool, "never re-design (fixed design)") = True
     out: opt(str | None, "write manager.json and the last design.json here") = None
     precompute_s: opt(float, "[s] at start, before declaring itself alive, spent on the "
@@ -171,11 +186,13 @@ class ManagerOptions(ServiceOptions, kw_only=True):
                              "contingency; the rest in the background)", ge=0) = 20.0
     contingencies: opt(str, "the single contingencies certified before the manager declares "
                             "itself alive: comma-separated of links (a designed link lost), dgs "
-                            "(a DG gone or back), lines (a line open or reclosed); 'none'",
-                       pattern=_KINDS_RE, expect=_KINDS_EXPECT) = "links"
+                            "(a DG gone or back), lines (a line open or reclosed), loads (the "
+                            "loads at each load state the design declares, as a load estimate's "
+                            "band); 'none'",
+                       pattern=_KINDS_RE, expect=_KINDS_EXPECT) = "links,loads"
     background: opt(str, "the single contingencies certified on the low-priority solver "
                          "process after every certified re-design (same names; 'none')",
-                    pattern=_KINDS_RE, expect=_KINDS_EXPECT) = "links,dgs,lines"
+                    pattern=_KINDS_RE, expect=_KINDS_EXPECT) = "links,dgs,lines,loads"
     resume: opt(bool, "take over from manager_state.json in --out if it exists "
                       "(a restarted manager)") = False
 
@@ -183,8 +200,8 @@ class ManagerOptions(ServiceOptions, kw_only=True):
 class RecorderOptions(ServiceOptions, kw_only=True):
     out: opt(str, "output directory")
     streams: opt(str, "'all' (every key under dcmg/<grid>/) or a comma list of categories, "
-                      "e.g. trace,log,config,ack,events,status,ctl,faults (meas, share and cmd "
-                      "are implied by telemetry)") = "all"
+                      "e.g. truth,log,config,ack,events,status,ctl,faults (the plant's truth "
+                      "holds every tick's states and commands)") = "all"
 
 
 class MonitorOptions(ServiceOptions, kw_only=True):
@@ -218,8 +235,8 @@ class UpOptions(Options, kw_only=True):
     connect: opt(str | None, "join an existing zenoh router instead of listening",
                  metavar="ENDPOINT") = None
     monitor: opt(bool, "also start `dcmg monitor`") = False
-    record: opt(str, "recorder streams: 'all' or 'essential' (telemetry, configs, acks, events, "
-                     "status: meas, share and cmd are implied by telemetry) or a comma list") = "all"
+    record: opt(str, "recorder streams: 'all' or 'essential' (truth, controller logs, configs, "
+                     "acks, events, status, ctl, faults) or a comma list") = "all"
     redesign: opt(bool, "the manager keeps the initial design") = True
     redesign_initial: opt(bool, "the manager re-chooses the operating point for the initial "
                                 "loads") = False
@@ -228,6 +245,8 @@ class UpOptions(Options, kw_only=True):
     start_timeout: opt(float, "[s] to wait for every process", gt=0) = 60.0
     wall_timeout: opt(float | None, "[s] abort the run after this", gt=0) = None
     rt_priority: RtPriority = 0
+    sensor_noise: SensorNoise = "on"
+    sensor_seed: SensorSeed = 0
 
 
 class DrillOptions(Options, kw_only=True):
@@ -238,6 +257,8 @@ class DrillOptions(Options, kw_only=True):
     listen: opt(str | None, "the launcher's endpoint (default: a free loopback port)") = None
     timeout: opt(float, "plant: lockstep command timeout [s]", gt=0) = PLANT_TIMEOUT
     rt_priority: RtPriority = 0
+    sensor_noise: opt(OnOff | None, "override the drill's sensor noise (the plant's instruments, "
+                                    "dcmg_model/sensors.py): on or off") = None
     list: opt(bool, "list the built-in drills and exit") = False
 
 

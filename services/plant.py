@@ -3,11 +3,14 @@
 Integrates the nonlinear model of :mod:`dcmg_model` with the control period h
 (1 ms default) by the same sample-and-hold propagator as the offline simulation
 (:class:`dcmg_model.simulate.ZOHPlant`, ETD2RK with `--substeps` steps per
-period), publishes a Measurement per DG every tick, a Telemetry sample every
-`--telemetry-every` ticks and at events, and the Telemetry of every tick to the
-recorder in TelemetryBatch samples (docs/protocol.md), holds the commands
-(zero-order hold) and applies the scenario's events at the first tick at or after
-their time, and live EventMsg samples at the next tick.
+period), publishes a Measurement per DG every tick and a Telemetry sample every
+`--telemetry-every` ticks and when a breaker changes - the readings of its instruments
+(dcmg_model/sensors.py, `--sensor-noise on|off`, `--sensor-seed`) - and the ground truth
+of every tick to the recorder in TruthBatch samples on `truth` (docs/protocol.md, "The
+observation boundary"), holds the commands (zero-order hold) and applies the scenario's
+events at the first tick at or after their time, and live EventMsg samples at the next
+tick.  Its initial state is the closed-loop equilibrium of its true initial loads under
+the design the manager serves on `design` (:func:`initial_state`).
 
 Timing modes
   lockstep  tick k+1 is computed once the commands of tick k of every live
@@ -26,8 +29,8 @@ What the plant does when a command stops coming: it holds the last command it
 received from that controller (zero-order hold) and counts the tick.
 
 The parts of the plant: services/plant_events.py (the event queue, the config epochs and
-their acks), services/plant_io.py (the per-tick samples, the TelemetryBatch batching,
-the tick stamps and latencies), services/plant_loops.py (the lockstep and realtime
+their acks), services/plant_io.py (the per-tick samples, the TruthBatch batching,
+the sensors' readings, the tick stamps and latencies), services/plant_loops.py (the lockstep and realtime
 loops), services/plant_zoh.py (the propagator).  The thread model: Plant's docstring.
 """
 
@@ -50,6 +53,8 @@ from pathlib import Path
 import msgspec
 import numpy as np
 
+from dcmg_model.sensors import SensorModel
+
 from . import protocol as P
 from .options import PlantOptions
 from .plant_events import ConfigAcks, PlantEvents
@@ -59,18 +64,22 @@ from .plant_zoh import FastZOH
 from .runtime import Service, log, scenario_from_args, service_cli, set_rt_priority, zenoh_kw
 
 
+HOLD_TAU = P.HOLD_TAU  # [s] a silent controller's converter holds the mean of its commands over this
+
+
 class Plant(Service):
     """The plant emulator service (see the module doc), with its options (PlantOptions).
 
     Thread model.  Four kinds of threads touch the plant; its state (tick, the held
     commands u/xi and their ticks, the plant state xp and propagator, the live set, the
     event queue, the config epochs, the lockstep state, the rows of the next
-    TelemetryBatch) is guarded by one re-entrant lock, ``lock``:
+    TruthBatch) is guarded by one re-entrant lock, ``lock``:
 
     * the main thread (Service.run): opens the session, `setup` declares the publishers
       and subscribers and starts the plant thread, then `loop_once` publishes the status
       every 0.5 s until `stop`; at the end the session is closed.
-    * the plant thread ("plant", `_main`): fetches x0 from the manager's init queryable,
+    * the plant thread ("plant", `_main`): fetches the design from the manager's `design`
+      queryable and computes x0 from it (initial_state),
       waits for the start and every controller's liveliness, then runs the timing loop:
       in realtime (plant_loops.Realtime) it steps every tick on the wall clock; in
       lockstep (plant_loops.Lockstep) it only watches the command and ack timeouts and
@@ -79,8 +88,8 @@ class Plant(Service):
       on_control.  In lockstep the callback that brings the last command of tick k (or
       the last ack of an epoch activating at k+1) steps the plant and publishes tick k+1
       itself, under the lock: no thread hand-off on the control path.
-    * the I/O worker ("io", Service.defer): puts the TelemetryBatch samples, so that a
-      large sample never holds up a tick.
+    * the I/O worker ("io", Service.defer): puts the TruthBatch samples, so that a
+      large sample never holds up a tick, and draws the sensors' next noise block.
 
     Threading Events: `started` (the launcher's start), `cmd_event` (wakes the lockstep
     fallback loop), `finished` (the last tick was published), `done` (the plant thread
@@ -103,6 +112,7 @@ class Plant(Service):
         self.realtime = opts.mode == "realtime"
         self.switch_interval = 0.0005  # Service.run: the GIL within 0.5 ms (default 5 ms)
         self.h = float(opts.period)
+        self.hold_a = min(1.0, self.h / HOLD_TAU)  # the EWMA weight of a command (u_avg)
         self.T = float(scenario.duration if opts.duration is None else opts.duration)
         self.n_steps = int(round(self.T / self.h))
         self.timeout = opts.timeout
@@ -120,19 +130,26 @@ class Plant(Service):
         self.t_pub = 0.0  # when the current tick was published (monotonic [s])
         # per-DG state of the control path as plain lists (no numpy on scalars per tick)
         self.u = [0.0] * N
+        # what a converter's watchdog keeps when its controller goes silent: the trailing mean
+        # of its commands over HOLD_TAU (a single command carries the sensor noise that the
+        # control law put into it: held as is behind R_t it can sink tens of amperes)
+        self.u_avg: list[float | None] = [None] * N
         self.cmd_tick = [-1] * N  # latest tick with a command, per DG
         self.xi = [0.0] * N  # integrator states reported with the commands
-        self.applied = None  # (tick, u, xi) of the last step, for the next telemetry
+        # the secondary states reported with the commands (when the Command carries them)
+        self.has_delta = "delta" in P.Command.__struct_fields__
+        self.delta = [0.0] * N
+        self.applied = None  # (tick, u, xi, delta) of the last step, for the next telemetry
         self.live: set[int] = set()  # controllers with a liveliness token
         self.meas_stamp = 0  # [ns] publication stamp of the current tick
         self.misses = self.slip_ns = self.timeouts = self.step_overruns = 0
         self.events = PlantEvents(self.grid, self.h, self.counters)
         self.acks = ConfigAcks()
         self.times = TickTimes(self.n_steps + 1, N)
+        self.sensors = SensorModel.for_grid(self.grid, opts.sensor_noise == "on", opts.sensor_seed)
         self.out = TickPublisher(N, self.h, max(1, int(opts.telemetry_every)), max(1, int(opts.trace_batch)),
-                                 self.defer)
+                                 self.defer, self.sensors, [ln.meter for ln in self.grid.lines])
         self.lockstep = Lockstep(self)
-        self.x0 = None
 
     @property
     def pending_events(self) -> list:
@@ -169,7 +186,15 @@ class Plant(Service):
             else:
                 self.live.discard(i)
                 self.counters[f"controller_lost.{i}"] += 1
+                self.hold(i)
         self.cmd_event.set()
+
+    def hold(self, i: int) -> None:
+        """(lock held) DG i's controller is silent: its converter holds the trailing mean of
+        its commands (HOLD_TAU), not the last noisy sample."""
+        if self.u_avg[i] is not None:
+            self.u[i] = self.u_avg[i]
+            self.counters[f"held.{i}"] += 1
 
     def on_control(self, msg, sample):
         if msg.cmd == "start":
@@ -204,7 +229,11 @@ class Plant(Service):
                 self.counters["late_commands"] += 1  # arrived after its deadline: not applied
                 return
             self.u[i] = msg.u
+            ua = self.u_avg[i]
+            self.u_avg[i] = msg.u if ua is None else ua + self.hold_a * (msg.u - ua)
             self.xi[i] = msg.xi
+            if self.has_delta:
+                self.delta[i] = msg.delta
             if not self.realtime:
                 self.lockstep.on_command(k)  # step and publish the next tick from this callback
 
@@ -224,21 +253,9 @@ class Plant(Service):
             self.lockstep.on_ack()
 
     # ------------------------------------------------------------ the run
-    def _get_initial(self):
-        """x0 (closed-loop, [V, I_t, v, I_l]) from the manager's `init` queryable."""
-        deadline = time.monotonic() + 60.0
-        while not self.stop.is_set() and time.monotonic() < deadline:
-            try:
-                for reply in self.session.get(self.keys.init, timeout=1.0):
-                    if reply.ok is not None:
-                        msg = P.decode(reply.ok.payload.to_bytes(), P.InitialState)
-                        return np.array(msg.x0, float)
-            except P.ProtocolError as e:
-                log(self.name, f"bad initial state: {e}")
-                self.counters["malformed.init"] += 1
-            time.sleep(0.1)
-        raise RuntimeError("no initial state from the manager (queryable "
-                           f"{self.keys.init!r}) within 60 s")
+    def snapshot(self, k: int, u: list) -> tuple:
+        """(tick, u, xi, delta) of the commands applied over [t_k, t_k+1) (lock held)."""
+        return (k, u, self.xi[:], self.delta[:] if self.has_delta else [])
 
     def _main(self):
         try:
@@ -254,16 +271,17 @@ class Plant(Service):
                 self.stop.set()
 
     def _run_loop(self):
-        from dcmg_model.model import PlantState, StateIndex
+        from dcmg_model.model import PlantState
         from dcmg_model.network import arrays as grid_arrays
         from dcmg_model.simulate import ZOHPlant
 
         N = self.N
-        self.idx = idx = StateIndex(N, self.grid.L)
         self.arr = grid_arrays(self.grid)
-        x = self._get_initial()
-        if x.size != idx.n:
-            raise RuntimeError(f"initial state has {x.size} entries, expected {idx.n}")
+        design = fetch_design(self)
+        if design is None:  # stopped while waiting
+            return
+        x, idx = initial_state(self.scenario, design)
+        self.idx = idx
         self.xp = idx.plant(x)
         if self.realtime:  # until the first commands arrive, hold the initial state's input
             self.u = [float(v) for v in x[:N] + self.arr.R_t * x[N:2 * N]]  # u = V + R_t I_t (dI_t/dt = 0)
@@ -302,6 +320,8 @@ class Plant(Service):
             "slip_s": self.slip_ns / 1e9, "latency_us": pct(lat_ns[lat_ns > 0] / 1e3),
             "events": self.events.applied, "N": N, "rt_priority": self.rt_priority,
             "counters": dict(self.counters),
+            "sensors": {"noise": self.opts.sensor_noise, "seed": self.opts.sensor_seed,
+                        "saturated": self.sensors.saturated, "model": self.sensors.describe()},
         }
         log(self.name, f"{self.mode}: {n} ticks in {wall:.2f} s ({self.stats['ticks_per_s']:.0f} ticks/s), "
                        f"misses {self.misses}, timeouts {self.timeouts}")
@@ -347,6 +367,48 @@ class Plant(Service):
 
     def exit_code(self) -> int:
         return 1 if self.errors else 0
+
+
+def fetch_design(p: "Plant"):
+    """The design in force from the manager's `design` queryable (codesign.artifact), tried
+    for 60 s; a malformed reply is counted (malformed.design) and asked again."""
+    from codesign.artifact import loads_design
+    from dcmg_model.schema import GridError
+
+    deadline = time.monotonic() + 60.0
+    while not p.stop.is_set() and time.monotonic() < deadline:
+        try:
+            for reply in p.session.get(p.keys.design, timeout=1.0):
+                if reply.ok is not None:
+                    return loads_design(reply.ok.payload.to_bytes(), f"reply on {p.keys.design}")
+        except GridError as e:
+            log(p.name, f"bad design: {e}")
+            p.counters["malformed.design"] += 1
+        time.sleep(0.1)
+    if p.stop.is_set():
+        return None
+    raise RuntimeError(f"no design from the manager (queryable {p.keys.design!r}) within 60 s")
+
+
+def initial_state(scenario, design):
+    """(x0, StateIndex): the closed-loop equilibrium of the scenario's true initial loads
+    (its t = 0 events) under `design` (a codesign.artifact.Design), the secondary states
+    delta held at 0 (dcmg_model.model.secondary_frozen) - the state the offline simulation
+    starts from (dcmg_model.simulate.simulate), so that both begin alike."""
+    from dcmg_model import model as M
+
+    grid = scenario.grid
+    st = M.PlantState.initial(scenario)
+    law = design.law(grid)
+    if hasattr(law, "set_active"):
+        law.set_active(st.active)
+    frozen = M.secondary_frozen(grid, law) if hasattr(M, "secondary_frozen") else None
+    x = M.steady_state(grid, st, law, frozen=frozen)
+    S = int(getattr(law, "S", 0))
+    idx = M.StateIndex(grid.N, grid.L, S) if S else M.StateIndex(grid.N, grid.L)
+    if x.size != idx.n:
+        raise RuntimeError(f"initial state has {x.size} entries, expected {idx.n}")
+    return x, idx
 
 
 def run(opts: PlantOptions) -> int:

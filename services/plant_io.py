@@ -1,11 +1,12 @@
 """What the plant sends every tick and what it measures of the answers.
 
-:class:`TickPublisher` puts the Measurement of every DG, the Telemetry row of the tick
-(on the `telemetry` key every `telemetry_every` ticks, at events and at the end) and, in
-TelemetryBatch samples, every row to the recorder; :class:`TickTimes` holds the
-publication stamp of every tick and the measurement-to-command latency of every DG.
-Neither locks: the plant calls them with its lock held (the batches are put by the
-service's I/O worker)."""
+:class:`TickPublisher` puts, per tick, the Measurement of every DG and the Telemetry of
+the tick (on the `telemetry` key every `telemetry_every` ticks, when a breaker changes and
+at the end) - both the *readings* of the plant's instruments (dcmg_model/sensors.py) - and,
+in TruthBatch samples on `truth`, the ground truth of every tick to the recorder;
+:class:`TickTimes` holds the publication stamp of every tick and the measurement-to-command
+latency of every DG.  Neither locks: the plant calls them with its lock held (the batches
+and the sensors' noise prefetch run on the service's I/O worker)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from msgspec import Raw
 
 from . import protocol as P
 
-# a TelemetryBatch is sent before its rows reach this size: the low-latency transport does
+# a TruthBatch is sent before its rows reach this size: the low-latency transport does
 # not fragment, and a sample larger than a zenoh batch (64 KiB) is dropped (measured: one
 # batch of 50 rows of a 16-DG grid lost, caught by the recorder's completeness check)
 TRACE_BATCH_BYTES = 32 * 1024
@@ -29,45 +30,74 @@ def _block():
 
 
 class TickPublisher:
-    """The per-tick samples of the plant (docs/protocol.md): Measurement, Telemetry and
-    TelemetryBatch, from plain floats (one tolist() per tick) and plain-list copies of the
-    plant state that only events change (:meth:`set_state`)."""
+    """The per-tick samples of the plant (docs/protocol.md): Measurement, Telemetry (the
+    instruments' readings) and TruthBatch (the ground truth), from plain floats (one
+    tolist() per tick) and plain-list copies of the plant state that only events change
+    (:meth:`set_state`).  `sensors`: a dcmg_model.sensors.SensorModel (None: ideal
+    instruments); `meter`: per line, whether its current is measured (else NaN)."""
 
-    def __init__(self, N: int, h: float, telemetry_every: int, trace_batch: int, defer):
+    def __init__(self, N: int, h: float, telemetry_every: int, trace_batch: int, defer,
+                 sensors=None, meter=None):
+        from dcmg_model.sensors import BLOCK, SensorModel
+
         self.N, self.h = N, h
         self.telemetry_every = telemetry_every
         self.trace_batch = trace_batch
         self.defer = defer  # runs a function on the I/O worker
-        self._rows: list = []  # Telemetry of the ticks not yet sent in a TelemetryBatch
+        self.sensors = SensorModel.off() if sensors is None else sensors
+        self.meter = None if meter is None or all(meter) else [bool(m) for m in meter]
+        self.block = BLOCK
+        self._rows: list = []  # TruthRows of the ticks not yet sent in a TruthBatch
         self._rows_bytes = 0
         self._batch_seq = 0
+        self._read = (-1, None)  # (tick, readings V, I_t, I_load, I_l) of the latest tick
+        self._contacts = None  # the breakers of the latest Telemetry (a change: a Telemetry at once)
 
     def declare(self, session, keys) -> None:
         N = self.N
         self.pub_meas = [session.declare_publisher(keys.meas(i), express=True, congestion_control=_block())
                          for i in range(N)]
         self.pub_tel = session.declare_publisher(keys.telemetry, express=True, congestion_control=_block())
-        self.pub_batch = session.declare_publisher(keys.trace, congestion_control=_block())
+        self.pub_batch = session.declare_publisher(keys.truth, congestion_control=_block())
         # warm-up: the first sample on a key costs zenoh its route (measured: a ~10 ms stall of
         # the loop at the first batch); an empty batch with seq -1 (no rows; the recorder's
         # completeness checks count seq >= 0 only) takes that cost before the run
-        self.pub_batch.put(P.encode(P.TelemetryBatchRaw(P.SCHEMA_VERSION, -1, [])))
+        self.pub_batch.put(P.encode(P.TruthBatchRaw(P.SCHEMA_VERSION, -1, [])))
 
     def set_state(self, st) -> None:
-        """Plain-list copies of the plant state `st` (loads, lines, breakers) after an event."""
+        """Plain-list copies of the plant state `st` (loads, lines, breakers) after an event;
+        the first noise block of the sensors is drawn here (before the run)."""
         self.state = st
         self._Y, self._I, self._P = st.loads.Y.tolist(), st.loads.I.tolist(), st.loads.P.tolist()
         self._closed, self._tripped = st.closed.tolist(), st.tripped.tolist()
         self._leaving = st.leaving.tolist() if st.leaving.any() else []  # (Telemetry.leaving)
         self.tmask = sum(1 << j for j, t in enumerate(self._tripped) if t)
+        self.L = len(self._closed)
+        if self._contacts is None:
+            self.sensors.prefetch(0, self._channels(), ahead=0)
+
+    def _channels(self) -> dict[str, int]:
+        return {"V": self.N, "I_t": self.N, "I_load": self.N, "I_l": self.L}
+
+    def readings(self, k: int, V, I_t, I_load, I_l):
+        """The instruments' readings of tick k (the same for its re-sends and closing row)."""
+        if self._read[0] == k:
+            return self._read[1]
+        r = self.sensors.measure_all(k, V, I_t, I_load, I_l)
+        if self.meter is not None:
+            r = (r[0], r[1], r[2], [x if m else float("nan") for x, m in zip(r[3], self.meter)])
+        self._read = (k, r)
+        if k % self.block == self.block // 2 and self.sensors.enabled:  # the next noise block, off the tick
+            self.defer(self.sensors.prefetch, k, self._channels())
+        return r
 
     def publish(self, k, xp, descr, stamp, applied, resend=False, only=None, final=False) -> None:
         """Measurements of tick k (of DGs `only`, default all; none when final) with the
-        plant state xp, and, unless a re-send, its Telemetry row with the commands
-        `applied` = (tick, u, xi) of the last step."""
+        plant state xp, and, unless a re-send, its Telemetry and TruthRow with the commands
+        `applied` = (tick, u, xi, delta) of the last step."""
         N = self.N
         xl = xp.tolist()
-        V, I_t = xl[:N], xl[N:2 * N]
+        V, I_t, I_l = xl[:N], xl[N:2 * N], xl[2 * N:]
         Y, I, Pw = self._Y, self._I, self._P
         try:
             I_load = [Y[i] * V[i] + I[i] + Pw[i] / V[i] for i in range(N)]  # Loads.current
@@ -75,17 +105,22 @@ class TickPublisher:
             I_load = self.state.loads.current(xp[:N]).tolist()
         t_k = k * self.h
         enc, V_ = P.encode, P.SCHEMA_VERSION
+        mV, mI, mL, mIl = self.readings(k, V, I_t, I_load, I_l)
         if not final:
             tmask, Meas, pubs = self.tmask, P.Measurement, self.pub_meas
             for i in (range(N) if only is None else only):
-                pubs[i].put(enc(Meas(V_, k, t_k, i, V[i], I_t[i], I_load[i], tmask, stamp, resend)))
+                pubs[i].put(enc(Meas(V_, k, t_k, i, mV[i], mI[i], mL[i], tmask, stamp, resend)))
         if resend:
             return
-        ct, uu, xi = applied if applied is not None else (-1, [], [])
-        row = enc(P.Telemetry(V_, k, t_k, V, I_t, I_load, xl[2 * N:], self._closed, self._tripped,
-                              Y, I, Pw, stamp, descr, ct, uu, xi, final, self._leaving))
-        if k % self.telemetry_every == 0 or descr or final:
-            self.pub_tel.put(row)
+        ct, uu, xi, dl = applied if applied is not None else (-1, [], [], [])
+        contacts = (self._closed, self._tripped, self._leaving)
+        if k % self.telemetry_every == 0 or contacts != self._contacts or final:
+            # at a fixed rate and when a status contact changes: never at a load event
+            self._contacts = contacts
+            self.pub_tel.put(enc(P.Telemetry(V_, k, t_k, mV, mI, mL, mIl, self._closed, self._tripped,
+                                             stamp, ct, uu, xi, final, self._leaving)))
+        row = enc(P.TruthRow(V_, k, t_k, V, I_t, I_load, I_l, self._closed, self._tripped,
+                             Y, I, Pw, stamp, descr, ct, uu, xi, final, self._leaving, dl))
         rows = self._rows
         rows.append(Raw(row))  # held as bytes: no objects for the garbage collector to walk
         self._rows_bytes += len(row)
@@ -93,15 +128,15 @@ class TickPublisher:
             self.flush()
 
     def flush(self) -> None:
-        """Send the Telemetry rows held as one TelemetryBatch, from the I/O worker: a large
-        sample must not hold up the next tick."""
+        """Send the TruthRows held as one TruthBatch, from the I/O worker: a large sample
+        must not hold up the next tick."""
         if self._rows:
-            self.defer(self._put_batch, P.TelemetryBatchRaw(P.SCHEMA_VERSION, self._batch_seq, self._rows))
+            self.defer(self._put_batch, P.TruthBatchRaw(P.SCHEMA_VERSION, self._batch_seq, self._rows))
             self._batch_seq += 1
             self._rows = []
             self._rows_bytes = 0
 
-    def _put_batch(self, msg: P.TelemetryBatchRaw) -> None:
+    def _put_batch(self, msg: P.TruthBatchRaw) -> None:
         self.pub_batch.put(P.encode(msg))
 
 

@@ -77,7 +77,9 @@ class Lockstep:
                         p.counters["command_timeouts"] += len(missing)
                         p.timeouts += len(missing)
                         log(p.name, f"tick {k}: no command from {missing} within "
-                                    f"{p.timeout} s; holding the last one")
+                                    f"{p.timeout} s; holding their mean command (HOLD_TAU)")
+                        for j in missing:
+                            p.hold(j)
                         self.complete()
                     elif now - self.t_last_send > p.resend:
                         p.counters["resends"] += len(missing)
@@ -108,7 +110,7 @@ class Lockstep:
         p = self.p
         k = p.tick
         u = p.u[:]
-        p.applied = (k, u, p.xi[:])
+        p.applied = p.snapshot(k, u)
         if k >= p.n_steps:
             p._publish(k, [], final=True)  # the commands of the last tick
             self.state = "done"
@@ -154,13 +156,13 @@ class Realtime:
                 missing = [j for j in p.live if p.cmd_tick[j] < k - 1]
                 p.misses += len(missing)
                 u = p.u[:]
-                p.applied = (k - 1, u, p.xi[:])
+                p.applied = p.snapshot(k - 1, u)
                 p.xp = p.zoh.step(p.xp, u)
                 descr = p._apply_events(k)
                 p._publish(k, descr)
         time.sleep(p.h)
         with p.lock:
-            p.applied = (p.tick, p.u[:], p.xi[:])
+            p.applied = p.snapshot(p.tick, p.u[:])
             p._publish(p.tick, [], final=True)
         p.finished.set()
 

@@ -16,20 +16,27 @@ cmd/<i>                      Command             controller i -> plant (every ti
 share/<i>                    Share               controller i -> the controllers that listen
 config/<i>                   Config              manager -> controller i (also a queryable)
 ack/<i>                      ConfigAck           controller i -> manager, plant
-telemetry                    Telemetry           plant -> manager, monitor (every few ticks, events)
-trace                        TelemetryBatch      plant -> recorder (the Telemetry of every tick, batched)
+telemetry                    Telemetry           plant -> manager, monitor (every few ticks: the readings)
+truth                        TruthBatch          plant -> recorder (the ground truth of every tick, batched)
 log/<i>                      ControllerLog       controller i -> recorder (its shares, commands, batched)
 events                       EventMsg            anyone (manager, launcher, drills) -> plant
 status/<role>[/<i>]          Status              every process -> manager, recorder, monitor
 ctl                          Control             launcher -> all (start / stop)
-design                       (queryable)         manager: replies with design.json bytes
-init                         (queryable)         manager: InitialState for the plant
+design                       (queryable)         manager: replies with design.json bytes (the plant's x0)
 alive/<role>[/<i>]           (liveliness token)  every process
 faults/set, faults/state     FaultSet            fault injection (services/faults.py, drills)
 ===========================  ==================  ============================================
 
 Units: V [V], I_t, I_load, I_l [A], shares s = I_t/P_n [A/kW], t [s], stamps [ns]
 (``time.monotonic_ns`` of the host: all processes run on one host).
+
+The observation boundary (docs/protocol.md): Measurement and Telemetry carry what the
+instruments read (dcmg_model/sensors.py: noise, quantisation; NaN for an unmetered
+line), the status contacts (breakers) and the commands the controllers sent - never a
+load-model parameter or an event description.  The ground truth (noiseless states, ZIP
+loads, events) is TruthRow on `truth`, for the recorder and the drill judge only; the
+router's ACL (services/security.py) denies it to the manager, the controllers and the
+monitor.
 """
 
 from __future__ import annotations
@@ -44,7 +51,14 @@ import msgspec
 from dcmg_model.local_law import LawError, Lead, LocalLaw, Peer  # noqa: F401 (Config's law)
 from dcmg_model.schema import Event
 
-SCHEMA_VERSION = 3  # 3: Config carries the LocalLaw (2026-12-17); 2: Config.lead_*, Telemetry.leaving, dg_leave
+# a silent controller's converter (the plant) holds the trailing mean of its commands over this
+# time constant, not the last sample (services/plant.py); the manager models a held DG on the
+# same mean of the commands it sees in the telemetry (services/manager/core.py)
+HOLD_TAU = 0.05  # [s]
+
+SCHEMA_VERSION = 4  # 4: the observation boundary (Telemetry without Y/I/P/events, TruthRow on `truth`);
+# also 4: LocalLaw.sec (the secondary links, Config.law), Config.delta0, Command.delta (issue 11 item 3);
+# 3: Config carries the LocalLaw (2026-12-17); 2: Config.lead_*, Telemetry.leaving, dg_leave
 ROOT = "dcmg"
 
 
@@ -56,14 +70,15 @@ _S = dict(array_like=True, tag_field="kind", forbid_unknown_fields=True)
 
 
 class Measurement(msgspec.Struct, tag="meas", **_S):
-    """Plant -> controller i at tick k: the PCC voltage, converter and load currents."""
+    """Plant -> controller i at tick k: the readings of the PCC voltage, converter and load
+    currents (dcmg_model/sensors.py; the same readings as that tick's Telemetry)."""
 
     v: int
     tick: int
     t: float  # [s] plant time k h
     dg: int
-    V: float  # [V]
-    I_t: float  # [A]
+    V: float  # [V] reading
+    I_t: float  # [A] reading
     I_load: float  # [A] load meter reading at this DG
     tripped_mask: int  # bit j set: DG j is tripped (the consensus drops it)
     stamp: int  # [ns] plant monotonic clock when published
@@ -81,6 +96,7 @@ class Command(msgspec.Struct, tag="cmd", **_S):
     epoch: int  # config epoch in force
     meas_stamp: int  # [ns] stamp of the measurement this answers (latency)
     stale: list[int] = []  # peers whose term was dropped this tick (stale share)
+    delta: float = 0.0  # [V] the secondary state delta_i used for this tick (its reference V_r + delta)
 
 
 class Share(msgspec.Struct, tag="share", **_S):
@@ -116,6 +132,7 @@ class Config(msgspec.Struct, tag="config", **_S):
     # manager and an HMAC-SHA256 tag over the message with sig = b"" (empty when no key is set)
     manager: str = "manager"
     sig: bytes = b""
+    delta0: float | None = None  # [V] initial secondary state delta_i (a (re)started controller; None: 0)
 
     def check(self, N: int) -> "Config":
         """ProtocolError naming the field when the config is not a valid law of DG `dg`."""
@@ -125,6 +142,8 @@ class Config(msgspec.Struct, tag="config", **_S):
             raise ProtocolError(f"config stale_ticks = {self.stale_ticks} must be >= 0")
         if self.v0 is not None and not math.isfinite(self.v0):
             raise ProtocolError(f"config v0 = {self.v0!r} is not finite")
+        if self.delta0 is not None and not math.isfinite(self.delta0):
+            raise ProtocolError(f"config delta0 = {self.delta0!r} is not finite")
         if self.law.lead is not None and self.law.lead.tick != self.activation_tick:
             raise ProtocolError(f"config lead.tick = {self.law.lead.tick} is not its activation_tick "
                                 f"= {self.activation_tick}")
@@ -147,22 +166,24 @@ class ConfigAck(msgspec.Struct, tag="ack", **_S):
 
 
 class Telemetry(msgspec.Struct, tag="telemetry", **_S):
-    """Plant -> manager/recorder/monitor every tick."""
+    """Plant -> manager, monitor, drills: what the instruments give at tick k.
+
+    V, I_t, I_load per DG and I_l per line are sensor readings (dcmg_model/sensors.py:
+    noise, quantisation, saturation; the same readings the Measurements of tick k carry);
+    I_l is NaN for a line without a meter (schema Line.meter).  closed, tripped, leaving
+    are status contacts (breakers); u, xi the commands the controllers sent and the plant
+    applied.  No load-model parameter, no event description (TruthRow has those)."""
 
     v: int
     tick: int
-    t: float
-    V: list[float]
-    I_t: list[float]
-    I_load: list[float]  # load meter per DG [A]
-    I_l: list[float]  # line currents [A]
-    closed: list[bool]
-    tripped: list[bool]
-    Y: list[float]  # present ZIP load parts per DG: [S], [A], [W]
-    I: list[float]
-    P: list[float]
-    stamp: int
-    events: list[str] = []  # descriptions of events applied at this tick
+    t: float  # [s] plant time k h
+    V: list[float]  # [V] readings per DG
+    I_t: list[float]  # [A] readings per DG
+    I_load: list[float]  # [A] load meter readings per DG
+    I_l: list[float]  # [A] line current readings (NaN: no meter on that line)
+    closed: list[bool]  # line breakers
+    tripped: list[bool]  # DG breakers open
+    stamp: int  # [ns] publication of tick k
     cmd_tick: int = -1  # the tick of the commands below (-1: none)
     u: list[float] = []  # [V] commands applied over [t_cmd_tick, t_cmd_tick + h), per DG
     xi: list[float] = []  # [V s] the controllers' integrator states v_i of cmd_tick
@@ -170,19 +191,47 @@ class Telemetry(msgspec.Struct, tag="telemetry", **_S):
     leaving: list[bool] = []  # DGs announced as leaving, breaker still closed (DGLeaveEvent)
 
 
-class TelemetryBatch(msgspec.Struct, tag="telemetry_batch", **_S):
-    """Plant -> recorder: the Telemetry rows of consecutive ticks (every tick of the run, in
+class TruthRow(msgspec.Struct, tag="truth", **_S):
+    """Plant -> recorder (in TruthBatch on `truth`): the ground truth of tick k, for the
+    recorder, the trace and the drill judge only (never the control side): the noiseless
+    states, the ZIP load parameters in force, the breakers, the commands applied and the
+    events applied at this tick."""
+
+    v: int
+    tick: int
+    t: float  # [s]
+    V: list[float]  # [V] noiseless PCC voltages
+    I_t: list[float]  # [A] noiseless converter currents
+    I_load: list[float]  # [A] load currents Y V + I + P / V
+    I_l: list[float]  # [A] every line's current
+    closed: list[bool]
+    tripped: list[bool]
+    Y: list[float]  # present ZIP load parts per DG: [S], [A], [W]
+    I: list[float]
+    P: list[float]
+    stamp: int  # [ns]
+    events: list[str] = []  # descriptions of events applied at this tick
+    cmd_tick: int = -1  # the tick of the commands below (-1: none)
+    u: list[float] = []  # [V] commands applied over [t_cmd_tick, t_cmd_tick + h), per DG
+    xi: list[float] = []  # [V s] the controllers' integrator states v_i of cmd_tick
+    final: bool = False  # the closing row: only the commands of the last tick
+    leaving: list[bool] = []  # DGs announced as leaving, breaker still closed
+    delta: list[float] = []  # [V] the controllers' secondary states of cmd_tick (when they send one)
+
+
+class TruthBatch(msgspec.Struct, tag="truth_batch", **_S):
+    """Plant -> recorder: the TruthRows of consecutive ticks (every tick of the run, in
     order, `seq` = 0, 1, 2, ... so that a lost batch shows as a gap); the last batch ends
     with the closing row (final = true)."""
 
     v: int
     seq: int
-    rows: list[Telemetry]
+    rows: list[TruthRow]
 
 
-class TelemetryBatchRaw(msgspec.Struct, tag="telemetry_batch", **_S):
-    """The plant's encoder of a TelemetryBatch (the same wire form): rows already encoded
-    (each the payload of its Telemetry sample), so that held rows are bytes, not objects."""
+class TruthBatchRaw(msgspec.Struct, tag="truth_batch", **_S):
+    """The plant's encoder of a TruthBatch (the same wire form): rows already encoded, so
+    that held rows are bytes, not objects."""
 
     v: int
     seq: int
@@ -233,18 +282,8 @@ class Control(msgspec.Struct, tag="ctl", **_S):
     tick: int = 0
 
 
-class InitialState(msgspec.Struct, tag="init", **_S):
-    """Manager -> plant: the closed-loop initial state x0 = [V, I_t, v, I_l] and the epoch."""
-
-    v: int
-    x0: list[float]
-    epoch: int
-    period: float
-    design_id: str = ""
-
-
-Message = Union[Measurement, Command, Share, Config, ConfigAck, Telemetry, TelemetryBatch,
-                ControllerLog, EventMsg, Status, Control, InitialState]
+Message = Union[Measurement, Command, Share, Config, ConfigAck, Telemetry, TruthBatch,
+                ControllerLog, EventMsg, Status, Control]
 
 _ENC = msgspec.msgpack.Encoder()
 _DECODERS: dict[type, msgspec.msgpack.Decoder] = {}
@@ -309,8 +348,9 @@ class Keys:
         return f"{self.base}/telemetry"
 
     @property
-    def trace(self) -> str:
-        return f"{self.base}/trace"
+    def truth(self) -> str:
+        """The ground truth (TruthBatch): recorder and drill judge only (the ACL)."""
+        return f"{self.base}/truth"
 
     def log(self, i) -> str:
         return f"{self.base}/log/{i}"
@@ -329,10 +369,6 @@ class Keys:
     @property
     def design(self) -> str:
         return f"{self.base}/design"
-
-    @property
-    def init(self) -> str:
-        return f"{self.base}/init"
 
     def alive(self, role: str, i=None) -> str:
         return f"{self.base}/alive/{role}" + ("" if i is None else f"/{i}")

@@ -10,14 +10,19 @@ sample delivery.  Output (in --out):
 * ``recorder.json``: counts per category, malformed samples, ticks seen, and the
   completeness checks of the batched streams (docs/protocol.md).
 
-The per-tick streams reach the recorder batched: the plant's TelemetryBatch (`trace`,
-the Telemetry of every tick) and each controller's ControllerLog (`log/<i>`, the shares
-and commands it published), so that it handles a few samples per 50 ticks instead of
-several per tick.  ``--streams essential`` records those and the event-driven streams
-(configs, acks, events, status, control, faults); ``all`` records every key as well.
+The per-tick streams reach the recorder batched: the plant's TruthBatch (`truth`, the
+ground truth of every tick: noiseless states, ZIP loads, breakers, commands applied,
+events) and each controller's ControllerLog (`log/<i>`, the shares and commands it
+published), so that it handles a few samples per 50 ticks instead of several per tick.
+``--streams essential`` records those and the event-driven streams (configs, acks,
+events, status, control, faults); ``all`` records every key as well (the `telemetry`
+readings and the `meas/<i>` measurements included).  The recorder is one of the two
+readers of the truth (the drill judge, offline, is the other; the ACL of
+services/security.py gives it to no one on the control side).
 
 :func:`load_streams` decodes a streams file into per-kind row lists (batches expanded:
-``telemetry``, ``share`` and ``cmd`` hold one message per tick as if sent one by one).
+``truth`` holds one TruthRow per tick, ``share`` and ``cmd`` one message per tick as if
+sent one by one; ``telemetry`` holds the readings samples when they were recorded).
 """
 
 from __future__ import annotations
@@ -34,13 +39,13 @@ from .runtime import Service, log, scenario_from_args, service_cli, zenoh_kw
 
 KINDS = {"meas": P.Measurement, "cmd": P.Command, "share": P.Share, "config": P.Config,
          "ack": P.ConfigAck, "telemetry": P.Telemetry, "events": P.EventMsg, "status": P.Status,
-         "ctl": P.Control, "trace": P.TelemetryBatch, "log": P.ControllerLog}
+         "ctl": P.Control, "truth": P.TruthBatch, "log": P.ControllerLog}
 
 
-# the batched per-tick streams (trace: the plant's Telemetry of every tick, which holds the
-# measurements of every DG; log/<i>: each controller's shares and commands) and the
-# event-driven ones; not the per-tick keys meas, share, cmd, telemetry one sample at a time
-ESSENTIAL = "trace,log,config,ack,events,status,ctl,faults"
+# the batched per-tick streams (truth: the plant's ground truth of every tick; log/<i>: each
+# controller's shares and commands) and the event-driven ones; not the per-tick keys meas,
+# share, cmd, telemetry one sample at a time
+ESSENTIAL = "truth,log,config,ack,events,status,ctl,faults"
 
 
 def category(key: str) -> str:
@@ -96,7 +101,7 @@ def write_streams(rows, out: Path) -> dict:
     counts: dict[str, int] = {}
     malformed: dict[str, int] = {}
     tick_set: set[int] = set()
-    batch_ticks: list[int] = []  # ticks of the TelemetryBatch rows, in arrival order
+    batch_ticks: list[int] = []  # ticks of the TruthBatch rows, in arrival order
     batch_seqs: list[int] = []
     final_rows = 0
     logs: dict[int, dict] = {}  # dg -> seqs, commands, shares of its ControllerLogs
@@ -113,7 +118,7 @@ def write_streams(rows, out: Path) -> dict:
                 dg = getattr(m, "dg", -1)
                 if c == "telemetry" and not m.final:
                     tick_set.add(m.tick)
-                elif c == "trace":
+                elif c == "truth":
                     if m.seq >= 0:  # seq -1: the plant's warm-up sample (no rows)
                         batch_seqs.append(m.seq)
                     tick = m.rows[0].tick if m.rows else -1
@@ -144,12 +149,12 @@ def write_streams(rows, out: Path) -> dict:
     pq.write_table(table, str(out / "streams.parquet"), compression="zstd")
     tick_set.update(batch_ticks)
     summary = {"samples": len(rows), "counts": counts, "malformed": malformed,
-               "telemetry_ticks": len(tick_set),
+               "ticks": len(tick_set),  # distinct plant ticks recorded (truth rows, telemetry samples)
                "max_tick": max(tick_set) if tick_set else -1}
     if batch_seqs:
         # completeness of the batched streams: every batch (no gap in seq), every tick once
         bt = sorted(batch_ticks)
-        summary["trace"] = {
+        summary["truth"] = {
             "batches": len(batch_seqs), "rows": len(batch_ticks), "final_rows": final_rows,
             "missing_batches": _gaps(batch_seqs),
             "duplicate_ticks": len(bt) - len(set(bt)),
@@ -173,10 +178,12 @@ def _gaps(seqs) -> int:
 def load_streams(path) -> dict[str, list]:
     """{category: [decoded messages in arrival order]} of a streams.parquet (malformed skipped).
 
-    Batches are expanded: ``telemetry`` holds the rows of the TelemetryBatch samples
-    (``trace``) when there are any (otherwise the ``telemetry`` samples recorded one by
-    one), ``cmd`` and ``share`` the commands and shares of the ControllerLog samples
-    (``log``) when those keys were not recorded one by one."""
+    Batches are expanded: ``truth`` holds the TruthRows of the TruthBatch samples (one per
+    plant tick and the closing row: the ground truth, what the trace and the drill judge
+    read), ``cmd`` and ``share`` the commands and shares of the ControllerLog samples
+    (``log``) when those keys were not recorded one by one.  ``telemetry`` holds the
+    Telemetry samples (the instruments' readings, every few ticks) only when that key was
+    recorded (``--streams all``)."""
     import pyarrow.parquet as pq
 
     t = pq.read_table(str(path), columns=["category", "payload"])
@@ -189,8 +196,8 @@ def load_streams(path) -> dict[str, list]:
             out.setdefault(c, []).append(P.decode(data, typ))
         except P.ProtocolError:
             pass
-    if out.get("trace"):
-        out["telemetry"] = [r for b in out["trace"] for r in b.rows]
+    if out.get("truth"):
+        out["truth"] = [r for b in out["truth"] for r in b.rows]
     if out.get("log"):
         if not out.get("cmd"):
             out["cmd"] = [c for lg in out["log"] for c in lg.commands]

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import msgspec
 
-from codesign.artifact import Design
+from codesign.artifact import Design, EstimateBand
 
 _S = dict(forbid_unknown_fields=True, omit_defaults=False)
 
@@ -84,14 +84,17 @@ class ManagerReport(msgspec.Struct, **_S):
 
 
 class RefState(msgspec.Struct, **_S):
-    """The plant state the design in force was made for (loads, lines, breakers)."""
+    """The manager's view of the plant the design in force was made for: the estimated
+    loads as their equivalent ZIP load (services/manager/estimate.py; never the plant's
+    true ZIP parameters), the breakers, and the band of the load estimate it covers."""
 
-    Y: list[float]
-    I: list[float]
-    P: list[float]
+    Y: list[float]  # [S] per DG
+    I: list[float]  # [A]
+    P: list[float]  # [W]
     closed: list[bool]
     tripped: list[bool]
     leaving: list[bool]
+    estimate: EstimateBand | None = None  # None: no estimate yet (or an older file)
 
 
 class ManagerState(msgspec.Struct, **_S):

@@ -7,8 +7,13 @@ Two independent layers (docs/deploy.md, "Security"):
    who it is by the common name (CN) of its client certificate (``docker/make-certs.sh``)
    and applies a default-deny ACL built from the key layout of :class:`services.protocol.Keys`:
    only ``manager`` may put ``config/*``, ``controller-<i>`` may put only ``cmd/<i>``,
-   ``share/<i>``, ``ack/<i>`` and its own status, ``plant`` only ``meas/*``, ``telemetry``
-   and its status, ...  A denied put is dropped at the router: no subscriber sees it.
+   ``share/<i>``, ``ack/<i>`` and its own status, ``plant`` only ``meas/*``, ``telemetry``,
+   ``truth`` and its status, ...  A denied put is dropped at the router: no subscriber sees
+   it.  The observation boundary (docs/protocol.md): the ground truth ``truth`` and the
+   load events on ``events`` (:func:`truth_keys`) reach only the recorder - the control
+   side (:data:`CONTROL_SIDE`: the manager, the monitor, every controller) may not
+   subscribe to them, and an explicit egress deny rule keeps the router from forwarding
+   them to those identities whatever they subscribe to.
 
 2. **Config authenticity in the controller** (:class:`ConfigGuard`).  Each config carries
    its ``epoch`` and the manager's identity (``manager``) and, when a key is configured, an
@@ -249,6 +254,20 @@ class ConfigGuard:
 ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
 SERVICE_ROLES = ("manager", "plant", "recorder", "monitor", "launcher")
+CONTROL_SIDE = ("manager", "monitor")  # + controller-<i>: what only instruments may inform
+
+
+def truth_keys(grid: str) -> list[str]:
+    """The keys that carry ground truth (docs/protocol.md, "The observation boundary"):
+    `truth` (noiseless states, ZIP loads, events) and `events` (load, line and DG events sent
+    to the plant: a load event announces what no instrument measures)."""
+    K = _keys(grid)
+    return [K.truth, K.events]
+
+
+def control_side(n_dg: int) -> list[str]:
+    """The identities that may read only what an instrument gives."""
+    return [*CONTROL_SIDE, *(controller_identity(i) for i in range(n_dg))]
 
 
 def _keys(grid: str):
@@ -283,23 +302,27 @@ def grants(grid: str, n_dg: int) -> dict[str, dict[str, list[str]]]:
     g: dict[str, dict[str, list[str]]] = {}
     g["manager"] = role({
         "put": [K.config(star), K.events, K.status("manager")],
-        "declare_queryable": [K.config(star), K.design, K.init],
-        "reply": [K.config(star), K.design, K.init],
+        "declare_queryable": [K.config(star), K.design],
+        "reply": [K.config(star), K.design],
         "declare_subscriber": [K.telemetry, K.ack(star), K.status("**")],
         "liveliness_token": [K.alive("manager")],
     })
     g["plant"] = role({
-        "put": [K.meas(star), K.telemetry, K.trace, K.status("plant")],
+        "put": [K.meas(star), K.telemetry, K.truth, K.status("plant")],
         "declare_subscriber": [K.cmd(star), K.events, K.config(star), K.ack(star)],
-        "query": [K.init],
         "liveliness_token": [K.alive("plant")],
     })
-    for name in ("recorder", "monitor"):
-        g[name] = role({
-            "put": [K.status(name)],
-            "declare_subscriber": [K.all],
-            "liveliness_token": [K.alive(name)],
-        })
+    g["recorder"] = role({  # every stream, the ground truth included
+        "put": [K.status("recorder")],
+        "declare_subscriber": [K.all],
+        "liveliness_token": [K.alive("recorder")],
+    })
+    g["monitor"] = role({  # the control side's view: readings, commands, configs, status
+        "put": [K.status("monitor")],
+        "declare_subscriber": [K.telemetry, K.status("**"), K.meas(star), K.cmd(star),
+                               K.share(star), K.config(star), K.ack(star)],
+        "liveliness_token": [K.alive("monitor")],
+    })
     g["launcher"] = role({
         "put": [K.ctl, K.events, K.faults(), K.status("launcher")],
         "declare_subscriber": [K.status("**"), K.ack(star), K.telemetry],
@@ -346,6 +369,17 @@ def acl_config(grid: str, n_dg: int, *, routers: Iterable[str] = ("router",),
                   "messages": list(ALL_MESSAGES), "key_exprs": [K.all]})
     subjects.append({"id": "any"})  # a subject without attributes matches every session
     policies.append({"id": "egress", "rules": ["egress"], "subjects": ["any"]})
+    # the observation boundary: no subscription of the control side to the truth (ingress),
+    # and the router never forwards it to them (egress), whatever they subscribe to; a deny
+    # rule takes precedence over the allow rules (tests/services/test_observation.py)
+    truth = truth_keys(grid)
+    rules.append({"id": "truth-deny-ingress", "permission": "deny", "flows": ["ingress"],
+                  "messages": ["declare_subscriber", "query"], "key_exprs": truth})
+    rules.append({"id": "truth-deny-egress", "permission": "deny", "flows": ["egress"],
+                  "messages": ["put", "delete", "reply"], "key_exprs": truth})
+    subjects.append({"id": "control-side", attribute: control_side(n_dg)})
+    policies.append({"id": "truth-deny", "rules": ["truth-deny-ingress", "truth-deny-egress"],
+                     "subjects": ["control-side"]})
     if routers:
         rules.append({"id": "mesh", "permission": "allow", "flows": ["ingress"],
                       "messages": list(ALL_MESSAGES), "key_exprs": [K.all]})

@@ -2,6 +2,7 @@
 
 The parts, each small enough to read in one sitting:
 
+* :mod:`.estimate` - the load estimate from the measured telemetry (pure, no Zenoh);
 * :mod:`.detect` - the lost-link detector and the change detector (pure, no Zenoh);
 * :mod:`.redesign` - the immediate reaction, the certified re-design (Redesigner and
   its contingency table), the linearised check of what the plant runs, the solver process;

@@ -8,6 +8,15 @@ the manager's worker thread) and publishes through two callables the service set
 Events: a protocol.Telemetry; ``(ConfigAck, t)``; ``(Status, t)`` of a controller;
 ``(Telemetry, t)``, ``("alive", dg, put, t)`` (liveliness); contingency.CertDone / CertFailed.  ``t`` is the
 monotonic arrival time [s] stamped by the Zenoh callback.
+
+What the manager knows (issue 11): the grid (scenario.grid: its physical parameters and
+nominal loads), the design (with the load states it declares, Design.load_states) and the
+measured telemetry (V, I_t, I_load per DG, metered line currents, breakers, the commands
+applied).  Never the scenario's events, the ZIP parameters in force or a noiseless
+state: its view of the plant (``change.state``) is the load estimate of
+services/manager/estimate.py with the breakers of the latest telemetry, and its first
+configs carry no integrator state (v0 None: each controller starts bumplessly from its
+own measurements).
 """
 
 from __future__ import annotations
@@ -37,6 +46,7 @@ class Trigger(msgspec.Struct):
     reason: str
     t: float  # monotonic [s]
     tick: int | None
+    measured: bool = False  # from the change detector (it has re-based the load estimate)
 
 
 class ManagerCore:
@@ -46,7 +56,6 @@ class ManagerCore:
 
     def __init__(self, scenario, design: Design, opts: ManagerOptions, counters, name: str = "manager",
                  redesign_fn=None):
-        from dcmg_model.model import PlantState, steady_state
         from dcmg_model.network import arrays as grid_arrays
 
         self.counters, self.name = counters, name
@@ -54,7 +63,7 @@ class ManagerCore:
         self.say = lambda text: None  # publishes a status text
         if not (opts.lead_tau >= 0 and math.isfinite(opts.lead_tau)):
             raise ValueError(f"lead_tau = {opts.lead_tau!r} s: expected a finite number >= 0 (0: no lead)")
-        self.opts, self.scenario, self.grid, self.N = opts, scenario, scenario.grid, scenario.grid.N
+        self.opts, self.grid, self.N = opts, scenario.grid, scenario.grid.N  # the grid only, never the events
         self.P_n = grid_arrays(self.grid).P_n
         self.auto = opts.redesign
         self.out = opts.out
@@ -69,21 +78,24 @@ class ManagerCore:
         self.live: set[int] = set()
         self.seen_ctl: set[int] = set()
         self.u_last = self.VI_last = self.Il_last = None  # the latest telemetry's u, (V, I_t), I_l
+        # the trailing mean of the telemetry's u over HOLD_TAU (what the plant holds for a silent
+        # controller: a held DG is modelled on it, not on the last, noisy, command)
+        self.u_mean: list[float] | None = None
+        self._u_tick = -1
         self.plant_done = False
         self._busy = threading.Event()  # the worker is re-designing (the table filler pauses)
-        st = PlantState.initial(scenario)
         state_file = Path(opts.out) / STATE_FILE if opts.out else None
         resume = bool(opts.resume and state_file is not None and state_file.exists())
-        if opts.redesign_initial and not resume:
-            design = self.redesign_fn(self.grid, st, design)
+        # the view of the plant until the first telemetry: the design's nominal loads, every
+        # breaker closed; the first configs carry no v0 (bumpless start at the controllers)
+        self.change = ChangeDetector(self.grid, design, opts.threshold, opts.load_settle_ticks)
+        st = self.change.state
+        self._initial_pending = bool(opts.redesign_initial and not resume)  # once the first estimate is made
         self.lost = LostLinkDetector(self.N)
         self.book = EpochBook(self.grid, design, opts.period, opts.stale_ticks)
-        law = design.law(self.grid)
-        law.set_active(st.active)
-        self.x0 = steady_state(self.grid, st, law)
-        self.book.start(self.book.make_configs(design, 1, 0, "initial", v0=self.x0[2 * self.N:3 * self.N]))
+        self.book.start(self.book.make_configs(design, 1, 0, "initial", v0=None))
         self.lost.note_links(self.book.peers(), 0)
-        self.change = ChangeDetector(self.grid, st, opts.threshold, opts.load_settle_ticks)
+        self.rejected: dict[str, int] = {}  # bad telemetry per reason (also counters['rejected.telemetry'])
         if resume:
             self._resume(state_file)
         self.solver = self.table = None
@@ -96,13 +108,19 @@ class ManagerCore:
             except Exception:  # noqa: BLE001 - a failing warm-up is reported when it matters
                 pass
         if self.auto and rd is not None and rd.enabled:
+            ch = self.change  # the declared states' bands, as their estimates would have them (kind "loads")
+            rd.anticipate(ch.threshold * ch.I_nom, ch.est.gamma_lo, ch.est.gamma_hi)
             if resume and rd.load_table(Path(opts.out) / TABLE_FILE):
                 log(self.name, f"contingency table: {len(rd.cache)} certified designs taken from {TABLE_FILE}")
             self.table = Contingencies(rd, None, kinds(opts.background), self.config_key, self.events.put,
                                        lambda: self._busy.is_set() or bool(self.triggers), self.counters,
                                        out=opts.out, name=self.name)
-            if opts.precompute_s > 0:  # every single contingency of the start, before declaring alive
-                r = self.table.fill(budget_s=opts.precompute_s, kinds=kinds(opts.contingencies))
+            if opts.precompute_s > 0:  # every single contingency of the start, before declaring alive:
+                # of the loads within the declared envelope (the union band) when it is anticipated
+                k0 = self.config_key()
+                if rd.anticipated and "loads" in kinds(opts.contingencies):
+                    k0 = (*k0[:3], rd.anticipated[0])
+                r = self.table.fill(budget_s=opts.precompute_s, kinds=kinds(opts.contingencies), key=k0)
                 self.precomputed = r
                 log(self.name, "contingency table at start: {solved} certified re-designs in {s:.1f} s, "
                                "{failed} without one, {left} left for the background".format(**r))
@@ -124,13 +142,19 @@ class ManagerCore:
     def config_key(self):
         with self.lock:
             st, lost, absent = self.change.state.copy(), set(self.lost.lost), self.absent()
-        return self.redesigner.key(st, lost, absent)
+            est = self.change.estimate
+        return self.redesigner.key(st, lost, absent, est)
 
     def _resume(self, path):
         doc = R.load_state(path)
         self.lost.lost = {tuple(l) for l in doc.lost_links}
-        self.book.resume(doc, self.change.ref)
-        self.change.state = self.change.ref.copy()
+        ref = self.change.ref.copy()
+        self.book.resume(doc, ref)
+        self.change.resume(ref, doc.ref.estimate)
+        if doc.ref.estimate is None:
+            # killed before its first load estimate was designed for: the references in force
+            # are still the design's nominal ones, so the first estimate re-designs, as at a start
+            self._initial_pending = bool(self.opts.redesign_initial)
         self.lost.note_links(self.book.peers(), doc.activation_tick)
         self.counters["resumed"] += 1
         log(self.name, f"resumed from {path}: epoch {self.epoch}, lost links {sorted(self.lost.lost)}")
@@ -139,7 +163,8 @@ class ManagerCore:
         if self.out:
             with self.lock:
                 try:
-                    self.book.save(self.out, self.change.ref, self.lost.lost)
+                    est = self.change.estimate
+                    self.book.save(self.out, self.change.ref, self.lost.lost, est.band if est is not None else None)
                 except OSError as e:
                     log(self.name, f"could not save the state: {e}")
 
@@ -172,17 +197,34 @@ class ManagerCore:
         elif isinstance(ev, tuple) and isinstance(ev[0], P.Status):
             self.on_status(*ev)
 
-    def _trigger(self, reason: str, t: float, tick: int | None = None):
+    def _trigger(self, reason: str, t: float, tick: int | None = None, measured: bool = False):
         if self.auto:
-            self.triggers.append(Trigger(reason, t, tick))
+            self.triggers.append(Trigger(reason, t, tick, measured))
+
+    def check_telemetry(self, msg: P.Telemetry) -> str:
+        """'' for a usable sample, else what is wrong with it (the field, its size or value)."""
+        N, L = self.N, self.grid.L
+        for f, n in (("V", N), ("I_t", N), ("I_load", N), ("I_l", L), ("closed", L), ("tripped", N)):
+            if len(getattr(msg, f)) != n:
+                return f"{f} has {len(getattr(msg, f))} entries, expected {n}"
+        if len(msg.leaving) not in (0, N):
+            return f"leaving has {len(msg.leaving)} entries, expected 0 or {N}"
+        if msg.u and len(msg.u) != N:
+            return f"u has {len(msg.u)} entries, expected {N}"
+        for f in ("V", "I_t", "I_load"):  # an unmetered line's I_l is NaN by design
+            bad = [i for i, x in enumerate(getattr(msg, f)) if not math.isfinite(x)]
+            if bad:
+                return f"{f}[{bad[0]}] = {getattr(msg, f)[bad[0]]!r} is not finite"
+        if not isinstance(msg.tick, int) or msg.tick < 0:
+            return f"tick = {msg.tick!r} is not a tick >= 0"
+        return ""
 
     def on_telemetry(self, msg: P.Telemetry, t: float):
-        N, L = self.N, self.grid.L
-        if (len(msg.Y) != N or len(msg.closed) != L or len(msg.tripped) != N
-                or len(msg.leaving) not in (0, N) or len(msg.I_l) != L):
+        bad = self.check_telemetry(msg)
+        if bad:
             self.counters["rejected.telemetry"] += 1
-            log(self.name, f"telemetry sizes Y {len(msg.Y)}, closed {len(msg.closed)}, tripped {len(msg.tripped)}, "
-                           f"leaving {len(msg.leaving)}, I_l {len(msg.I_l)} do not match N = {N}, L = {L}")
+            self.rejected[bad.split(" ")[0]] = self.rejected.get(bad.split(" ")[0], 0) + 1
+            log(self.name, f"telemetry of tick {msg.tick} rejected: {bad}")
             return
         with self.lock:
             self.tick = msg.tick
@@ -190,10 +232,31 @@ class ManagerCore:
                 self._lost(l, msg.tick, t)
             if msg.u:
                 self.u_last, self.VI_last = msg.u, (msg.V, msg.I_t)
+                self._track_u(msg.tick, msg.u)
             self.Il_last = msg.I_l
-            why = self.change.observe(msg.tick, msg.Y, msg.I, msg.P, msg.closed, msg.tripped, msg.leaving)
+            was = self.change.ready
+            why = self.change.observe(msg.tick, msg.V, msg.I_load, msg.closed, msg.tripped, msg.leaving)
+            if self.change.ready and not was:
+                est = self.change.estimate
+                log(self.name, "first load estimate at tick {}: {} A at {:g} V".format(
+                    msg.tick, [round(x, 2) for x in est.level], self.change.V0))
+                if self._initial_pending and not why:
+                    why = "initial load estimate"
+                self._initial_pending = False
+                if self.table is not None:
+                    self.table.wake.set()  # the contingencies of the configuration with its estimate
         if why:
-            self._trigger(why, t, msg.tick)
+            self._trigger(why, t, msg.tick, measured=True)
+
+    def _track_u(self, tick: int, u) -> None:
+        """(lock held) u_mean += a (u - u_mean), a = 1 - exp(-dt / HOLD_TAU) for the dt since
+        the last telemetry with commands (the telemetry comes every few ticks)."""
+        if self.u_mean is None or len(self.u_mean) != len(u) or tick <= self._u_tick:
+            self.u_mean = [float(x) for x in u]
+        else:
+            a = 1.0 - math.exp(-(tick - self._u_tick) * self.book.h / P.HOLD_TAU)
+            self.u_mean = [m + a * (float(x) - m) for m, x in zip(self.u_mean, u)]
+        self._u_tick = tick
 
     def _lost(self, l, tick, t):
         i, j = l
@@ -231,6 +294,7 @@ class ManagerCore:
             self.counters["late_switches"] += 1
         if rc is not None:
             log(self.name, f"epoch {msg.epoch} active at every DG {rc.all_active_s * 1e3:.0f} ms after '{rc.reason}'")
+            self._save_state()  # a restarted manager keeps the record complete
 
 
     def redesign(self) -> None:

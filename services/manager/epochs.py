@@ -131,17 +131,20 @@ class EpochBook:
         return rc, late
 
     # ------------------------------------------------------------ saved state
-    def state(self, ref, lost) -> R.ManagerState:
+    def state(self, ref, lost, band=None) -> R.ManagerState:
+        """The saved state: `ref` the manager's view the design was made for, `band` the
+        EstimateBand of its load estimate (None before the first)."""
         c0 = next(iter(self.configs.values()))
         return R.ManagerState(
             epoch=self.epoch, activation_tick=c0.activation_tick, reason=c0.reason, design=self.design,
             lost_links=sorted(map(list, lost)),
             ref=R.RefState(Y=ref.loads.Y.tolist(), I=ref.loads.I.tolist(), P=ref.loads.P.tolist(),
-                           closed=ref.closed.tolist(), tripped=ref.tripped.tolist(), leaving=ref.leaving.tolist()),
+                           closed=ref.closed.tolist(), tripped=ref.tripped.tolist(), leaving=ref.leaving.tolist(),
+                           estimate=band),
             history=self.history, reconfigs=self.reconfigs, peers={i: sorted(js) for i, js in self.peers().items()})
 
-    def save(self, out, ref, lost) -> None:
-        R.write_atomic(Path(out) / STATE_FILE, self.state(ref, lost))
+    def save(self, out, ref, lost, band=None) -> None:
+        R.write_atomic(Path(out) / STATE_FILE, self.state(ref, lost, band))
 
     def resume(self, doc: R.ManagerState, ref) -> set[int]:
         """Take over a saved state (ref: the PlantState to fill); returns the absent DGs."""

@@ -23,6 +23,13 @@ from .contingency import CertRequest
 from .redesign import actual_check, reaction
 
 
+def _uncertified(d: Design) -> Design:
+    """A reaction is never certified for its configuration (its certified design is not in
+    the table yet): the gains in force at a new operating point (a new load estimate) are
+    marked so too, not only those with links removed."""
+    return d.without_links() if d.certified else d
+
+
 class Reconfigurer:
     """Makes and publishes the re-designs of a ManagerCore (worker thread)."""
 
@@ -38,11 +45,13 @@ class Reconfigurer:
         done, c.cert_done = c.cert_done, []
         orphans, c.orphans = c.orphans, {}
         with c.lock:
-            st = c.change.state.copy()
+            if trig and not any(x.measured for x in trig):
+                c.change.refresh()  # a link or a controller: the latest load estimate
+            st, est = c.change.state.copy(), c.change.estimate
             lost, absent, last = set(c.lost.lost), c.absent(), c.design
             since = {f"{i}<-{j}": c.lost.lost_since.get((i, j)) for i, j in sorted(lost)}
-        if c.redesigner is not None and c.u_last is not None:
-            c.redesigner.u_hold = list(c.u_last)
+        if c.redesigner is not None and c.u_mean is not None:
+            c.redesigner.u_hold = list(c.u_mean)  # what the plant holds for a silent controller
         carried = dict(orphans)  # earlier triggers waiting for their certified design
         for d in done:
             carried.update(d.req.also)
@@ -60,11 +69,11 @@ class Reconfigurer:
                          absent=sorted(absent), tick_trigger=tick_trig, stale_since_tick=since)
         rd = c.redesigner
         if rd is not None and rd.enabled:
-            key = rd.key(st, lost, absent)
+            key = rd.key(st, lost, absent, est)
             if rd.gains(key, solve=False) is None and key not in rd.failed:
                 rec.phase = "reaction"
-                self._publish(rec, {tid: t_trig}, st, absent, lambda: reaction(c.grid, st, last, lost, absent,
-                                                                                rd.u_hold),
+                self._publish(rec, {tid: t_trig}, st, absent, lambda: _uncertified(reaction(c.grid, st, last, lost,
+                                                                                            absent, rd.u_hold)),
                               method="immediate reaction: links removed by the manager, not re-certified "
                                      "(the certified re-design follows)")
                 c.table.ask(CertRequest(key=key, trigger=tid, reason=reason, t_trig=t_trig,
@@ -72,7 +81,7 @@ class Reconfigurer:
                 return
         rec.phase = "certified" if follow else "single"
         ok = self._publish(rec, {**carried, tid: t_trig}, st, absent,
-                           lambda: c.redesign_fn(c.grid, st, last, lost_links=lost, absent=absent))
+                           lambda: c.redesign_fn(c.grid, st, last, lost_links=lost, absent=absent, estimate=est))
         if ok and follow:
             rec.certify_s = done[0].solve_s
             rec.method = "certified re-design (codesign.pipeline.redesign_without) on the background thread " \
@@ -97,7 +106,7 @@ class Reconfigurer:
         info = c.redesigner.last_info if (method is None and c.redesigner is not None) else None
         actual = info.actual if info is not None else actual_check(
             c.grid, st, new, [j for j in absent if not st.tripped[j]],
-            c.redesigner.u_hold if c.redesigner else c.u_last)
+            c.redesigner.u_hold if c.redesigner else c.u_mean)
         rec.certified, rec.covers, rec.actual = new.certified, new.certificate.covers.text(), actual
         rec.method = method or (info.method if info is not None else "redesign_fn")
         if info is not None:
@@ -125,11 +134,15 @@ class Reconfigurer:
     def _lead(self, st, absent, d: Design):
         """The reference lead of a re-design (dcmg_model.equilibrium.reference_lead): from
         the latest telemetry's line currents to the equilibrium of `d` (made for `st`) at
-        rate 1/lead_tau; None when off or nothing measured yet."""
+        rate 1/lead_tau; None when off or nothing measured yet.  A line without a meter (NaN
+        in the telemetry) is taken at the equilibrium of the design in force."""
         c = self.core
         I_now = c.Il_last
         if not c.opts.lead_tau > 0 or I_now is None:
             return None
+        I_now = np.asarray(I_now, float)
+        if not np.all(np.isfinite(I_now)):
+            I_now = np.where(np.isfinite(I_now), I_now, np.asarray(c.design.equilibrium.I_line, float))
         from dcmg_model.equilibrium import OperatingPoint, reference_lead
         from dcmg_model.schema import GridError
 

@@ -4,8 +4,13 @@ configuration) and the linearised check of what the plant actually runs.  No Zen
 
 Configuration key ``(edges lost, DGs gone, lines open, n)``: the undirected edges
 {i, j} the manager lost, the DGs without consensus (controller absent, tripped or
-leaving), the open lines, and n = 0 when the present load state is one of the
-scenario's declared ones, else the number of present load states added so far.
+leaving), the open lines, and n = 0 when the band of the load estimate
+(services/manager/estimate.py) lies inside the tight sector of the design's declared load
+states (Design.load_states: what the certificate of the starting design covers), else
+the number of the band among those added so far that holds the estimate's (each added
+band is certified WIDEN times as wide in current as the estimate it was made for, so that
+a later estimate near it, e.g. a load switched back, is covered without a new solve).  The manager never reads a
+scenario's events or load parameters: only the grid, the design and its measurements.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from dcmg_model.schema import GridError
 from ..records import ActualCheck
 
 Key = tuple  # (edges, gone, open_l, nx)
+WIDEN = 2.0  # a re-design certifies a load-current band this many times the estimate's
 
 
 class RedesignInfo(msgspec.Struct, kw_only=True):
@@ -65,8 +71,8 @@ def present_operating_point(grid, st, absent=(), u_hold=None):
 
 
 def reaction(grid, st, last: Design, lost_links=(), absent=(), u_hold=None) -> Design:
-    """The re-design without codesign: the operating point of the present plant state
-    with the gains of `last`, the lost links and those of gone DGs removed (k_ij = 0),
+    """The re-design without codesign: the operating point of the manager's view `st` (the
+    estimated loads, the breakers) with the gains of `last`, the lost links and those of gone DGs removed (k_ij = 0),
     marked not re-certified (covers 'reaction') when a link was removed.  Raises
     GridError when there is no operating point."""
     gone = gone_of(st, absent)
@@ -76,56 +82,61 @@ def reaction(grid, st, last: Design, lost_links=(), absent=(), u_hold=None) -> D
 
 class _HeldLaw:
     """The law as the plant runs it when some controllers are gone: the plant holds their
-    last command u_j and their integrators are frozen; every other DG runs `law`."""
+    last command u_j; `law` has them out of service (set_active: integrator and secondary
+    state frozen, their consensus and secondary links dropped, as the live controllers drop
+    an absent peer); every other DG runs `law`.  Everything else is the law's."""
 
     def __init__(self, law, held, u_hold):
         self.law, self.held, self.u_hold = law, np.asarray(held, int), np.asarray(u_hold, float)
-        self.V_r = law.V_r
 
-    def u(self, V, I_t, v):
-        u = np.array(self.law.u(V, I_t, v), float)
-        u[self.held] = self.u_hold[self.held]
+    def __getattr__(self, name):  # S, V_r, kappa_eff, dv, ddelta, jac_delta, ...
+        return getattr(self.law, name)
+
+    def u(self, V, I_t, v, delta=None):
+        u = np.array(self.law.u(V, I_t, v) if delta is None else self.law.u(V, I_t, v, delta), float)
+        u[..., self.held] = self.u_hold[self.held]
         return u
-
-    def dv(self, V, I_t, v):
-        d = np.array(self.law.dv(V, I_t, v), float)
-        d[self.held] = 0.0
-        return d
 
     def jac(self):
         du, ddv = (np.array(m, float) for m in self.law.jac())
         du[self.held] = 0.0
-        ddv[self.held] = 0.0
         return du, ddv
 
 
 def actual_check(grid, st, d: Design, held=(), u_hold=None) -> ActualCheck:
     """Linearised check of what the plant actually runs with design `d` (not a
-    certificate): loads, lines and tripped DGs of `st`, the DGs in `held` on their held
-    command u_hold[j].  The largest real part of the eigenvalues [1/s] at that
-    configuration's equilibrium (frozen states left out), or why it was not computed."""
-    from dcmg_model.model import ClosedLoop, held_mask, steady_state
+    certificate): the manager's view `st` (the estimated loads as the equivalent ZIP load,
+    the lines and tripped DGs), the DGs in `held` on their held command u_hold[j].  The
+    largest real part of the eigenvalues [1/s] at that configuration's equilibrium (held
+    and frozen states and the conserved modes of the secondary layer left out:
+    dcmg_model.model.reduced), or why it was not computed."""
+    from dcmg_model.model import ClosedLoop, reduced, steady_state
     from dcmg_model.network import arrays as grid_arrays
 
-    N = grid.N
+    N, L = grid.N, grid.L
     try:
         law = d.law(grid)
-        law.set_active(~st.tripped)
-        a = grid_arrays(grid)
         held = [int(j) for j in held if not st.tripped[j]]
+        act = ~st.tripped
+        act[held] = False
+        law.set_active(act)
+        a = grid_arrays(grid)
         if held:
             if u_hold is None or len(u_hold) != N:
                 return ActualCheck(note="held command unknown")
             law = _HeldLaw(law, held, u_hold)
+        S = int(getattr(law, "S", 0))
         cl = ClosedLoop(a, st, law)
-        extra = np.zeros(3 * N + grid.L, bool)
+        extra = np.zeros(3 * N + L + S, bool)
         extra[[2 * N + j for j in held]] = True  # the integrator of a gone controller
+        if S:
+            extra[[3 * N + L + j for j in held]] = True  # and its secondary state
         try:
             x = steady_state(grid, st, law, frozen=extra)
         except GridError:
             return ActualCheck(held=held, note="no equilibrium found")
-        keep = ~(held_mask(st) | extra)
-        ev = np.linalg.eigvals(cl.jac(0.0, x)[np.ix_(keep, keep)])
+        A_r, _ = reduced(cl.jac(0.0, x), law, st, frozen=extra)
+        ev = np.linalg.eigvals(A_r)
         on = ~st.gone
         on[held] = False  # the sharing is among the DGs under control
         sh = x[N:2 * N][on] / a.P_n[on]
@@ -154,69 +165,127 @@ class Redesigner:
     """Certified re-designs for the configuration the plant is in, kept in a table.
 
     Forbidden links: the lost edges {i, j} and every link of a gone DG; the grid: without
-    the open lines; the load states: the scenario's declared ones plus the present one
-    when it is not among them.  The local gains K0 of the starting design are kept and
-    re-certified per DG; the global stage (links, k_ij) and the certificate are re-run
-    by one long-lived codesign Designer, whose cached problems (DPP parameters) serve
-    every entry.  The starting configuration has the starting design's gains.  The
-    operating point is always that of the present plant state.
+    the open lines; the load states: the starting design's declared ones
+    (Design.load_states; the grid's nominal for an older file) plus the four states of
+    the load estimate's band when the band leaves their sector.  The local gains K0 of
+    the starting design are kept and re-certified per DG; the global stage (links, k_ij)
+    and the certificate are re-run by one long-lived codesign Designer, whose cached
+    problems (DPP parameters) serve every entry.  The starting configuration has the
+    starting design's gains.  The operating point is always that of the estimate's point
+    (estimate.equivalent_loads) with the breakers now.  The "loads" contingencies
+    (`anticipate`) are the bands the declared states would have as estimates, as their
+    union: certified ahead, they serve every estimate within the declared envelope.  Only
+    `scenario.grid` and `scenario.name` are read.
 
     When the starting design is not certified (fixture gains) the re-design is
     :func:`reaction` (links removed, not re-certified): ``enabled`` is False.  Raises
     GridError (DesignError is one) when no certified design exists."""
 
     def __init__(self, scenario, design0: Design):
-        from codesign.errormodel import declared_load_states
         from codesign.pipeline import Designer
 
-        self.scenario = scenario
+        from .estimate import declared_loads
+
+        self.name = scenario.name
         self.grid = scenario.grid
         self.design0 = design0
         self.cache: dict[Key, tuple] = {}  # key -> (gains Design, solve_s, how)
         self.failed: dict[Key, str] = {}  # configurations without a certified design -> why
-        self.extra: list = []  # present load states added to the declared ones (Loads)
+        self.extra: list = []  # estimates whose band leaves the declared sector (LoadEstimate)
         self.u_hold = None  # the plant's last applied commands (the held ones of gone controllers)
         self.last_info: RedesignInfo | None = None
         self.n_solved = 0
         self._klock = threading.Lock()
         self.enabled = design0.certified
-        self.declared = [s.loads for s in declared_load_states(scenario)] if self.enabled else []
+        self.declared = declared_loads(design0, self.grid)
+        self._sector = None  # the declared states' tight sector (computed when first needed)
+        self._inside: dict[int, tuple] = {}  # id(estimate) -> (estimate, inside?) of the latest estimates
+        self.anticipated: list[int] = []  # the key numbers n of the declared states' bands (anticipate)
         self.designer = Designer(design0.formulation, design0.graph) if self.enabled else None
 
-    @staticmethod
-    def _find(states, loads) -> int:
-        for n, s in enumerate(states):
-            if np.allclose(s.Y, loads.Y) and np.allclose(s.I, loads.I) and np.allclose(s.P, loads.P):
-                return n
-        return -1
-
     # ------------------------------------------------------------ configurations
-    def key(self, st, lost_links=(), absent=()) -> Key:
-        """(edges lost, DGs gone, lines open, number of present load states added)."""
+    def key(self, st, lost_links=(), absent=(), estimate=None) -> Key:
+        """(edges lost, DGs gone, lines open, n): n = 0 when the estimate's band is inside the
+        declared sector (or there is no estimate), else the number of the band added that
+        holds it (a new one, WIDEN times as wide in current, when none does)."""
         with self._klock:
             gone = tuple(sorted(gone_of(st, absent)))
             edges = tuple(sorted({(min(int(i), int(j)), max(int(i), int(j))) for i, j in lost_links}))
             open_l = tuple(int(l) for l in np.nonzero(~np.asarray(st.closed, bool))[0])
-            nx = 0  # the present load state is declared: the declared states cover it
-            if self._find(self.declared, st.loads) < 0:
-                if self._find(self.extra, st.loads) < 0:
-                    self.extra.append(st.loads.copy())
-                nx = len(self.extra)
+            nx = 0
+            if estimate is not None and self.enabled and not self.inside(estimate):
+                n = next((n for n, e in enumerate(self.extra)  # a band that holds it, not known to fail
+                          if e.holds(estimate) and (edges, gone, open_l, n + 1) not in self.failed), -1)
+                if n < 0:  # certified for a current band WIDEN times the estimate's
+                    self.extra.append(estimate.widened(WIDEN))
+                    n = len(self.extra) - 1
+                nx = n + 1
             return (edges, gone, open_l, nx)
 
+    def anticipate(self, half, gamma_lo, gamma_hi) -> int:
+        """Add the bands of the declared load states (estimate.declared_bands; `half` [A] the
+        detection threshold per DG) as the "loads" contingencies, their union first (one
+        certified design for every load state within the envelope, when it certifies);
+        returns how many are new."""
+        from .estimate import declared_bands, union_band
+
+        if not self.enabled:
+            return 0
+        n0 = len(self.anticipated)
+        bands = declared_bands(self.declared, self.grid.V_ref, half, gamma_lo, gamma_hi, WIDEN)
+        for b in [union_band(bands)] + bands:
+            if not self.inside(b) and not any(self.extra[n - 1].holds(b) for n in self.anticipated):
+                self.extra.append(b)
+                self.anticipated.append(len(self.extra))
+        return len(self.anticipated) - n0
+
+    def inside(self, estimate) -> bool:
+        """Whether the estimate's band lies inside the tight sector (errata 3) of the declared
+        states, with their Y_A: then the starting certificate covers it.  The band's states
+        are taken at their own operating points on the full grid; one without an operating
+        point is not inside (its certified design then fails and says why)."""
+        hit = self._inside.get(id(estimate))
+        if hit is None or hit[0] is not estimate:
+            from codesign.errormodel import declared_load_states, tight_sector
+            from dcmg_model.equilibrium import operating_point
+            from dcmg_model.schema import GridError as _GE
+
+            if self._sector is None:
+                self._sector = tight_sector(self.grid, declared_load_states(self._source((), 0)))
+            sec, g = self._sector, self.grid
+            ok = True
+            for ld in estimate.states:
+                try:
+                    V_r = operating_point(g, ld).V_r
+                except _GE:
+                    ok = False
+                    break
+                dY = ld.Y - sec.Y_A
+                lo, hi = -dY + ld.P / (V_r * g.V_max), -dY + ld.P / (V_r * g.V_min)
+                if np.any(lo < sec.a - 1e-12) or np.any(hi > sec.b + 1e-12):
+                    ok = False
+                    break
+            if len(self._inside) >= 32:
+                self._inside.pop(next(iter(self._inside)))
+            hit = self._inside[id(estimate)] = (estimate, ok)
+        return hit[1]
+
     def _source(self, open_l, nx: int):
+        """The re-design's source: the grid (less the open lines) and a timeline whose load
+        states are the declared ones, then the band of estimate nx (1-based; 0: none)."""
         from dcmg_model.schema import LoadEvent, Scenario
 
         g = self.grid
         if open_l:
             g = msgspec.structs.replace(g, lines=[ln for l, ln in enumerate(g.lines) if l not in open_l])
-        ev = [e for e in self.scenario.events if isinstance(e, LoadEvent)]
-        t = max([float(self.scenario.duration), *(e.t for e in ev)]) + 1.0
-        for n, ld in enumerate(self.extra[:nx]):  # each one a load state of the timeline
+        states = list(self.declared) + (list(self.extra[nx - 1].states) if nx else [])
+        ev = []
+        for n, ld in enumerate(states):  # each one a load state of the timeline, at t = n
             for i in range(self.grid.N):
-                ev += [LoadEvent(t + n, i, "Z", value=float(ld.Y[i])), LoadEvent(t + n, i, "I", value=float(ld.I[i])),
-                       LoadEvent(t + n, i, "P", value=float(ld.P[i]))]
-        return Scenario(self.scenario.name, g, t + nx, ev, "manager re-design")
+                ev += [LoadEvent(float(n), i, "Z", value=max(float(ld.Y[i]), 0.0)),
+                       LoadEvent(float(n), i, "I", value=max(float(ld.I[i]), 0.0)),
+                       LoadEvent(float(n), i, "P", value=max(float(ld.P[i]), 0.0))]
+        return Scenario(self.name, g, float(len(states)), ev, "manager re-design")
 
     def gains(self, key: Key, solve: bool = True):
         """(gains Design, solve_s, how) of a configuration: the starting design, the table,
@@ -239,8 +308,9 @@ class Redesigner:
             it = iter(nd.lines)
             nd = msgspec.structs.replace(nd, grid=self.design0.grid, lines=[
                 self.design0.lines[l] if l in open_l else next(it) for l in range(self.grid.L)])
+        est = msgspec.structs.replace(self.extra[nx - 1].band, states=len(self.extra[nx - 1].states)) if nx else None
         cov = Covers(basis="redesign", forbidden_edges=[list(e) for e in edges], gone_dgs=list(gone),
-                     open_lines=[self.grid.lines[l].name for l in open_l], extra_load_states=nx)
+                     open_lines=[self.grid.lines[l].name for l in open_l], estimate=est)
         nd = msgspec.structs.replace(nd, certificate=msgspec.structs.replace(nd.certificate, covers=cov))
         self.n_solved += 1
         self.cache[key] = (nd, solve_s, CERTIFIED)
@@ -248,7 +318,8 @@ class Redesigner:
 
     def neighbours(self, key: Key, kinds=("links", "dgs", "lines")) -> list:
         """The single contingencies of a configuration: each designed link lost ("links"),
-        each DG gone or back ("dgs"), each line open or reclosed ("lines")."""
+        each DG gone or back ("dgs"), each line open or reclosed ("lines"), the loads at each
+        declared state ("loads": the anticipated bands)."""
         edges, gone, open_l, nx = key
         base = self.gains(key, solve=False)
         out = []
@@ -261,6 +332,8 @@ class Redesigner:
         if "lines" in kinds:
             out += [(edges, gone, tuple(sorted({*open_l, l})), nx) for l in range(self.grid.L) if l not in open_l]
             out += [(edges, gone, tuple(l for l in open_l if l != o), nx) for o in open_l]
+        if "loads" in kinds:
+            out += [(edges, gone, open_l, n) for n in self.anticipated if n != nx]
         return out
 
     def precompute(self, key: Key, budget_s: float | None = None, pause=None, solve=None,
@@ -296,12 +369,15 @@ class Redesigner:
                 "table": len(self.cache)}
 
     def _signature(self) -> list:
-        return [self.design0.global_.k, [e.K0 for e in self.design0.local]]
+        return [self.design0.global_.k, [e.K0 for e in self.design0.local],
+                [self.extra[n - 1].band.I_hi for n in self.anticipated]]
 
     def save_table(self, path) -> int:
-        """The table's entries for declared load states (JSON, written atomically)."""
-        rows = [TableRow(key=[list(map(list, k[0])), list(k[1]), list(k[2])], gains=g, solve_s=sv)
-                for k, (g, sv, _) in list(self.cache.items()) if k[3] == 0]
+        """The table's entries for the declared states and their anticipated bands (JSON,
+        written atomically; a measured band's entries are not kept)."""
+        keep = {0, *self.anticipated}
+        rows = [TableRow(key=[list(map(list, k[0])), list(k[1]), list(k[2]), k[3]], gains=g, solve_s=sv)
+                for k, (g, sv, _) in list(self.cache.items()) if k[3] in keep]
         p = Path(path)
         tmp = p.with_name(p.name + ".tmp")
         tmp.write_bytes(msgspec.json.encode(TableFile(self._signature(), rows)))
@@ -320,25 +396,32 @@ class Redesigner:
         if doc.signature != self._signature():
             return 0
         for r in doc.table:
-            e, g_, o = r.key
-            self.cache[(tuple(tuple(x) for x in e), tuple(g_), tuple(o), 0)] = (r.gains, r.solve_s, CERTIFIED)
+            e, g_, o, *n = r.key  # (a file without n: the declared states)
+            self.cache[(tuple(tuple(x) for x in e), tuple(g_), tuple(o), int(n[0]) if n else 0)] = (
+                r.gains, r.solve_s, CERTIFIED)
         return len(doc.table)
 
     # ------------------------------------------------------------ the re-design
-    def __call__(self, grid, st, last: Design, lost_links=(), absent=()) -> Design:
-        """The design for the plant state `st` with `lost_links` lost and the controllers of
-        `absent` gone: certified from the table (or solved now), at the present operating
-        point; `last_info` says how.  Without a certified starting design: reaction()."""
+    def __call__(self, grid, st, last: Design, lost_links=(), absent=(), estimate=None) -> Design:
+        """The design for the manager's view `st` (estimated loads, breakers) with
+        `lost_links` lost and the controllers of `absent` gone, covering `estimate` (the
+        LoadEstimate `st` was made from; None: the declared states only): certified from
+        the table (or solved now), at the operating point of `st`; `last_info` says how.
+        Without a certified starting design: reaction()."""
         t0 = time.perf_counter()
         if not self.enabled:
             d = reaction(grid, st, last, lost_links, absent, self.u_hold)
             info = RedesignInfo(method="links removed by the manager" if (lost_links or absent) else "gains kept",
                                 certified=d.certified, covers=d.certificate.covers.text())
         else:
-            key = self.key(st, lost_links, absent)
+            key = self.key(st, lost_links, absent, estimate)
             cached = key in self.cache
             g, solve_s, how = self.gains(key)
             d = g.with_equilibrium(present_operating_point(grid, st, absent, self.u_hold))
+            if estimate is not None and key[3] == 0:  # the starting sector covers the band
+                cov = msgspec.structs.replace(d.certificate.covers,
+                                              estimate=msgspec.structs.replace(estimate.band, states=0))
+                d = msgspec.structs.replace(d, certificate=msgspec.structs.replace(d.certificate, covers=cov))
             info = RedesignInfo(method=how + (" from the contingency table" if cached else ""),
                                 certified=d.certified, covers=d.certificate.covers.text(),
                                 solve_s=0.0 if cached else solve_s, table_solve_s=solve_s,

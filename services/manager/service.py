@@ -1,7 +1,9 @@
 """`dcmg manager`: the topology manager, which owns the design, sends each DG its config and re-designs on change.
 
-Triggers of a re-design: a load change (ChangeDetector: beyond --threshold, once the
-loads are steady --load-settle-ticks ticks), a line switched or a DG tripped/reclosed/
+Triggers of a re-design: a load change measured in the load currents (ChangeDetector:
+their window mean at V_ref beyond --threshold of the DG's nominal load current or 5 sigma
+of the noise, designed for once it has been steady --load-settle-ticks ticks; the load
+estimate of services/manager/estimate.py), a line switched or a DG tripped/reclosed/
 leaving, a controller joining or leaving (liveliness `alive/controller/<i>`), a lost
 link (LostLinkDetector on the controllers' stale reports).  A configuration in the
 contingency table gets its certified design at once; any other an immediate reaction
@@ -37,7 +39,8 @@ class Manager(Service):
     * zenoh callback threads: the subscribers (telemetry, acks, controller status,
       liveliness) only decode and put an event on `core.events`, stamped with its
       arrival time; the plant's 'done' status sets one flag; the queryables (design,
-      init, config) reply from the core's state under `core.lock`.
+      config) reply from the core's state under `core.lock`.  (There is no `init`
+      queryable: the plant computes its own initial state, the manager knows none.)
     * the worker thread ("manager"): the only one that changes the core's state (holding
       `core.lock` while it does): it drains the events, gathers simultaneous triggers
       (GATHER_S) and makes and publishes the re-designs.
@@ -61,7 +64,6 @@ class Manager(Service):
         k, s, core = self.keys, self.session, self.core
         self._zenoh = zenoh
         self.q_design = s.declare_queryable(k.design, self.on_query_design)
-        self.q_init = s.declare_queryable(k.init, self.on_query_init)
         self.q_config = s.declare_queryable(f"{k.base}/config/*", self.on_query_config)
         pub = {i: s.declare_publisher(k.config(i), congestion_control=zenoh.CongestionControl.BLOCK)
                for i in range(core.N)}
@@ -86,11 +88,6 @@ class Manager(Service):
         with self.core.lock:
             payload = design_dumps(self.core.design)
         query.reply(self.keys.design, payload)
-
-    def on_query_init(self, query):
-        c = self.core
-        msg = P.InitialState(P.SCHEMA_VERSION, list(map(float, c.x0)), 1, c.opts.period, c.design.formulation)
-        query.reply(self.keys.init, P.encode(msg))
 
     def on_query_config(self, query):
         """The config in force; a restarted controller (seen before, not live now) gets it

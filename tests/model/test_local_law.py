@@ -67,8 +67,8 @@ def test_local_laws_equal_the_vectorised_law(name, N, seed):
                 u = loc.u(V[i], I_t[i], v[i], shares)
                 assert u == pytest.approx(u_ref[i], rel=1e-12, abs=1e-10), (i, trial)
                 assert loc.dv(V[i]) == pytest.approx(dv_ref[i], rel=1e-12, abs=1e-15)
-                u1, v1 = loc.step(V[i], I_t[i], v[i], shares)
-                assert u1 == u and v1 == v[i] + H * loc.dv(V[i])  # step: u and dv written out
+                u1, v1, d1 = loc.step(V[i], I_t[i], v[i], shares)
+                assert u1 == u and v1 == v[i] + H * loc.dv(V[i]) and d1 == 0.0  # step: u and dv written out
                 assert law.u_local(i, V[i], I_t[i], v[i], shares) == u
 
 
@@ -124,8 +124,8 @@ def test_lead_term_and_integrator():
         want = (48.7 + f * 0.26 + K0[0] * (V - 48.0 - f * 0.4) + K0[1] * (I - 13.5 + f * 2.5) + K0[2] * v
                 + 0.3 * (I / 0.75 - 17.5))
         assert law.lead_factor(k) == pytest.approx(f, rel=1e-12)
-        u, v1 = law.step(V, I, v, sh, (), k)
-        assert (u, v1) == (law.u(V, I, v, sh, (), k), v + H * law.dv(V, k))  # step is u, dv written out
+        u, v1, d1 = law.step(V, I, v, sh, (), k)
+        assert (u, v1, d1) == (law.u(V, I, v, sh, (), k), v + H * law.dv(V, k), 0.0)  # step is u, dv written out
         assert u == pytest.approx(want, rel=1e-12)
         assert v1 == pytest.approx(v + H * (V - 48.0 - f * 0.4), rel=1e-12)
     k_off = 100 + math.ceil(math.log(1 / LEAD_OFF) * tau / H) + 1
@@ -189,7 +189,7 @@ def test_bumpless_switch_keeps_u_continuous(how, ticks):
     u_old = old.u(V, I, v, sh, (), a)
     law, v_new = new.bumpless(u_old, V, I, v, sh, (), a, ticks=ticks, how=how)
     assert law.u(V, I, v_new, sh, (), a) == pytest.approx(u_old, abs=1e-9)
-    assert law.step(V, I, v_new, sh, (), a) == (law.u(V, I, v_new, sh, (), a), v_new + H * law.dv(V, a))
+    assert law.step(V, I, v_new, sh, (), a) == (law.u(V, I, v_new, sh, (), a), v_new + H * law.dv(V, a), 0.0)
     assert law.step(V, I, v_new, sh, (), a)[0] == pytest.approx(u_old, abs=1e-9)
     if how == "feedforward" and ticks > 0:
         tr = law.transfer

@@ -211,7 +211,7 @@ class _Ring:
 def test_lockstep_takes_the_share_from_the_peer_ring():
     c = _ctrl(mode="lockstep", peer_timeout=5.0)
     law = _law(peers=((1, 0.8),))
-    c.on_config(_cfg(1, law, 0), None)
+    c.on_config(_cfg(1, law, 0, v0=0.0), None)
     ring = _Ring([_Sample(P.encode(P.Share(V, 0, 1, 17.4, 1)))])
     c.links.subs[1] = ring
     c.links.rings[1] = (ring, c.links.handler(1))
@@ -259,7 +259,7 @@ def test_lead_is_stepped_then_dropped():
     tau = 0.005
     law = _law(peers=(), lead=P.Lead(10, tau, 0.4, -2.5, 0.26))
     c = _ctrl()
-    c.on_config(_cfg(1, law, 10), None)
+    c.on_config(_cfg(1, law, 10, v0=0.0), None)
     n_off = math.ceil(tau / H * math.log(1 / LEAD_OFF)) + 2
     for k in range(10, 10 + n_off + 5):
         _meas(c, k, *_state(k))
@@ -294,3 +294,113 @@ def test_config_checked_and_log_batched():
     c.finish()
     last = P.decode(c.pub_log.sent[0], P.ControllerLog)
     assert last.final and last.seq == 2 and [m.tick for m in last.commands] == [8]
+
+
+# ---------------------------------------------------------------- the secondary layer (issue 11 item 3)
+R_T0 = scenarios.paper().grid.dgs[0].R_t  # [ohm] DG 0's filter resistance
+
+
+def test_first_config_without_v0_starts_bumplessly_from_the_measurement():
+    """v0 = None: the first command is V + R_t I_t (the filter's equilibrium command,
+    dI_t/dt = 0) with the law's terms of that tick; from then on the plain law."""
+    c = _ctrl()
+    law = _law(peers=((1, 0.8),))
+    c.on_config(_cfg(1, law, 0), None)
+    got = _run(c, range(0, 5), share_peers=(1,))
+    V0, I0 = _state(0)
+    assert got[0].u == pytest.approx(V0 + R_T0 * I0, abs=1e-9) and c.counters["bumpless_start"] == 1
+    assert got[0].xi == pytest.approx(law.v_for(V0 + R_T0 * I0, V0, I0, [math.nan, 17.3], (), 0), abs=1e-15)
+    for m0, m1 in zip(got, got[1:]):
+        Vk, Ik = _state(m1.tick)
+        assert m1.xi == pytest.approx(m0.xi + H * law.dv(_state(m0.tick)[0]), abs=1e-15)
+        assert m1.u == pytest.approx(law.u(Vk, Ik, m1.xi, [math.nan, 17.3 + 0.01 * m1.tick], (), m1.tick), abs=1e-9)
+    c2 = _ctrl()
+    c2.on_config(_cfg(1, law, 0, v0=0.0), None)  # v0 given: no bumpless start
+    assert _run(c2, [0], share_peers=(1,))[0].xi == 0.0 and c2.counters["bumpless_start"] == 0
+
+
+def _sec_law(**kw):
+    return R(_law(**kw), sec=(P.Peer(1, 20.0), P.Peer(2, 10.0)))
+
+
+def test_delta_stepped_in_the_commands_and_frozen_when_tripped():
+    """The command of tick k carries delta_i(k); delta_i(k+1) = delta_i(k) - h sum kappa_ij (s_i - s_j)
+    over the secondary peers (a secondary-only peer is subscribed to and waited for as any);
+    a stale peer drops out of the sum; while the own DG is tripped delta is frozen, and for
+    JOIN_HOLD_S after its breaker closes (the integrator runs again at once)."""
+    c = _ctrl()
+    law = _sec_law(peers=((1, 0.8),))
+    c.on_config(_cfg(1, law, 0, v0=0.0), None)
+    assert c.deferred[-1][0] == "prepare"
+    for k in range(0, 40):
+        _shares(c, k, peers=(1,) if 10 <= k < 20 else (1, 2))  # peer 2 goes stale (stale_ticks = 3)
+        _meas(c, k, *_state(k), mask=0b001 if 30 <= k < 35 else 0)
+    got = _cmds(c)
+    assert got[0].delta == 0.0 and c.links.peers == [1, 2]  # 2: a secondary-only peer, read like any
+    last2 = lambda k: 9 if 10 <= k < 20 else k  # noqa: E731
+    for m0, m1 in zip(got, got[1:]):
+        k = m0.tick
+        Ik = _state(k)[1]
+        sh = [math.nan, 17.3 + 0.01 * k, 17.6 + 0.01 * last2(k), 0.0]
+        if 30 <= k < 35:
+            assert m1.delta == m0.delta and m1.xi == m0.xi, k
+            continue
+        if k >= 35:  # the breaker closed at 35: delta held, xi running
+            assert m1.delta == m0.delta and m1.xi != m0.xi, k
+            continue
+        want = m0.delta + H * law.secondary(Ik, sh, skip=m0.stale)
+        assert m1.delta == pytest.approx(want, abs=1e-14), k
+        assert m0.u == pytest.approx(law.u(*_state(k), m0.xi, sh, m0.stale, k, m0.delta), abs=1e-9), k
+    assert any(m.stale == [2] for m in got) and abs(got[-1].delta) > 1e-3
+
+
+def test_delta_kept_across_a_switch_and_u_continuous():
+    """At a switch of law delta_i is kept (the new law evaluated with it), u stays continuous,
+    and a config's delta0 sets the state a (re)started controller begins with."""
+    a = 30
+    c, twin = _ctrl(transfer_ticks=20), _ctrl()
+    old, new = _sec_law(), R(_sec_law(V_r=47.8, u_s=48.2, I_ref=15.0), sec=(P.Peer(1, 5.0),))
+    for x in (c, twin):
+        x.on_config(_cfg(1, old, 0, v0=0.001), None)
+    c.on_config(_cfg(2, new, a), None)
+    got, ref = _run(c, range(0, a + 10)), _run(twin, range(0, a + 1))
+    sw = got[a]
+    assert sw.epoch == 2 and sw.delta == ref[a].delta and abs(sw.delta) > 1e-4  # kept
+    assert sw.u == pytest.approx(ref[a].u, abs=1e-9)
+    sh = [math.nan, 17.3 + 0.01 * a, 17.6 + 0.01 * a, 17.9 + 0.01 * a]
+    assert got[a + 1].delta == pytest.approx(sw.delta + H * new.secondary(_state(a)[1], sh), abs=1e-14)
+    c3 = _ctrl()
+    c3.on_config(R(_cfg(1, old, 0, v0=0.0), delta0=0.25), None)
+    assert _run(c3, [0])[0].delta == 0.25
+    with pytest.raises(P.ProtocolError, match="delta0 = nan"):
+        c3.on_config(R(_cfg(3, old, 0), delta0=math.nan), None)
+
+
+def test_law_with_sec_round_trips_the_wire():
+    cfg = R(_cfg(4, _sec_law(), 7, v0=0.1), delta0=-0.02)
+    back = P.decode(P.encode(cfg), P.Config)
+    assert back == cfg and back.law.sec == (P.Peer(1, 20.0), P.Peer(2, 10.0))
+    cmd = P.Command(V, 3, 0, 48.0, 0.1, 4, 0, [2], 0.013)
+    assert P.decode(P.encode(cmd), P.Command).delta == 0.013
+
+
+def test_a_joining_peer_stays_out_of_the_secondary_sum(monkeypatch):
+    """A peer whose breaker closes (its tripped bit clears) is out of the secondary sum for
+    JOIN_HOLD_S (its current is not up yet), then back in; the consensus term has it at once."""
+    import services.controller_law as CL
+    monkeypatch.setattr(CL, "JOIN_HOLD_S", 10 * H)
+    c = _ctrl()
+    law = _sec_law(peers=((1, 0.8), (2, 0.5)))
+    c.on_config(_cfg(1, law, 0, v0=0.0), None)
+    for k in range(0, 40):
+        _shares(c, k, peers=(1, 2))
+        _meas(c, k, *_state(k), mask=0b100 if k < 5 else 0)
+    got = _cmds(c)
+    for m0, m1 in zip(got, got[1:]):
+        k = m0.tick
+        sh = [math.nan, 17.3 + 0.01 * k, 17.6 + 0.01 * k, 0.0]
+        held = k < 5 or 5 <= k < 15  # tripped, then the join hold of 10 ticks
+        ref = law.without([2]) if k < 5 else (law.without_sec([2]) if held else law)
+        assert m1.delta == pytest.approx(m0.delta + H * ref.secondary(_state(k)[1], sh), abs=1e-14), k
+        assert m0.u == pytest.approx(ref.u(*_state(k), m0.xi, sh, (), k, m0.delta), abs=1e-9), k
+    assert c.cfgs.join_hold == {} and c.cfgs.law == law

@@ -112,23 +112,88 @@ def test_example_drills_load():
         assert d.name == f.stem
 
 
+BUILTINS = ("plug-and-play", "paper-loads", "link-drop", "lossy-links", "controller-crash", "manager-crash",
+            "line-outage", "manager-away-load", "unknown-loads")
+
+
 def test_builtins_load():
     names = D.builtin_names()
-    for n in ("plug-and-play", "paper-loads", "link-drop", "lossy-links", "controller-crash", "manager-crash", "line-outage"):
-        assert n in names
+    assert set(BUILTINS) <= set(names), names
+    for n in names:
         d = D.load_drill(n)
         assert d.name == n and d.mode == "lockstep"
         msgspec.to_builtins(d)
-        # issue 5's acceptance is judged by every built-in drill, with nothing left out:
-        # +/-5 % throughout, +/-1 % one second after each fault is handled, sharing within 2 %
-        # after each re-design, re-design active within 1 s
+        # issues 5 and 11: every built-in drill is judged on +/-5 % throughout, +/-1 % from one
+        # second after each fault is over and handled, sharing within 2 % in every fault's
+        # window, re-design active within 1 s; with sensor noise on
         c = d.criteria
+        assert d.sensor_noise, n
         assert c.band_during is not None and c.band_during <= 0.05 and not c.ignore_during, (n, c)
         assert c.band_after is not None and c.band_after <= 0.01 and c.after_s <= 1.0, (n, c)
         assert c.sharing_after is not None and c.sharing_after <= 0.02, (n, c)
         assert c.redesign_s is not None and c.redesign_s <= 1.0, (n, c)
         if any(isinstance(f, D.LinkFault) and f.kind == "drop" for f in d.faults):
             assert c.detection_ticks is not None and c.detection_ticks <= 3 and c.certified, (n, c)
+        # every fault has room for its window: the next one (or the end) comes at least
+        # after_s + 0.2 s after it is over (a re-design takes ~0.1 s; the windows of the
+        # deferred events, whose times depend on a restart, are judged in the runs)
+        ends = D.fault_ends(d)
+        times = sorted({t for t, _ in D.timeline(d) if t > 0}) + [d.duration]
+        for a, b in zip(times, times[1:]):
+            assert b - ends[a] >= c.after_s + 0.2 - 1e-9, (n, a, b)
+        assert d.duration <= 20.0, n  # CI time: each drill costs its duration + ~10 s
+
+
+def test_new_builtins_are_what_issue_11_asks():
+    """manager-away-load: the manager away >= 5 s (killed, restarted later), a soft step of a
+    constant-current load while it is away, with its whole window before the restart;
+    unknown-loads: a Z part replaced by a CPL of the same power at V_ref, another load
+    stepped; both short (<= 12 s)."""
+    from dcmg_model.schema import LoadEvent
+
+    d = D.load_drill("manager-away-load")
+    (f,) = d.faults
+    assert isinstance(f, D.ProcessFault) and f.process == "manager" and f.restart
+    assert f.restart_at - f.t >= 5.0
+    (e,) = d.events
+    assert isinstance(e, LoadEvent) and e.part == "I" and e.ramp > 0 and f.t < e.t
+    assert D.fault_ends(d)[e.t] + d.criteria.after_s < f.restart_at  # judged while the manager is away
+    assert d.duration <= 12.0
+    u = D.load_drill("unknown-loads")
+    sc, _ = D.scenario_for(u, __import__("pathlib").Path(__import__("tempfile").mkdtemp()))
+    g = sc.grid
+    z = next(x for x in u.events if x.part == "Z")
+    p = next(x for x in u.events if x.part == "P")
+    dg = next(x for x in g.dgs if x.name == z.dg)
+    assert z.t == p.t and z.dg == p.dg and z.scale == 0.0 and z.ramp == p.ramp
+    assert abs(p.value - dg.load.Y * g.V_ref ** 2) < 0.05  # [W] the same power at V_ref
+    assert any(x.dg != z.dg and x.t > z.t for x in u.events)
+    assert u.duration <= 12.0
+
+
+def test_sensor_noise_setting(tmp_path):
+    """A drill's sensor_noise goes to `dcmg up` (UpOptions.sensor_noise); a bad value is
+    refused naming the field; without the option the report says the drill could not have
+    it."""
+    from services.drill_run import sensor_noise, up_options
+    from services.options import UpOptions
+
+    p = tmp_path / "x.toml"
+    p.write_text('name = "x"\nsensor_noise = "loud"\n')
+    with pytest.raises(ValueError, match="sensor_noise"):
+        D.load_drill(str(p))
+    p.write_text('name = "x"\nsensor_noise = false\n')
+    d = D.load_drill(str(p))
+    assert d.sensor_noise is False
+    kw, said = sensor_noise(False)
+    assert said["requested"] is False
+    if "sensor_noise" in UpOptions.__struct_fields__:
+        o = up_options(d, tmp_path / "scenario.toml", tmp_path)
+        assert o.sensor_noise in (False, "off") and kw
+        on = up_options(D.load_drill("link-drop"), tmp_path / "scenario.toml", tmp_path)
+        assert on.sensor_noise in (True, "on") and sensor_noise(True)[1]["applied"]
+    else:
+        assert not kw and sensor_noise(True)[1]["applied"] is False
 
 
 # ---------------------------------------------------------------- the judge (synthetic records, no processes)
@@ -163,6 +228,165 @@ def test_judge_groups_triggers_from_typed_reconfigs():
     assert t5["max_real_eig_actual"] is None
 
 
+def _series(g, T, share, h=1e-3, gone=None):
+    """A judge Series of grid `g` over [0, T] s: V at V_ref everywhere, shares
+    `share(t)` [A/kW] per DG."""
+    import numpy as np
+
+    from services.drill_judge import Series
+
+    n = int(round(T / h)) + 1
+    ticks = np.arange(n)
+    t = ticks * h
+    V = np.full((n, g.N), g.V_ref)
+    return Series(ticks, t, V, V.copy(), np.zeros(n), np.array([share(x) for x in t], float),
+                  np.zeros((n, g.N), bool) if gone is None else gone)
+
+
+def _step_drill(*events):
+    from dcmg_model.schema import LoadEvent
+
+    evs = events or (LoadEvent(t=1.0, dg="DG2", part="I", scale=0.5, ramp=0.1),)
+    return msgspec.convert({"name": "synthetic-step", "duration": 3.0, "keep_scenario_events": False,
+                            "events": [msgspec.to_builtins(e) for e in evs]}, D.Drill)
+
+
+def _judge(d, ser, recs):
+    from services.drill_judge import fault_criteria, judge_faults
+
+    faults = judge_faults(d, ser, recs, D.timeline(d), D.fault_ends(d))
+    return faults, {c["name"]: c for c in fault_criteria(d.criteria, faults)}
+
+
+def _after(a_final):
+    """Shares after a load step at DG2 at 1 s: a 30 % disagreement until 1.5 s, then
+    DG2 `a_final` above the others (spread 0.75 a / (1 + a / 4))."""
+    return lambda t: [1.0, 1.0 if t < 1.0 else (1.3 if t < 1.5 else 1.0 + a_final), 1.0, 1.0]
+
+
+SHARING = "sharing spread 1 s after each fault is handled"
+
+
+@pytest.mark.parametrize("a, ok", [(0.04, False), (0.01, True)])
+def test_judge_sharing_after_a_fault_without_redesign(a, ok):
+    """Issue 11 item 4: a load step that no re-design answers (the manager away) is judged
+    on its window like any other - from 1 s after the soft step is over (1.1 s) to the end:
+    a 2.97 % spread there fails the drill, 0.75 % passes; the 30 % before the window is
+    not judged (the band during is)."""
+    from dcmg_model import scenarios
+
+    d = _step_drill()
+    g = scenarios.paper_grid()
+    faults, crit = _judge(d, _series(g, 3.0, _after(a)), [_reconfig(1, "initial", 0, certified=True)])
+    (f,) = faults
+    assert f["redesigns"] == 0 and f["over_t"] == pytest.approx(1.1) and f["window"][0] == pytest.approx(2.1)
+    assert f["sharing_spread"] == pytest.approx(0.75 * a / (1 + a / 4), rel=1e-9)
+    assert f["sharing_end"] == pytest.approx(f["sharing_spread"], rel=1e-9)
+    assert crit[SHARING]["pass"] is ok and crit["band 1 s after each fault is handled"]["pass"]
+    if not ok:
+        assert "[1.0]" in crit[SHARING]["note"], crit[SHARING]
+    # with a re-design (active at 1.3 s) the window starts 1 s after it and the rule is the same
+    faults, crit = _judge(d, _series(g, 3.0, _after(a)), [_reconfig(1, "initial", 0, certified=True),
+                                                          _reconfig(2, "load changed", 1300, trigger=1)])
+    assert faults[0]["redesigns"] == 1 and faults[0]["window"][0] == pytest.approx(2.3)
+    assert crit[SHARING]["pass"] is ok
+
+
+def test_judge_handled_by_the_redesigns_triggered_after_the_fault():
+    """A fault is handled by the last epoch activated before the next fault among those
+    triggered after it (a reaction, then its certified epoch); a late certified epoch of
+    an earlier trigger (the initial load estimate, triggered at tick 20) activated in its
+    interval does not move its window: the band and the sharing are judged through it."""
+    from dcmg_model import scenarios
+
+    d = _step_drill()
+    ser = _series(scenarios.paper_grid(), 3.0, _after(0.01))
+    recs = [_reconfig(2, "initial load estimate", 75, tick_trigger=20),
+            _reconfig(3, "initial load estimate", 1230, tick_trigger=20, phase="certified")]
+    (f,), _ = _judge(d, ser, recs)
+    assert f["redesigns"] == 0 and f["handled_t"] == 1.0 and f["window"][0] == pytest.approx(2.1)
+    recs += [_reconfig(4, "load changed", 1250, tick_trigger=1200), _reconfig(5, "load changed", 1800, tick_trigger=1200)]
+    (f,), _ = _judge(d, ser, recs)
+    assert f["redesigns"] == 2 and f["handled_t"] == pytest.approx(1.8) and f["window"][0] == pytest.approx(2.8)
+
+
+def test_judge_sharing_is_the_worst_in_the_window_over_the_dgs_under_control():
+    """The spread is the worst of the window, not only its end; a DG whose controller is
+    absent in the epoch in force (or tripped, or leaving) is not among those that share."""
+    import numpy as np
+
+    from dcmg_model import scenarios
+
+    d = _step_drill()
+    g = scenarios.paper_grid()
+    bump = lambda t: [1.0, 1.05 if 2.4 <= t < 2.6 else 1.0, 1.0, 1.0]  # noqa: E731 - 5 % for 0.2 s mid-window
+    faults, crit = _judge(d, _series(g, 3.0, bump), [_reconfig(1, "initial", 0)])
+    assert faults[0]["sharing_spread"] > 0.03 and faults[0]["sharing_end"] < 1e-12
+    assert 2.4 < faults[0]["t_sharing_max"] < 2.65 and not crit[SHARING]["pass"]
+    off = lambda t: [1.0, 1.0 if t < 1.0 else 0.2, 1.0, 1.0]  # noqa: E731 - DG2 on a held command
+    recs = [_reconfig(1, "initial", 0), _reconfig(2, "controller 1 left", 1050, trigger=1, absent=[1])]
+    faults, crit = _judge(d, _series(g, 3.0, off), recs)
+    assert faults[0]["sharing_spread"] < 1e-12 and crit[SHARING]["pass"]
+    gone = np.zeros((3001, 4), bool)
+    gone[1000:, 1] = True  # DG2 tripped at 1 s
+    faults, crit = _judge(d, _series(g, 3.0, off, gone=gone), [_reconfig(1, "initial", 0)])
+    assert faults[0]["sharing_spread"] < 1e-12 and crit[SHARING]["pass"]
+    faults, crit = _judge(d, _series(g, 3.0, off), [_reconfig(1, "initial", 0)])
+    assert not crit[SHARING]["pass"]
+
+
+def test_judge_band_after_on_the_mean_voltage_ripple_reported():
+    """The band after a fault is judged on the voltages' SMOOTH_S trailing mean (a steady
+    quantity); the instantaneous worst (the ripple the sensor noise puts on V) is reported
+    beside it as ripple_after, and a steady offset fails the band."""
+    import numpy as np
+
+    from dcmg_model import scenarios
+    from services.drill_judge import SMOOTH_S, _moving_mean
+
+    d = _step_drill()
+    g = scenarios.paper_grid()
+    ser = _series(g, 3.0, lambda t: [1.0] * 4)
+    jitter = np.where(np.arange(ser.t.size) % 2 == 0, 1.0, -1.0)[:, None] * 0.015 * g.V_ref  # +/-1.5 %, every tick
+    for offset, ok in ((0.0, True), (0.012, False)):
+        V = g.V_ref * (1 + offset * (ser.t >= 1.0))[:, None] + jitter * np.ones((1, 4))
+        ser.V, ser.devmax = V, np.abs(V - g.V_ref).max(axis=1) / g.V_ref
+        ser.devavg = np.abs(_moving_mean(V, int(round(SMOOTH_S / 1e-3))) - g.V_ref).max(axis=1) / g.V_ref
+        (f,), crit = _judge(d, ser, [_reconfig(1, "initial", 0)])
+        assert f["ripple_after"] == pytest.approx(0.015 + offset, rel=1e-9)
+        assert f["band_after"] == pytest.approx(offset, abs=2e-4)
+        assert crit["band 1 s after each fault is handled"]["pass"] is ok
+
+
+def test_judge_fault_without_its_window_fails():
+    """Two load steps 0.3 s apart: the first has no window (the next came before 1 s after
+    it), so the band-after and the sharing criteria fail naming it, while the second is
+    judged."""
+    from dcmg_model import scenarios
+    from dcmg_model.schema import LoadEvent
+
+    d = _step_drill(LoadEvent(t=0.4, dg="DG2", part="I", scale=0.5), LoadEvent(t=0.7, dg="DG3", part="I", scale=0.5))
+    faults, crit = _judge(d, _series(scenarios.paper_grid(), 3.0, lambda t: [1.0] * 4), [_reconfig(1, "initial", 0)])
+    first, second = faults
+    assert first["band_after"] is None and first["sharing_spread"] is None
+    assert second["band_after"] == 0.0 and second["sharing_spread"] < 1e-12
+    for name in ("band 1 s after each fault is handled", SHARING):
+        assert not crit[name]["pass"] and "no window after the faults at [0.4]" in crit[name]["note"], crit[name]
+
+
+def test_judge_restarted_process_must_be_back():
+    from services.drill_judge import restart_criterion, restarts
+
+    log = [{"what": "killed manager", "tick": 200, "restart_at": 5.3, "restarted": True, "back_tick": 7100},
+           {"what": "killed controller/2", "tick": 500, "restart_at": 4.5}]
+    rs = restarts(log)
+    assert [(r["process"], r["back_tick"]) for r in rs] == [("manager", 7100), ("controller/2", None)]
+    (c,) = restart_criterion(rs)
+    assert not c["pass"] and "controller/2" in c["note"] and (c["value"], c["limit"]) == (1, 2)
+    assert restart_criterion(restarts(log[:1]))[0]["pass"]
+    assert restart_criterion(restarts([{"what": "killed manager", "tick": 3}])) == []  # killed for good
+
+
 def _synthetic_run(tmp_path, reconfigs, *, name="synthetic", manager_json=None):
     """A recorded 1 s run of the paper grid in lockstep (every tick, V at V_r, equal
     sharing) with a drop of link 0->1 at 0.3 s that controller 1 reports stale at tick
@@ -188,12 +412,16 @@ def _synthetic_run(tmp_path, reconfigs, *, name="synthetic", manager_json=None):
     run = tmp_path / "run"
     (run / "raw").mkdir(parents=True)
     n = int(round(d.duration / d.period)) + 1
-    rows = []
-    for k in range(n):
-        I_t = [1.0 * x.P_n for x in g.dgs]  # s_i = 1 A/kW everywhere
-        rows.append(("telemetry", P.encode(P.Telemetry(V_, k, k * d.period, [g.V_ref] * N, I_t, I_t, [0.0] * L,
-                                                       [True] * L, [False] * N, [0.0] * N, [0.0] * N, [0.0] * N,
-                                                       stamp=k * 1_000_000))))
+    I_t = [1.0 * x.P_n for x in g.dgs]  # s_i = 1 A/kW everywhere
+    truth = [P.TruthRow(v=V_, tick=k, t=k * d.period, V=[g.V_ref] * N, I_t=I_t, I_load=I_t, I_l=[0.0] * L,
+                        closed=[True] * L, tripped=[False] * N, Y=[0.0] * N, I=[0.0] * N, P=[0.0] * N,
+                        stamp=k * 1_000_000) for k in range(n)]
+    rows = [("truth", P.encode(P.TruthBatch(V_, b, truth[k:k + 50]))) for b, k in enumerate(range(0, n, 50))]
+    # the readings the control side saw: noisy, never judged (a 10 % error here changes nothing)
+    rows += [("telemetry", P.encode(P.Telemetry(v=V_, tick=k, t=k * d.period, V=[1.1 * g.V_ref] * N,
+                                                I_t=[0.5 * x for x in I_t], I_load=I_t, I_l=[0.0] * L, closed=[True] * L,
+                                                tripped=[False] * N, stamp=k * 1_000_000)))
+             for k in range(0, n, 5)]
     for i, x in enumerate(g.dgs):
         law = LocalLaw(i, (-2.0, -5.0, -500.0), g.V_ref, 48.7, 13.5, x.P_n, d.period,
                        tuple(Peer(j, 1.0) for j in sorted({(i - 1) % N, (i + 1) % N})))
@@ -225,8 +453,9 @@ def test_judge_reads_a_manager_report(tmp_path):
     rep = D.analyse(d, sc, run)
     failed = [c for c in rep["criteria"] if not c["pass"]]
     assert not failed and rep["passed"], failed
-    assert rep["ticks"] == {"expected": 1001, "telemetry": 1001, "trace_rows": 1001, "contiguous": True,
-                            "missing_commands": 0}
+    assert rep["ticks"] == {"expected": 1001, "stream": "truth", "recorded": 1001, "trace_rows": 1001,
+                            "contiguous": True, "missing_commands": 0}
+    assert rep["band_during"]["max"] == 0.0  # the truth (at V_ref), not the readings (10 % off)
     (x,) = rep["detection"]
     assert x["link"] == [1, 0] and x["fault_tick"] == 300 and x["detected_tick"] == 302 and x["ticks"] == 2
     assert x["active_tick"] == x["certified_active_tick"] == 400 and x["certified"] is True
@@ -314,8 +543,11 @@ def test_builtin_drill(tmp_path, name):
     assert (tmp_path / name / "report.md").exists() and (tmp_path / name / "drill_voltages.png").exists()
     # nothing lost: every plant tick in the recorder's trace, across every fault
     n_ticks = int(round(d.duration / d.period)) + 1
-    assert rep["ticks"]["telemetry"] == rep["ticks"]["trace_rows"] == n_ticks, rep["ticks"]
+    assert rep["ticks"]["recorded"] == rep["ticks"]["trace_rows"] == n_ticks, rep["ticks"]
     assert rep["ticks"]["contiguous"]
+    # issue 11: judged on the plant's ground truth, with the drill's sensor noise applied
+    assert rep["ticks"]["stream"] == "truth", rep["ticks"]
+    assert rep["sensor_noise"]["applied"] is d.sensor_noise is True, rep["sensor_noise"]
     if any(isinstance(f, D.LinkFault) and f.kind == "drop" for f in d.faults):
         assert rep["detection"] and all(x["ticks"] is not None and x["ticks"] <= 3 for x in rep["detection"])
     if d.criteria.certified:
@@ -325,38 +557,19 @@ def test_builtin_drill(tmp_path, name):
             assert x.get("detect_to_certified_active_s") is not None, x
             assert x["detect_to_certified_active_s"] <= d.criteria.redesign_s, x
     if any(isinstance(f, D.ProcessFault) and f.process == "manager" for f in d.faults):
-        # the restarted manager took over the epoch from its saved state and re-designed
+        # the restarted manager took over the epoch from its saved state (and re-designed for
+        # the step sent after it was back)
         assert rep["manager"]["counters"].get("resumed") == 1, rep["manager"]
-        assert rep["manager"]["epoch"] >= 2
+        if any(de.after == "manager" for de in d.deferred):
+            assert rep["manager"]["epoch"] >= 2
+    if name == "manager-away-load":
+        # the load step is judged while the manager is away: no re-design in its window
+        (kill,) = d.faults
+        (step,) = [f for f in rep["faults"] if any(w.startswith("load") for w in f["what"])]
+        assert step["redesigns"] == 0 and kill.t < step["window"][0] and step["window"][1] <= kill.restart_at, step
+        assert step["sharing_spread"] is not None and step["sharing_spread"] <= 0.02, step
     if any(isinstance(f, D.ProcessFault) and f.process.startswith("controller/") for f in d.faults):
         reasons = " ".join(r["reason"] for r in rep["reconfigs"])
         assert "left" in reasons and "joined" in reasons, reasons
     failed = [c for c in rep["criteria"] if not c["pass"]]
     assert not failed, json.dumps(failed, indent=1)
-
-
-def test_fault_without_its_window_fails_the_drill(tmp_path):
-    """Two load steps 0.3 s apart: the first has no window (+/-1 % from 1 s after it is
-    handled to the next fault), so the band-after and sharing criteria fail and say why
-    (the second is judged); every plant tick is still recorded."""
-    from services.zsession import free_port
-
-    p = tmp_path / "close.toml"
-    p.write_text('name = "close-steps"\nscenario = "paper"\nduration = 3.0\n'
-                 '[[events]]\nkind = "load"\nt = 0.4\ndg = "DG2"\npart = "I"\nscale = 0.5\n'
-                 '[[events]]\nkind = "load"\nt = 0.7\ndg = "DG3"\npart = "I"\nscale = 0.5\n'
-                 '[criteria]\nband_after = 0.01\nafter_s = 1.0\nsharing_after = 0.02\n')
-    d = D.load_drill(str(p))
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    try:
-        rep = D.run_drill(d, tmp_path / "out", listen=ep, wall_timeout=120)
-    finally:
-        kill_leftovers(ep)
-    band = next(c for c in rep["criteria"] if c["name"].startswith("band 1 s after"))
-    share = next(c for c in rep["criteria"] if c["name"].startswith("sharing spread"))
-    assert not band["pass"] and "no window after the faults at [0.4]" in band["note"], band
-    assert not share["pass"] and "[0.4]" in share["note"], share
-    assert not rep["passed"]
-    assert rep["ticks"]["telemetry"] == rep["ticks"]["trace_rows"] == 3001
-    judged = [f for f in rep["faults"] if f["t"] == 0.7]
-    assert judged and judged[0]["band_after"] is not None and judged[0]["band_after"] < 0.01  # the second: judged

@@ -1,16 +1,18 @@
 """The manager's detectors (services/manager/detect.py) on their own: no Zenoh, no
-processes, no sleeping (the wall clock is injected)."""
+processes, no sleeping (the wall clock is injected).  The change detector reads noisy
+readings of a true load (tests/services/test_manager_estimate.py: Plant)."""
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from dcmg_model import scenarios
-from dcmg_model.model import PlantState, apply_event
-from dcmg_model.schema import LineEvent
-from services.manager.detect import (LOAD_SETTLE_MAX_TICKS, LOAD_SETTLE_TICKS, LOST_AFTER_S, LOST_AFTER_TICKS,
+from dcmg_model.equilibrium import Loads
+from services.manager.detect import (LOAD_SETTLE_MAX_TICKS, LOAD_WINDOW_TICKS, LOST_AFTER_S, LOST_AFTER_TICKS,
                                      LOST_GRACE_TICKS, ChangeDetector, LostLinkDetector)
+from services.manager.estimate import level_slope
+
+from .test_manager_estimate import EVERY, STATED_DELAY, Plant
 
 LIVE = {0, 1, 2, 3}
 
@@ -76,67 +78,102 @@ def test_absent_peers_and_fresh_links_are_not_lost():
     assert d.tick(1300, LIVE) == {(1, 2)}
 
 
-def _telemetry(det, st, tick):
-    return det.observe(tick, st.loads.Y.tolist(), st.loads.I.tolist(), st.loads.P.tolist(), st.closed.tolist(),
-                       st.tripped.tolist(), st.leaving.tolist())
+@pytest.fixture(scope="module")
+def paper():
+    from services.manager import initial_design
 
-
-def test_a_ramped_load_is_designed_for_once_steady():
     sc = scenarios.get("paper")
-    st = PlantState.initial(sc)
-    det = ChangeDetector(sc.grid, st)
-    assert _telemetry(det, st, 0) == ""
-    I0 = st.loads.I.copy()
-    I_end = I0 + 0.5 * np.abs(I0).max() + 1.0
-    for k in range(1, 21):  # a 20-tick soft start
-        st.loads.I[:] = I0 + (I_end - I0) * k / 20
-        assert _telemetry(det, st, k) == "", k
-    for k in range(21, 20 + LOAD_SETTLE_TICKS):
-        assert _telemetry(det, st, k) == "", k
-    why = _telemetry(det, st, 20 + LOAD_SETTLE_TICKS)
-    assert "load I" in why and np.allclose(det.ref.loads.I, I_end)  # designed for the end of the ramp
-    # a line switched while loads move: at once
-    k0 = 100
-    st.loads.I[:] = I0
-    assert _telemetry(det, st, k0) == ""
-    apply_event(sc.grid, st, LineEvent(0.1, "L1", False))
-    assert "line" in _telemetry(det, st, k0 + 1)
-    # a load that never settles: after LOAD_SETTLE_MAX_TICKS
-    k0 = 200
-    for k in range(k0 + 1, k0 + LOAD_SETTLE_MAX_TICKS + 5):
-        st.loads.I[:] = I_end * (1.0 + 0.3 * ((k % 2) + 1))
-        if _telemetry(det, st, k):
-            break
-    assert k - k0 == LOAD_SETTLE_MAX_TICKS + 1, k - k0
-    # settle 0: at once
-    st0 = PlantState.initial(sc)
-    d0 = ChangeDetector(sc.grid, st0, settle_ticks=0)
-    _telemetry(d0, st0, 0)
-    st0.loads.I[:] = I_end
-    assert _telemetry(d0, st0, 1)
-    with pytest.raises(ValueError, match="load_settle_ticks = -1"):
-        ChangeDetector(sc.grid, st0, settle_ticks=-1)
+    return sc, initial_design(sc, None)
 
 
-def test_a_leaving_dg_triggers_once():
-    sc = scenarios.get("paper")
-    st = PlantState.initial(sc)
-    det = ChangeDetector(sc.grid, st)
-    _telemetry(det, st, 0)
-    st.leaving[3] = True
-    assert _telemetry(det, st, 5) == "DG DG4 leaving"
-    st.leaving[3] = False
-    st.tripped[3] = True  # its breaker opens once the current is shed: nothing more
-    assert _telemetry(det, st, 400) == ""
-    assert _telemetry(det, st, 401) == ""  # a repeat
+def _feed(det, plant, n, closed=None, tripped=None, leaving=()):
+    g = plant.grid
+    out = []
+    for _ in range(n):
+        k = plant.tick
+        why = det.observe(k, plant.sens.measure("V", k, plant.V), plant.sens.measure("I_load", k, plant.loads.current(
+            plant.V)), closed if closed is not None else [True] * g.L, tripped if tripped is not None else [False] * g.N,
+            leaving)
+        plant.tick += EVERY
+        if why:
+            out.append((k, why))
+    return out
 
 
-def test_small_load_changes_below_the_threshold_do_not_trigger():
-    sc = scenarios.get("paper")
-    st = PlantState.initial(sc)
-    det = ChangeDetector(sc.grid, st, threshold=0.05, settle_ticks=0)
-    _telemetry(det, st, 0)
-    st.loads.Y[0] *= 1.01
-    assert _telemetry(det, st, 1) == ""
-    st.loads.Y[0] *= 1.10
-    assert "load Y" in _telemetry(det, st, 2)
+def test_a_ramped_load_is_designed_for_once_steady(paper):
+    """A soft start (30 % of DG2's load current over 100 ms, a step per tick) is designed for
+    once, after its end, within the stated delay; the estimate is that of its end."""
+    sc, d0 = paper
+    plant = Plant(sc.grid, Loads.nominal(sc.grid), seed=21)
+    det = ChangeDetector(sc.grid, d0)
+    assert _feed(det, plant, 200) == []
+    a0, _ = level_slope(plant.loads, sc.grid.V_ref)
+    I0, dI = plant.loads.I[1], 0.3 * a0[1]
+    k0 = plant.tick
+    trig = []
+    while plant.tick < k0 + 100:  # the ramp: the plant's staircase, read every EVERY ticks
+        plant.loads.I[1] = I0 + dI * (plant.tick - k0) / 100
+        trig += _feed(det, plant, 1)
+    plant.loads.I[1] = I0 + dI
+    trig += _feed(det, plant, 60)
+    assert len(trig) == 1, trig
+    k, why = trig[0]
+    assert "load at DG2" in why and k0 + 100 <= k <= k0 + 100 + STATED_DELAY, (k - k0, why)
+    b = det.estimate.band
+    a1, _ = level_slope(plant.loads, sc.grid.V_ref)
+    assert b.I_lo[1] <= a1[1] <= b.I_hi[1] and abs(det.estimate.level[1] - a1[1]) < 0.02 * a1[1]
+
+
+def test_breakers_trigger_at_once_and_a_moving_load_at_the_latest(paper):
+    sc, d0 = paper
+    plant = Plant(sc.grid, Loads.nominal(sc.grid), seed=22)
+    det = ChangeDetector(sc.grid, d0)
+    _feed(det, plant, 100)
+    a0, _ = level_slope(plant.loads, sc.grid.V_ref)
+    closed = [True] * sc.grid.L
+    closed[0] = False
+    plant.loads.I[2] += 0.3 * a0[2]  # a load moving ...
+    out = _feed(det, plant, 3, closed=closed)  # ... while line L1 opens: the line at once
+    assert out and out[0][1] == "line L1 opened" and out[0][0] == plant.tick - 3 * EVERY
+    closed[0] = True
+    _feed(det, plant, 200, closed=closed)
+    # a load that never settles (a triangle of +/-30 % every 200 ticks): designed for at the latest
+    # LOAD_SETTLE_MAX_TICKS after it began to move
+    I0 = plant.loads.I[2]
+    k0, trig = plant.tick, []
+    while not trig:
+        ph = ((plant.tick - k0) % 400) / 200.0
+        plant.loads.I[2] = I0 + 0.3 * a0[2] * (ph if ph <= 1 else 2 - ph)
+        trig = _feed(det, plant, 1)
+        assert plant.tick - k0 <= LOAD_SETTLE_MAX_TICKS + LOAD_WINDOW_TICKS + 2 * EVERY
+    assert "load at DG3" in trig[0][1]
+    # settle 0: at the first sample beyond the threshold
+    p0 = Plant(sc.grid, Loads.nominal(sc.grid), seed=23)
+    d_0 = ChangeDetector(sc.grid, d0, settle_ticks=0)
+    _feed(d_0, p0, 100)
+    p0.loads.I[0] += 0.5 * a0[0]
+    k1 = p0.tick
+    out = _feed(d_0, p0, 10)
+    assert out and out[0][0] - k1 <= LOAD_WINDOW_TICKS, out
+
+
+def test_a_leaving_dg_triggers_once(paper):
+    sc, d0 = paper
+    plant = Plant(sc.grid, Loads.nominal(sc.grid), seed=24)
+    det = ChangeDetector(sc.grid, d0)
+    _feed(det, plant, 50)
+    leaving = [False, False, False, True]
+    assert _feed(det, plant, 1, leaving=leaving)[0][1] == "DG DG4 leaving"
+    tripped = [False, False, False, True]  # its breaker opens once the current is shed: nothing more
+    assert _feed(det, plant, 80, tripped=tripped) == []
+
+
+def test_the_first_telemetry_sets_the_breakers_without_a_trigger(paper):
+    """The manager knows no initial state: a DG tripped from the start (plug-and-play) is no
+    change; its breaker closing later is."""
+    sc, d0 = paper
+    plant = Plant(sc.grid, Loads.nominal(sc.grid), seed=25)
+    det = ChangeDetector(sc.grid, d0)
+    tripped = [False, False, False, True]
+    assert _feed(det, plant, 50, tripped=tripped) == [] and det.ready
+    assert _feed(det, plant, 1)[0][1] == "DG DG4 joined"

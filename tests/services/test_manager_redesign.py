@@ -1,7 +1,8 @@
 """The manager's certified re-design (services/manager/redesign.py, Redesigner; issue 5):
-the configuration table keyed by lost links, gone DGs, open lines and the load state,
-filled by codesign.pipeline.redesign_without; the epochs and configs it publishes
-(services/manager/epochs.py).  No processes (the drills run the whole system)."""
+the configuration table keyed by lost links, gone DGs, open lines and the load estimate's
+band, filled by codesign.pipeline.redesign_without; the epochs and configs it publishes
+(services/manager/epochs.py).  No processes (the drills run the whole system).  The
+tests hand the Redesigner plant states as the manager's view of the plant."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 
 from dcmg_model.model import PlantState, apply_event
-from dcmg_model.schema import LineEvent, LoadEvent
+from dcmg_model.schema import LineEvent
 from services.options import ManagerOptions
 
 
@@ -88,16 +89,65 @@ def test_gone_dg_and_open_line_certified(paper):
     assert R.n_solved == n and d.global_.k == d0.global_.k
 
 
-def test_undeclared_load_state_is_added_to_the_certificate(paper):
+def _estimate(grid, a, glo, ghi, da):
+    from codesign.artifact import EstimateBand
+    from services.manager.estimate import LoadEstimate, band_states, equivalent_loads
+
+    V0 = grid.V_ref
+    band = EstimateBand(V0=V0, I_lo=(a - da).tolist(), I_hi=(a + da).tolist(), g_lo=glo.tolist(), g_hi=ghi.tolist())
+    return LoadEstimate(loads=equivalent_loads(a, (glo + ghi) / 2, V0), level=a, level_sigma=np.zeros_like(a),
+                        slope=(glo + ghi) / 2, band=band, states=band_states(a - da, a + da, glo, ghi, V0))
+
+
+def test_the_certificate_covers_the_load_estimate(paper):
+    """A load estimate whose band leaves the declared states' sector is certified with its
+    four band states (covers.estimate.states == 4, the key's n = 1); one inside it keeps
+    the starting design's gains, no solve (states == 0); the operating point is the
+    estimate's point.  A band whose CPL part the kept local gains cannot certify fails
+    plainly (GridError naming the stage)."""
+    from dcmg_model.equilibrium import operating_point
+    from dcmg_model.schema import GridError
     from services.manager import Redesigner
 
     sc, d0 = paper
     R = Redesigner(sc, d0)
-    st = PlantState.initial(sc)
-    apply_event(sc.grid, st, LoadEvent(0.5, "DG3", "I", scale=0.37))
-    d = R(sc.grid, st, d0)
-    assert R.last_info.key[3] == 1 and "+ 1 present" in R.last_info.covers
-    assert d.certified and d.certificate.covers.extra_load_states == 1
+    g = sc.grid
+    st = PlantState.nominal(g)
+    a = st.loads.current(np.full(g.N, g.V_ref))
+    big = _estimate(g, 1.2 * a, 0.0 * a, 1.2 * a / g.V_ref, 0.05 * a)  # 20 % more, any composition Z..I
+    st.loads = big.loads.copy()
+    d = R(g, st, d0, estimate=big)
+    info = R.last_info
+    assert d.certified and info.key[3] == 1 and d.certificate.covers.estimate.states == 4
+    assert "4 band states added" in info.covers and "+/-" in info.covers
+    assert d.equilibrium.V_r == pytest.approx(operating_point(g, big.loads).V_r.tolist())
+    assert len(d.load_states) == len(d0.load_states) + 4  # what it is certified for
+    assert d.certificate.covers.estimate.I_hi == pytest.approx((1.3 * a).tolist())  # certified twice as wide
+    # a later estimate within that band (the load switched back, noise) gets it: no solve
+    n = R.n_solved
+    near = _estimate(g, 1.25 * a, 0.0 * a, 1.2 * a / g.V_ref, 0.05 * a)
+    st.loads = near.loads.copy()
+    dn = R(g, st, d0, estimate=near)
+    assert R.n_solved == n and R.last_info.key[3] == 1 and dn.global_.k == d.global_.k
+    assert dn.equilibrium.V_r == pytest.approx(operating_point(g, near.loads).V_r.tolist())
+    far = _estimate(g, 1.35 * a, 0.0 * a, 1.2 * a / g.V_ref, 0.05 * a)
+    assert R.key(st, estimate=far)[3] == 2
+    # the paper declares an I-only state (sector bound 0): any band (which holds Z + P mixes,
+    # their curvature) leaves it; the design just made declares the band: one inside it keeps
+    # that design's gains, no solve (states == 0)
+    inner = _estimate(g, 1.2 * a, 0.1 * a / g.V_ref, 1.0 * a / g.V_ref, 0.02 * a)
+    assert not R.inside(inner)
+    R2 = Redesigner(sc, d)
+    assert R2.inside(inner)
+    st.loads = inner.loads.copy()
+    d2 = R2(g, st, d, estimate=inner)
+    assert R2.n_solved == 0 and R2.last_info.key[3] == 0 and d2.global_.k == d.global_.k
+    assert d2.certificate.covers.estimate.states == 0 and "inside the declared states' sector" in R2.last_info.covers
+    # a heavy CPL (slope -0.6 a / V0) is beyond the kept K0: no certified design, said so
+    cpl = _estimate(g, a, -0.6 * a / g.V_ref, -0.5 * a / g.V_ref, 0.05 * a)
+    st.loads = cpl.loads.copy()
+    with pytest.raises(GridError, match="certificate|local"):
+        R(g, st, d0, estimate=cpl)
 
 
 def test_fixture_design_is_not_claimed_certified(paper):
@@ -212,12 +262,18 @@ def test_manager_lead_from_the_latest_telemetry(paper):
     N, L = sc.grid.N, sc.grid.L
     I_now = (np.arange(L) - 1.5).tolist()
     tel = P.Telemetry(v=P.SCHEMA_VERSION, tick=0, t=0.0, V=[48.0] * N, I_t=[10.0] * N, I_load=[10.0] * N,
-                      I_l=I_now, closed=st.closed.tolist(), tripped=st.tripped.tolist(),
-                      Y=st.loads.Y.tolist(), I=st.loads.I.tolist(), P=st.loads.P.tolist(), stamp=0)
+                      I_l=I_now, closed=st.closed.tolist(), tripped=st.tripped.tolist(), stamp=0)
     m.handle((tel, 0.0))
     lead = m.reconf._lead(st, {2}, d_st)
     want = reference_lead(sc.grid, operating_point(sc.grid, st.loads, st.closed, ~st.gone), I_now, 0.2)
     assert np.allclose(lead.V, want.V) and lead.I[2] == 0.0 and np.allclose(lead.I[[0, 1, 3]], want.I[[0, 1, 3]])
+    # a line without a meter reads NaN: the lead takes it at the equilibrium of the design in force
+    tel2 = msgspec.structs.replace(tel, tick=5, I_l=I_now[:-1] + [float("nan")])
+    m.handle((tel2, 0.0))
+    lead2 = m.reconf._lead(st, set(), d_st)
+    want2 = reference_lead(sc.grid, operating_point(sc.grid, st.loads, st.closed, ~st.gone),
+                           I_now[:-1] + [m.design.equilibrium.I_line[-1]], 0.2)
+    assert np.all(np.isfinite(lead2.V)) and np.allclose(lead2.V, want2.V)
     m0 = core(lead_tau=0.0)
     m0.handle((tel, 0.0))
     assert m0.reconf._lead(st, (), d_st) is None
@@ -239,3 +295,47 @@ def test_the_table_reuses_one_designer(paper):
     nb = R.designer.form.n_builds()
     r = R.precompute(key, kinds=("links", "dgs"))
     assert r["solved"] >= 4 and R.designer.form.n_builds() == nb
+
+
+def test_the_declared_states_bands_are_certified_ahead(paper, tmp_path):
+    """The "loads" contingencies: the bands around the declared load states (what an estimate
+    holds before the voltage has moved, twice as wide in current) are certified ahead, as
+    their union (on `paper` one band holds them all); the estimate the detector makes of
+    a declared state is held by it: certified from the table.  The entries are saved with
+    the table and taken back by a restarted manager."""
+    from codesign.errormodel import declared_load_states
+    from services.manager import Redesigner
+    from services.manager.detect import ChangeDetector
+
+    from .test_manager_estimate import Plant
+
+    sc, d0 = paper
+    g = sc.grid
+    R = Redesigner(sc, d0)
+    det = ChangeDetector(g, d0)
+    assert R.anticipate(det.threshold * det.I_nom, det.est.gamma_lo, det.est.gamma_hi) == 1
+    assert R.anticipate(det.threshold * det.I_nom, det.est.gamma_lo, det.est.gamma_hi) == 0  # once
+    u = R.extra[0].band
+    for s in declared_load_states(sc):  # the union holds every declared state's current
+        a = s.loads.current(np.full(g.N, g.V_ref))
+        assert np.all(np.array(u.I_lo) < a) and np.all(a < np.array(u.I_hi))
+    key0 = R.key(PlantState.nominal(g))
+    assert [k[3] for k in R.neighbours(key0, ("loads",))] == R.anticipated == [1]
+    r = R.precompute(key0, kinds=("loads",))
+    assert r["solved"] == 1 and r["failed"] == 0, r
+    zi = declared_load_states(sc)[2]  # Z + I (the paper's 1 s .. 3 s state)
+    plant = Plant(g, zi.loads, seed=31)
+    plant.feed(det, 200, stop_at_trigger=False)
+    det.rebase()
+    st = det.state.copy()
+    n = R.n_solved
+    d = R(g, st, d0, estimate=det.estimate)
+    assert R.n_solved == n and R.last_info.key[3] in R.anticipated and "contingency table" in R.last_info.method
+    assert d.certified and d.certificate.covers.estimate.states == 4
+    assert R.save_table(tmp_path / "t.json") == 1
+    R2 = Redesigner(sc, d0)
+    R2.anticipate(det.threshold * det.I_nom, det.est.gamma_lo, det.est.gamma_hi)
+    assert R2.load_table(tmp_path / "t.json") == 1 and set(R2.cache) == set(R.cache)
+    # a band known to fail is not used: the estimate gets a band of its own
+    R.failed[((), (), (), 1)] = "test"
+    assert R.key(st, estimate=det.estimate)[3] == 2

@@ -24,7 +24,7 @@ CHANGED = {
     O.PlantOptions: O.PlantOptions(
         scenario=SCEN, zenoh=ZEN, mode="realtime", period=2e-3, duration=1.5, substeps=3,
         timeout=0.25, wait_start=False, stats_out="/tmp/s.json", telemetry_every=7,
-        trace_batch=10, rt_priority=20),
+        trace_batch=10, rt_priority=20, sensor_noise="off", sensor_seed=4),
     O.ControllerOptions: O.ControllerOptions(
         scenario=SCEN, zenoh=ZEN, dg=3, mode="realtime", peer_timeout=0.125, log_every=9,
         transfer="integrator", transfer_ticks=0, rt_priority=5),
@@ -43,9 +43,10 @@ CHANGED = {
         scenario=SCEN, design="d.json", mode="realtime", duration=2.0, period=2e-3, out="/tmp/u",
         listen="tcp/127.0.0.1:1", connect="tcp/127.0.0.1:2", monitor=True, record="essential",
         redesign=False, redesign_initial=True, margin=0, timeout=1.0, start_timeout=5.0,
-        wall_timeout=9.0, rt_priority=1),
+        wall_timeout=9.0, rt_priority=1, sensor_noise="off", sensor_seed=5),
     O.DrillOptions: O.DrillOptions(drill="link-drop", out="/tmp/d", mode="realtime", period=2e-3,
-                                   listen="tcp/127.0.0.1:3", timeout=1.0, rt_priority=2, list=True),
+                                   listen="tcp/127.0.0.1:3", timeout=1.0, rt_priority=2, list=True,
+                                   sensor_noise="off"),
 }
 
 # the modules whose add_parser(subparsers) is the service's own command line

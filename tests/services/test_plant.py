@@ -1,6 +1,7 @@
 """The plant emulator on its own (issue 15): `python -m services.plant` in lockstep against
 fake controllers and a fake manager in the test process (no manager, no controller
-process), and its event queue and config acks as plain objects."""
+process), and its event queue and config acks as plain objects.  The instruments and the
+truth stream (issue 11): tests/services/test_observation.py."""
 
 from __future__ import annotations
 
@@ -71,10 +72,13 @@ def test_plant_events_ramps_live_events_and_leaving_breaker():
 
 
 # ---------------------------------------------------------------- the plant process
-def _law(g):
-    from dcmg_model.model import HierarchicalLaw, local_pi_gains
+def _design(g):
+    """TEST FIXTURE: decentralised PI (omega = 600 rad/s, no consensus: no shares needed)."""
+    from codesign.artifact import fixture_design
+    from dcmg_model.equilibrium import operating_point
+    from dcmg_model.model import local_pi_gains
 
-    return HierarchicalLaw(g, local_pi_gains(g, omega=600.0), None)  # decentralised PI: no shares needed
+    return fixture_design(g, local_pi_gains(g, omega=600.0), np.zeros((g.N, g.N)), operating_point(g))
 
 
 @pytest.mark.timeout(120)
@@ -83,25 +87,30 @@ def test_plant_lockstep_against_fake_controllers(tmp_path):
     order; a lost measurement re-sent; a command that never comes held after --timeout; the
     activation tick of epoch 2 waits for its acks (one never comes: after --timeout); a
     controller whose liveliness ends held; a live ramp, a leaving DG, and the scenario's
-    ramp and line event at their ticks."""
+    ramp and line event at their ticks.  The plant takes its design from the `design`
+    queryable and starts from the equilibrium of its initial loads (plant.initial_state);
+    the fake controllers read its (noisy) measurements."""
     import zenoh
 
+    from codesign.artifact import dumps as design_dumps
     from dcmg_model import scenarios
     from dcmg_model.io import dumps_toml
     from dcmg_model.local_law import LocalLaw
-    from dcmg_model.model import PlantState, steady_state
     from dcmg_model.schema import DGLeaveEvent, LineEvent, LoadEvent
+    from services.plant import initial_state
     from services.zsession import free_port, peer_config
 
     sc = scenarios.get("paper")
     g, N, h, T, timeout = sc.grid, sc.grid.N, 1e-3, 0.6, 0.3
     sc.events = sorted([*[e for e in sc.events if e.t == 0],
-                        LoadEvent(t=0.1, dg="DG2", part="I", scale=1.5, ramp=0.03),
+                        LoadEvent(t=0.1015, dg="DG2", part="I", scale=1.5, ramp=0.03),
                         LineEvent(t=0.35, line=g.lines[0].name, closed=False)], key=lambda e: e.t)
     sc.duration = T
     (tmp_path / "sc.toml").write_text(dumps_toml(sc))
-    law = _law(g)
-    x0 = steady_state(g, PlantState.initial(sc), law)
+    design = _design(g)
+    law = design.law(g)
+    x0, _ = initial_state(sc, design)
+    queried = []
     epP, epH = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     s = zenoh.open(peer_config(epP, epH))
     keys = P.Keys(g.name)
@@ -133,7 +142,7 @@ def test_plant_lockstep_against_fake_controllers(tmp_path):
         s.put(keys.cmd(i), P.encode(P.Command(V, k, i, float(u), float(xi), 1, m.stamp)))
 
     def on_batch(sample):
-        b = P.decode(sample.payload.to_bytes(), P.TelemetryBatch)
+        b = P.decode(sample.payload.to_bytes(), P.TruthBatch)
         with lock:
             batches.append(b.seq)
             rows.extend(b.rows)
@@ -143,10 +152,13 @@ def test_plant_lockstep_against_fake_controllers(tmp_path):
             tel.append(P.decode(sample.payload.to_bytes(), P.Telemetry).tick)
 
     alive = threading.Event()
-    subs = [s.declare_queryable(keys.init, lambda q: q.reply(keys.init, P.encode(
-                P.InitialState(V, list(map(float, x0)), 1, h)))),
+    def on_design(q):
+        queried.append(str(q.key_expr))
+        q.reply(keys.design, design_dumps(design))
+
+    subs = [s.declare_queryable(keys.design, on_design),
             s.declare_subscriber(f"{keys.base}/meas/*", on_meas),
-            s.declare_subscriber(keys.trace, on_batch), s.declare_subscriber(keys.telemetry, on_tel),
+            s.declare_subscriber(keys.truth, on_batch), s.declare_subscriber(keys.telemetry, on_tel),
             s.liveliness().declare_subscriber(keys.alive("plant"), lambda smp: alive.set(), history=True)]
     stats = tmp_path / "stats.json"
     cmd = [sys.executable, "-m", "services.plant", "--scenario", str(tmp_path / "sc.toml"), "--listen", epP,
@@ -186,9 +198,17 @@ def test_plant_lockstep_against_fake_controllers(tmp_path):
     assert ticks == list(range(601)) and R[-1].final and R[-1].cmd_tick == 600
     by = {r.tick: r for r in R if not r.final}
     stamp = {k: r.stamp for k, r in by.items()}
-    # re-send of DG 1's tick 100, answered; DG 2's tick 150 never answered: its tick-149 command held
+    # re-send of DG 1's tick 100, answered; DG 2's tick 150 never answered: its converter holds
+    # the trailing mean of its commands (services.plant.HOLD_TAU, an EWMA of weight h / HOLD_TAU
+    # over the commands of ticks 0..149, i.e. rows 1..150), not the last (noisy) sample
+    from services.plant import HOLD_TAU
     assert (1, 100) in resent
-    assert by[151].cmd_tick == 150 and by[151].u[2] == by[150].u[2] and by[151].u[1] != by[150].u[1]
+    a, ua = min(1.0, h / HOLD_TAU), None
+    for kk in range(1, 151):
+        x = by[kk].u[2]
+        ua = x if ua is None else ua + a * (x - ua)
+    assert by[151].cmd_tick == 150 and by[151].u[1] != by[150].u[1] and c["held.2"] >= 1
+    assert by[151].u[2] == pytest.approx(ua, rel=1e-12) and by[151].u[2] != by[150].u[2]
     assert (stamp[151] - stamp[150]) * 1e-9 >= timeout
     # epoch 2 activates at tick 300: its publication waited for the acks, DG 0's until the timeout
     assert (stamp[300] - stamp[299]) * 1e-9 >= timeout
@@ -197,11 +217,20 @@ def test_plant_lockstep_against_fake_controllers(tmp_path):
     # the live ramp of DG 1's P (x2 over 20 ticks from tick 200), the scenario's ramp and line
     P0 = [by[k].P[0] for k in range(195, 226)]
     assert P0[0] == P0[4] < P0[6] < P0[20] and P0[25] == P0[30] and P0[-1] > P0[0]
-    assert by[99].I[1] < by[110].I[1] < by[130].I[1] == by[140].I[1]
+    assert by[101].I[1] < by[110].I[1] < by[131].I[1] == by[140].I[1]  # from tick 102 (t = 0.1015 s)
     assert by[349].closed[0] and not by[350].closed[0]
     # DG 4 leaves at tick 500: announced, then its breaker opens within 20 ticks
     assert by[500].leaving[3] and not by[500].tripped[3] and by[520].tripped[3]
     assert any(by[k].events for k in (200, 350, 500))
-    # the telemetry key: every 5th tick, the ticks with events, and the closing row
+    # the initial state: the equilibrium of the initial loads under the served design
+    assert queried == [keys.design]
+    np.testing.assert_allclose(by[0].V, x0[:N], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(by[0].I_t, x0[N:2 * N], rtol=0, atol=1e-12)
+    # the telemetry key: every 5th tick, the ticks where a breaker (status contact) changed,
+    # and the closing row - never at a load event (tick 102: the scenario's ramp starts)
     every5 = set(range(0, 601, 5))
-    assert every5 <= set(tel_ticks) and set(tel_ticks) - every5 <= {k for k, r in by.items() if r.events} | {600}
+    contacts = {k for k in range(1, 601) if (by[k].closed, by[k].tripped, by[k].leaving)
+                != (by[k - 1].closed, by[k - 1].tripped, by[k - 1].leaving)}
+    assert {350, 500} <= contacts and len(contacts) == 3, contacts  # the line, leaving, its breaker
+    assert every5 | contacts <= set(tel_ticks) and set(tel_ticks) - every5 <= contacts | {600}
+    assert by[102].events and 102 not in tel_ticks

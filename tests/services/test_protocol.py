@@ -18,15 +18,16 @@ SAMPLES = [
                                  (P.Peer(1, 1.0), P.Peer(3, 0.5)), P.Lead(1200, 0.2, 0.4, -2.5, 0.26)),
              1200, 3, 0.01, "robust:3", "load"),
     P.ConfigAck(V, 2, 3, 1200, True, 1201),
-    P.Telemetry(V, 7, 0.007, [48.0] * 4, [13.0] * 4, [12.0] * 4, [1.0] * 4, [True] * 4, [False] * 4,
-                [0.2] * 4, [3.0] * 4, [100.0] * 4, 99, ["load I x1 at all DGs"], 6, [48.1] * 4,
-                [0.0] * 4),
+    P.Telemetry(V, 7, 0.007, [48.0] * 4, [13.0] * 4, [12.0] * 4, [1.0, float("inf"), 0.5, -0.2],
+                [True] * 4, [False] * 4, 99, 6, [48.1] * 4, [0.0] * 4),
+    P.TruthBatch(V, 3, [P.TruthRow(V, 7, 0.007, [48.0] * 4, [13.0] * 4, [12.0] * 4, [1.0] * 4, [True] * 4,
+                                   [False] * 4, [0.2] * 4, [3.0] * 4, [100.0] * 4, 99,
+                                   ["load I x1 at all DGs"], 6, [48.1] * 4, [0.0] * 4)]),
     P.EventMsg(V, LoadEvent(t=0.0, dg="DG2", part="P", scale=1.5), 100, "test"),
     P.EventMsg(V, LineEvent(t=0.0, line="L2", closed=False)),
     P.EventMsg(V, DGTripEvent(t=0.0, dg=1)),
     P.Status(V, "controller", 2, 7, 3, {"malformed": 1}, [1], {"v": 0.1}, "x"),
     P.Control(V, "start"),
-    P.InitialState(V, [48.0] * 16, 1, 1e-3, "robust"),
 ]
 
 
@@ -42,6 +43,22 @@ def test_wrong_kind_rejected(msg):
     other = P.Share if not isinstance(msg, P.Share) else P.Command
     with pytest.raises(P.ProtocolError, match=other.__name__):
         P.decode(data, other)
+
+
+def test_telemetry_carries_no_load_model_field():
+    """The observation boundary: the control side's Telemetry has the instruments' fields
+    only (no ZIP parameter, no event description); the truth row has them."""
+    tel = set(P.Telemetry.__struct_fields__)
+    assert not tel & {"Y", "I", "P", "events"}, tel
+    assert tel == {"v", "tick", "t", "V", "I_t", "I_load", "I_l", "closed", "tripped", "stamp",
+                   "cmd_tick", "u", "xi", "final", "leaving"}
+    assert {"Y", "I", "P", "events", "V", "I_t", "I_load", "I_l"} <= set(P.TruthRow.__struct_fields__)
+    assert P.Keys("g").truth == "dcmg/g/truth"
+    # a Telemetry payload of the schema before (with Y, I, P, events) is rejected, not misread
+    old = msgspec.msgpack.encode(["telemetry", V, 7, 0.0, [48.0], [1.0], [1.0], [], [], [False],
+                                  [0.1], [0.0], [0.0], 5, [], -1, [], [], False, []])
+    with pytest.raises(P.ProtocolError):
+        P.decode(old, P.Telemetry)
 
 
 def test_schema_version_checked():

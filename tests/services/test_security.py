@@ -149,6 +149,9 @@ MATRIX = [
     ("plant", K.config(0), False),
     ("plant", K.cmd(0), False),
     ("plant", K.telemetry, True),
+    ("plant", K.truth, True),  # the ground truth: the plant only (read by the recorder only,
+    ("manager", K.truth, False),  # tests/services/test_observation.py)
+    ("controller-0", K.truth, False),
     ("plant", K.meas(0), True),
     ("manager", K.cmd(0), False),
     ("manager", K.meas(0), False),

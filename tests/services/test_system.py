@@ -1,7 +1,8 @@
 """The whole system as real OS processes over real zenoh sessions on 127.0.0.1.
 
 (a) a lockstep run of `paper` equals the offline sample-and-hold simulation with the
-    same design to 1e-6 relative on every state;
+    same design to 1e-6 relative on every state, with the sensors' noise on (the same
+    counter-based noise, dcmg_model/sensors.py) and off;
 (b) a load step makes the manager re-design, every DG switches within 1 s, and
     current sharing comes back;
 (c) a reconfiguration changes a controller's subscriptions: it stops receiving a
@@ -54,8 +55,9 @@ class Watch:
             return self.status.get(name)
 
 
-def _offline(design_path, duration):
+def _offline(design_path, duration, noise="on"):
     from dcmg_model import scenarios
+    from dcmg_model.sensors import SensorModel
     from dcmg_model.simulate import simulate, trace_columns
     from codesign.artifact import load_design
 
@@ -63,19 +65,24 @@ def _offline(design_path, duration):
     sc.duration = duration
     sc.events = [e for e in sc.events if e.t <= duration]
     law = load_design(design_path).law(sc.grid)
-    return trace_columns(simulate(sc, law, control_period=1e-3))
+    sens = SensorModel.for_grid(sc.grid, noise == "on", 0)  # the plant's default seed
+    return trace_columns(simulate(sc, law, control_period=1e-3, sensors=sens))
 
 
-def test_a_lockstep_equals_offline_zoh(tmp_path, design_file):
+@pytest.mark.parametrize("noise", ["on", "off"])
+def test_a_lockstep_equals_offline_zoh(tmp_path, design_file, noise):
     dur = 1.5  # the constant-current loads are added at 1 s
     with launcher(tmp_path, "--scenario", "paper", "--design", str(design_file), "--duration", str(dur),
-                  "--no-redesign") as (p, ep, out):
+                  "--no-redesign", "--sensor-noise", noise) as (p, ep, out):
         rc = p.wait(90)
     assert rc == 0, launcher_log(tmp_path)
     import pandas as pd
 
     tr = pd.read_parquet(out / "trace.parquet")
-    off = _offline(design_file, dur)
+    off = _offline(design_file, dur, noise)
+    if noise == "on":  # the control: the noiseless offline run is not what the noisy plant did
+        quiet = _offline(design_file, dur, "off")
+        assert np.max(np.abs(tr["V_DG1"].to_numpy() - quiet["V_DG1"])) > 1e-4
     assert len(tr) == off["t"].size == 1501
     np.testing.assert_allclose(tr["t"].to_numpy(), off["t"], rtol=0, atol=1e-12)
     states = [c for c in off if c.split("_")[0] in ("V", "I", "v", "u") and c != "t"]
@@ -87,23 +94,29 @@ def test_a_lockstep_equals_offline_zoh(tmp_path, design_file):
         rel = np.max(np.abs(a - b) / scale)
         worst = max(worst, rel)
         assert rel <= 1e-6, f"{c}: relative difference {rel:.3g}"
+    print(f"lockstep vs offline, sensor noise {noise}: worst relative difference {worst:.3g}")
     # the run really moved: the load step changed the currents by more than the tolerance
     assert np.ptp(tr["I_t_DG1"]) > 1.0
     stats = json.loads((out / "plant_stats.json").read_text())
-    assert stats["ticks"] == 1501 and stats["timeouts"] == 0
+    assert stats["ticks"] == 1501 and stats["timeouts"] == 0 and stats["sensors"]["noise"] == noise
     run = json.loads((out / "run.json").read_text())
     assert all(rc == 0 for rc in run["children"].values()), run["children"]
     assert not leftover(ep)
 
 
 def test_b_load_step_redesign(tmp_path, design_file):
+    # sensor noise off: the instantaneous spread at the stage end is what is judged here (the
+    # manager's re-design path from measured, noiseless currents); with the noise on, the
+    # fixture gains put a ripple of several % on the instantaneous currents, and the drills
+    # judge sharing on 100 ms means (tests/services/test_drills.py)
     dur = 2.9  # the constant-current load step at 1 s, then 1.9 s to restore sharing
     with launcher(tmp_path, "--scenario", "paper", "--design", str(design_file), "--duration", str(dur),
-                  "--record", "essential") as (p, ep, out):
+                  "--record", "essential", "--sensor-noise", "off") as (p, ep, out):
         rc = p.wait(120)
     assert rc == 0, launcher_log(tmp_path)
     man = json.loads((out / "manager.json").read_text())
-    rcs = [r for r in man["reconfigs"] if "load I" in r["reason"]]
+    # the manager sees a change of the measured load current, never which ZIP part changed
+    rcs = [r for r in man["reconfigs"] if r["reason"].startswith("load")]
     assert len(rcs) == 1, man["reconfigs"]
     r = rcs[0]
     assert r["all_active_s"] is not None and r["all_active_s"] < 1.0, r
@@ -243,5 +256,6 @@ def test_e_malformed_payloads_counted_and_dropped(tmp_path, design_file):
     assert c0.get("malformed.share", 0) >= n  # share/1: controller 0 listens to DG 2 (index 1)
     assert ctl.counters.get("malformed.share", 0) >= n + 1  # + the NaN share
     rec = json.loads((out / "raw" / "recorder.json").read_text())
-    assert rec["telemetry_ticks"] == 5001  # nothing lost: every plant tick recorded
+    assert rec["ticks"] == 5001  # nothing lost: every plant tick recorded (the truth rows)
+    assert rec["truth"]["rows"] == 5001 and rec["truth"]["contiguous"]
     assert sum(rec["malformed"].values()) >= n * 4

@@ -1,0 +1,813 @@
+"""The secondary layer's stage: its gains kappa per grid and the certificate of the extended loop.
+
+The law (issue 11 item 3; the contract shared with dcmg_model.local_law, Eq:secondary of
+docs/theory.md), per DG i, secondary state delta_i [V], kappa_ij = kappa_ji >= 0
+[V/s per A/kW] on the consensus links::
+
+    d delta_i/dt = - sum_j kappa_ij (s_i - s_j),        s_i = I_ti / P_ni
+    u_i     = u_s,i + k_V (V_i - V_r,i - delta_i) + k_I (I_ti - I_t,i) + k_v v_i + sum_j k_ij (s_i - s_j)
+    dv_i/dt = V_i - V_r,i - delta_i
+
+Extended error system (Eq:DG_error_dynamic and Eq:Line_error_dynamic of codesign/errormodel.py
+plus the delta rows), state [V~, I~_t, v~, I~_l, delta~] (the order of
+dcmg_model.model.StateIndex with S = N)::
+
+    C_t dV~/dt    = -Y_A V~ + I~_t - (B I~_l)_i + phi_i(V~) + w_v
+    L_t dI~_t/dt  = (k_V - 1) V~ - k_V delta~ + (k_I - R_t) I~_t + k_v v~ + (K_I I~_t)_i + w_c
+    dv~/dt        = V~ - delta~
+    L_l dI~_l/dt  = -R_l I~_l + (B^T V~)_l + w-bar_l
+    d delta~/dt   = -Lap(kappa) diag(P_n)^-1 I~_t
+
+**The conserved sum.**  1_c^T Lap(kappa) = 0 for the indicator 1_c of every connected component
+c of the kappa graph (an isolated DG is a component of its own), so each sum_{i in c} delta_i is
+conserved: the full linearisation has a zero eigenvalue per component, on the direction of
+the conserved sum, and no certificate of asymptotic stability exists in full coordinates.
+On the invariant subspace "every component sum = its initial value" the error is
+delta~ = U xi with U (N x (N - n_c)) an orthonormal basis of the complement of the indicators
+(:func:`reduction_basis`); the reduced coordinates [V~, I~_t, v~, I~_l, xi] hold the loop
+exactly (A T = T A_r, T = blkdiag(I, U), because the delta rows lie in range(U)) and
+|delta~| = |xi|.  Every equilibrium of one invariant subspace is certified by the same LMI.
+
+**The certificate** (:class:`ExtendedLMI`): a dense quadratic storage V = x_r^T P x_r of the
+reduced extended error system and the CPL part as the same sector-bounded nonlinearity phi_i in
+[a_i, b_i] (Lm:sector_bounded, errata 3 and 4: the S-procedure on [V~_i; phi_i]) as the global
+stage; certified iff W = -D F D re-evaluated in numpy from the returned numbers is positive
+definite, P > 0, zero slack and the solver (Clarabel) status optimal.  The sector covers every
+declared load state at its re-chosen reference AND at the equilibria of the extended loop with
+the references held at those of any declared state (:func:`held_equilibrium`: V = V_r + delta,
+exact sharing, component sums of delta 0), because the secondary layer moves the equilibrium
+away from V_r.  Why dense and without the disturbance channels: see the class doc and
+docs/theory.md section 12 (the H-inf norm of the extended loop is computed by codesign.verify).
+
+**The gains** (:func:`choose_kappa`): kappa = c W over the designed consensus links (W the
+symmetric link weights |k_ij|/max|k|); c from a scan of quasi-static loop rates c lambda_W: each
+candidate must keep the linearised extended loop stable at every declared and held equilibrium,
+in continuous time and sampled at the controllers' 1 ms (and 2 ms: a margin); the linearised loop
+with the references held predicts the sharing spread 1 to 2 s after each load event; the
+smallest c reaching the target (0.05 %) is certified first, then the larger, then the smaller
+(without one reaching it, the best predicted first), and the first certified one is kept.  If no
+candidate is certified, kappa = 0 and the reason is stated (an honest failure).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+
+import cvxpy as cp
+import numpy as np
+import scipy.linalg as sl
+
+from dcmg_model.network import arrays as grid_arrays
+from dcmg_model.schema import Grid
+
+from .errormodel import LoadState, NetworkedModel, Sector, consensus_matrix, linear_slope, tight_sector
+from .lmi import min_eig
+from .solve import solve
+
+EPS = 1e-3  # LMI margin (scaled): F <= -EPS I, P >= EPS I
+KAPPA_TOL = 1e-12  # kappa_ij below this is no link
+
+
+# ------------------------------------------------------------------ reduced coordinates
+def check_kappa(kappa, N: int) -> np.ndarray:
+    """kappa as a symmetric (N, N) array >= 0 with zero diagonal; a bad value is a ValueError
+    naming it."""
+    K = np.asarray(kappa, float)
+    if K.shape != (N, N):
+        raise ValueError(f"kappa: shape {K.shape}, expected ({N}, {N})")
+    if not np.all(np.isfinite(K)):
+        raise ValueError(f"kappa: entries must be finite, got {K[~np.isfinite(K)][:3].tolist()}")
+    if np.any(K < 0):
+        i, j = np.argwhere(K < 0)[0]
+        raise ValueError(f"kappa[{i}][{j}] = {float(K[i, j])!r}: secondary gains must be >= 0 [V/s per A/kW]")
+    if not np.allclose(K, K.T, rtol=1e-12, atol=0.0):
+        i, j = np.argwhere(~np.isclose(K, K.T, rtol=1e-12, atol=0.0))[0]
+        raise ValueError(f"kappa[{i}][{j}] = {float(K[i, j])!r} != kappa[{j}][{i}] = {float(K[j, i])!r}: "
+                         "kappa must be symmetric")
+    if np.any(np.diag(K) != 0):
+        raise ValueError(f"kappa: non-zero diagonal {np.diag(K).tolist()}")
+    return K.copy()
+
+
+def consensus_components(kappa) -> list[list[int]]:
+    """The connected components of the graph kappa_ij > 0 (isolated DGs are components of their own)."""
+    from scipy.sparse.csgraph import connected_components
+    K = np.asarray(kappa, float) > KAPPA_TOL
+    _, lab = connected_components(K | K.T, directed=False)
+    return [np.nonzero(lab == c)[0].tolist() for c in range(lab.max() + 1)]
+
+
+def reduction_basis(kappa) -> np.ndarray:
+    """U (N, N - n_c): an orthonormal basis of the vectors with zero sum on every component of
+    the kappa graph (delta~ = U xi on the invariant subspace of the conserved sums)."""
+    K = np.asarray(kappa, float)
+    N = K.shape[0]
+    E = np.zeros((N, 0))
+    for comp in consensus_components(K):
+        e = np.zeros((N, 1))
+        e[comp, 0] = 1.0 / np.sqrt(len(comp))
+        E = np.hstack([E, e])
+    # complement of range(E) (orthonormal columns): the null space of E^T
+    U = sl.null_space(E.T)
+    return U.reshape(N, N - E.shape[1])
+
+
+def laplacian(kappa) -> np.ndarray:
+    K = np.asarray(kappa, float)
+    return np.diag(K.sum(axis=1)) - K
+
+
+# ------------------------------------------------------------------ the extended linear model
+@dataclass
+class ExtendedModel:
+    """The linear part of the extended error system (module doc), full and reduced."""
+
+    net: NetworkedModel
+    K0: np.ndarray  # (N, 3)
+    k: np.ndarray  # (N, N) consensus gains [V per A/kW]
+    kappa: np.ndarray  # (N, N) secondary gains [V/s per A/kW]
+    T_p: float = 0.0  # [s] proportional time: the reference shift is delta + T_p d delta/dt
+    cache: dict | None = None  # shared by the candidates of a scan: the primary closed loop per slope
+    U: np.ndarray = field(init=False)
+
+    def __post_init__(self):
+        N = self.net.N
+        self.K0 = np.asarray(self.K0, float).reshape(N, 3)
+        self.k = np.asarray(self.k, float)
+        self.kappa = check_kappa(self.kappa, N)
+        self.U = reduction_basis(self.kappa)
+
+    @property
+    def n_phys(self) -> int:
+        return 3 * self.net.N + self.net.nL
+
+    @property
+    def r(self) -> int:
+        return self.U.shape[1]
+
+    def coupling(self) -> tuple[np.ndarray, np.ndarray]:
+        """(B_delta (3N+L, N): delta into the physical rows, C_delta (N, 3N+L): d delta/dt)."""
+        m, N = self.net, self.net.N
+        Bd = np.zeros((self.n_phys, N))
+        Bd[N + np.arange(N), np.arange(N)] = -self.K0[:, 0] / m.L_t  # -k_V delta / L_t
+        Bd[2 * N + np.arange(N), np.arange(N)] = -1.0  # dv = V - V_r - delta
+        Cd = np.zeros((N, self.n_phys))
+        Cd[:, N:2 * N] = -laplacian(self.kappa) / m.P_n[None, :]  # -Lap(kappa) diag(P_n)^-1 I~
+        return Bd, Cd
+
+    def physical(self, slope=None) -> np.ndarray:
+        """The physical block with the proportional part of the secondary layer: the integrator's
+        reference shift delta~ + T_p C_delta x~ (Eq:secondary_pi)."""
+        if self.cache is not None:
+            key = None if slope is None else np.asarray(slope, float).tobytes()
+            A = self.cache.get(key)
+            if A is None:
+                A = self.cache[key] = self.net.closed_loop(self.K0, self.k, slope)
+        else:
+            A = self.net.closed_loop(self.K0, self.k, slope)
+        if self.T_p:  # the integrator rows: dv~/dt = V~ - delta~ - T_p d delta~/dt
+            _, Cd = self.coupling()
+            N = self.net.N
+            A = A.copy()
+            A[2 * N:3 * N, :] -= self.T_p * Cd
+        return A
+
+    def full(self, slope=None) -> np.ndarray:
+        """The (4N+L)-square matrix in [V~, I~_t, v~, I~_l, delta~] (zero eigenvalue per component)."""
+        A = self.physical(slope)
+        Bd, Cd = self.coupling()
+        N = self.net.N
+        return np.block([[A, Bd], [Cd, np.zeros((N, N))]])
+
+    def embedding(self) -> np.ndarray:
+        """T = blkdiag(I_{3N+L}, U): x_full = T x_r."""
+        return sl.block_diag(np.eye(self.n_phys), self.U)
+
+    def reduced(self, slope=None) -> np.ndarray:
+        """A_r = T^T A T on [V~, I~_t, v~, I~_l, xi] (exact: A T = T A_r)."""
+        A = self.physical(slope)
+        Bd, Cd = self.coupling()
+        return np.block([[A, Bd @ self.U], [self.U.T @ Cd, np.zeros((self.r, self.r))]])
+
+    def B_phi(self) -> np.ndarray:
+        m = self.net
+        B = np.zeros((self.n_phys + self.r, m.N))
+        B[np.arange(m.N), np.arange(m.N)] = 1.0 / m.C_t
+        return B
+
+    def B_w(self) -> np.ndarray:
+        return np.vstack([self.net.B_w(), np.zeros((self.r, self.net.B_w().shape[1]))])
+
+
+def extended_model(grid: Grid, Y_A, K0, k, kappa, T_p: float = 0.0) -> ExtendedModel:
+    return ExtendedModel(NetworkedModel.of(grid, Y_A), K0, k, kappa, T_p)
+
+
+# ------------------------------------------------------------------ equilibria with references held
+def held_equilibrium(grid: Grid, loads, V_r, u_s, I_t_ref, K0, k, kappa, closed=None, tol: float = 1e-10) -> dict:
+    """The equilibrium of the extended loop for `loads` with the references (V_r, u_s, I_t_ref)
+    held and every component sum of delta at 0: exact sharing s_i = s_c on every component c of
+    the kappa graph, V = V_r + delta, KCL with the lines' steady currents.  Newton on
+    [V (N), s_c per component of two or more DGs, I_t of an isolated DG (its V = V_r)].
+    Returns dict V, I_t, v, I_l, delta, s (A/kW per DG), op (an OperatingPoint-like record)."""
+    a = grid_arrays(grid)
+    N, L = grid.N, grid.L
+    cl = np.ones(L) if closed is None else np.asarray(closed, float)
+    Lg = (a.B * (cl / a.R)) @ a.B.T
+    V_r = np.asarray(V_r, float)
+    comps = consensus_components(kappa)
+    multi = [c for c in comps if len(c) >= 2]
+    single = [c[0] for c in comps if len(c) == 1]
+    nm, ns = len(multi), len(single)
+    Mi = np.zeros((N, nm))  # I_t = P_n s_c on a component
+    for c, comp in enumerate(multi):
+        Mi[comp, c] = a.P_n[comp]
+    Si = np.zeros((N, ns))
+    for c, i in enumerate(single):
+        Si[i, c] = 1.0
+    I_guess = loads.current(V_r) + Lg @ V_r
+    s0 = [I_guess[comp].sum() / a.P_n[comp].sum() for comp in multi]
+    z = np.concatenate([V_r, s0, I_guess[single]])
+
+    def F(z):
+        V, y = z[:N], z[N:]
+        I_t = Mi @ y[:nm] + Si @ y[nm:]
+        kcl = I_t - loads.current(V) - Lg @ V
+        sums = [np.sum(V[comp] - V_r[comp]) for comp in multi]
+        fix = [V[i] - V_r[i] for i in single]
+        return np.concatenate([kcl, sums, fix])
+
+    def J(z):
+        V = z[:N]
+        dI = loads.Y - loads.P / V**2  # d I_L / dV
+        top = np.hstack([-np.diag(dI) - Lg, Mi, Si])
+        rows = [top]
+        for comp in multi:
+            r = np.zeros(N + nm + ns)
+            r[comp] = 1.0
+            rows.append(r[None, :])
+        for i in single:
+            r = np.zeros(N + nm + ns)
+            r[i] = 1.0
+            rows.append(r[None, :])
+        return np.vstack(rows)
+
+    for _ in range(50):
+        f = F(z)
+        if np.max(np.abs(f)) < tol * max(1.0, float(np.max(np.abs(I_guess)))):
+            break
+        z = z - np.linalg.solve(J(z), f)
+    V, y = z[:N], z[N:]
+    I_t = Mi @ y[:nm] + Si @ y[nm:]
+    res = float(np.max(np.abs(F(z))))
+    if not np.all(np.isfinite(z)) or res > 1e-6 or np.any(V <= 0):
+        raise ValueError(f"held_equilibrium: no equilibrium of the extended loop found (residual {res:.3g} A)")
+    K0 = np.asarray(K0, float).reshape(N, 3)
+    u_G = consensus_matrix(k, a.P_n) @ I_t
+    u_eq = V + a.R_t * I_t  # the filter at rest: u = V + R_t I_t
+    v = (u_eq - np.asarray(u_s, float) - K0[:, 1] * (I_t - np.asarray(I_t_ref, float)) - u_G) / K0[:, 2]
+    I_l = cl * (a.B.T @ V) / a.R
+    return {"V": V, "I_t": I_t, "v": v, "I_l": I_l, "delta": V - V_r, "s": I_t / a.P_n, "residual_A": res}
+
+
+def _state_at(ls: LoadState, V) -> LoadState:
+    """A LoadState whose reference is the equilibrium voltage V (for the sector)."""
+    return LoadState(t=ls.t, loads=ls.loads, op=dataclasses.replace(ls.op, V_r=np.asarray(V, float)))
+
+
+def held_states(grid: Grid, states: list[LoadState], K0, k, kappa) -> tuple[list[LoadState], list[dict]]:
+    """The equilibria of the extended loop for every (reference of declared state r, loads of
+    declared state s): LoadStates whose op.V_r is the equilibrium voltage (for the sector and
+    the linearisations), and a record per pair (r, s, max |delta| [V], in window)."""
+    out, rec = [], []
+    for ir, sr in enumerate(states):
+        for is_, ss in enumerate(states):
+            if ir == is_:
+                out.append(ss)  # delta = 0: the operating point itself (exact sharing at V_r)
+                continue
+            e = held_equilibrium(grid, ss.loads, sr.op.V_r, sr.op.u_s, sr.op.I_t, K0, k, kappa, ss.op.closed)
+            inside = bool(np.all(e["V"] >= grid.V_min) and np.all(e["V"] <= grid.V_max))
+            rec.append({"ref": ir, "loads": is_, "max_abs_delta_V": float(np.abs(e["delta"]).max()),
+                        "in_window": inside})
+            if inside:
+                out.append(_state_at(ss, e["V"]))
+    return out, rec
+
+
+def extended_sector(grid: Grid, states: list[LoadState], held: list[LoadState]) -> Sector:
+    """The tight sector (Lm:sector_bounded) over the declared states at their references and at
+    the held-reference equilibria (Y_A the design's: the smallest Z load of the declared states)."""
+    s1 = tight_sector(grid, states)
+    s2 = tight_sector(grid, held) if held else s1
+    return Sector(a=np.minimum(s1.a, s2.a), b=np.maximum(s1.b, s2.b), Y_A=s1.Y_A)
+
+
+# ------------------------------------------------------------------ the certificate of the extended loop
+def quasi_static_map(model: ExtendedModel) -> np.ndarray:
+    """M ((3N+L) x N): the equilibrium of the physical error loop for a constant delta~
+    (A_phys M + B_delta = 0), local by construction: V~ = delta~, I~_l = R^-1 B^T delta~,
+    I~_t = (Y_A + B R^-1 B^T) delta~ (KCL at rest), v~ = (delta~ - (k_I - R_t + K_I) I~_t) / k_v
+    (the filter at rest, Eq:DG_error_dynamic)."""
+    m, N = model.net, model.net.N
+    Lg = (m.B / m.R[None, :]) @ m.B.T
+    MI = np.diag(m.Y_A) + Lg
+    KI = consensus_matrix(model.k, m.P_n)
+    Mv = (np.eye(N) - (np.diag(model.K0[:, 1] - m.R_t) + KI) @ MI) / model.K0[:, 2][:, None]
+    return np.vstack([np.eye(N), MI, Mv, (m.B.T / m.R[:, None])])
+
+
+class ExtendedLMI:
+    """The Lyapunov LMI of the reduced extended loop with the sector (module doc), for one grid,
+    sector and kappa pattern (the basis U): a dense storage P of [x~, xi], multipliers tau_i:
+
+        F = [[He(P A_r) + sum_i tau_i (-a_i b_i) e_i e_i^T, P B_phi + sum_i tau_i (a_i+b_i)/2 e_i f_i^T],
+             [*, -diag(tau)]]  <=  -eps I,        P >= eps I
+
+    (the S-procedure of the global stage, errata 4, on [V~_i; phi_i]).  One DPP problem: the
+    scaled A_r is a Parameter, so every candidate magnitude re-solves without canonicalisation.
+
+    Why dense and why without the disturbance channels: delta~ moves the physical equilibrium by
+    M delta~ (:func:`quasi_static_map`: V_i, the lines at i, the currents of i and its
+    neighbours), which a storage block-diagonal per DG cannot follow -- such an LMI (with the
+    conserved sums moved to -mu, in the coordinates x~ - M delta~ too) was infeasible on `paper`
+    for every magnitude tried (c = 0.01 to 100); a dense storage is.  Clarabel's interior-point
+    cost grows with the cube of the dense cone (svec of the LMI: 4753 entries for a 10-DG grid
+    with the channels w): with w one 10-DG solve took 170 s, without it 14 s (7 s for 8 DGs).  So
+    this certificate is the stability of the nonlinear extended loop for every phi in the sector;
+    its H-inf norm in the physical channels is computed exactly (Hamiltonian) by codesign.verify
+    and reported next to the design's gamma.
+
+    Scaling (errata 10): energy coordinates W = [sqrt C_t, sqrt L_t, sqrt C_t w_b, sqrt L_l, W_xi]
+    with W_xi the mean energy norm of the response M e_i one volt of delta~ stands for, time
+    t^ = w_b t (w_b = median 1/sqrt(L_t C_t)), D = [1/(W sqrt w_b), sqrt(C_t w_b)] on [x, phi]:
+    the solved matrix is D F D with P~ = W^-1 P W^-1, tau~ = tau C_t w_b, every coefficient O(1)."""
+
+    def __init__(self, model: ExtendedModel, sector: Sector, eps: float = EPS):
+        m = model.net
+        N, r = m.N, model.r
+        self.model, self.sector, self.eps = model, sector, float(eps)
+        self.U = model.U.copy()
+        self.n = n = model.n_phys + r
+        self.wb = wb = float(np.median(1.0 / np.sqrt(m.L_t * m.C_t)))
+        Wp = np.concatenate([np.sqrt(m.C_t), np.sqrt(m.L_t), np.sqrt(m.C_t) * wb, np.sqrt(m.L)])
+        Wd = float(np.mean(np.maximum(np.linalg.norm(Wp[:, None] * quasi_static_map(model), axis=0),
+                                      np.sqrt(np.mean(m.C_t)))))
+        self.W = W = np.concatenate([Wp, np.full(r, Wd)])
+        self.Bp = W[:, None] * model.B_phi() * np.sqrt(m.C_t)[None, :]
+        rr = 1.0 / (m.C_t * wb)  # dV / dphi of the congruence
+        a, b = sector.a, sector.b
+        self.c1, self.c2 = -a * b * rr**2, 0.5 * (a + b) * rr  # S_i on (V~_i, V~_i), (V~_i, phi_i)
+        E = np.zeros((n, N))
+        E[np.arange(N), np.arange(N)] = 1.0
+        self.P = cp.Variable((n, n), symmetric=True)
+        self.tau = cp.Variable(N, nonneg=True)
+        self.A = cp.Parameter((n, n), name="A_r_scaled")
+        PA = self.P @ self.A
+        X = PA + PA.T + E @ cp.diag(cp.multiply(self.c1, self.tau)) @ E.T
+        Xp = self.P @ self.Bp + E @ cp.diag(cp.multiply(self.c2, self.tau))
+        Mx = cp.bmat([[X, Xp], [Xp.T, -cp.diag(self.tau)]])
+        self.prob = cp.Problem(cp.Minimize(cp.sum(self.tau) * 0.0),
+                               [0.5 * (Mx + Mx.T) << -self.eps * np.eye(n + N), self.P >> self.eps * np.eye(n)])
+        self.n_solves = 0
+
+    def scaled_A(self, kappa, T_p: float = 0.0) -> np.ndarray:
+        """W A_r W^-1 / w_b for kappa, T_p (kappa's consensus components must be this LMI's)."""
+        mod = ExtendedModel(self.model.net, self.model.K0, self.model.k, kappa, T_p)
+        if mod.r != self.U.shape[1] or not np.allclose(mod.U @ mod.U.T, self.U @ self.U.T, atol=1e-10):
+            raise ValueError("ExtendedLMI: kappa's consensus components differ from this LMI's pattern")
+        mod.U = self.U
+        return (self.W[:, None] * mod.reduced() / self.W[None, :]) / self.wb
+
+    def matrix(self, A: np.ndarray, P: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """D F D in numpy from the variable values (the re-check, no cvxpy)."""
+        N = self.model.net.N
+        X = P @ A
+        X = X + X.T
+        X[np.arange(N), np.arange(N)] += self.c1 * tau
+        Xp = P @ self.Bp
+        Xp[np.arange(N), np.arange(N)] += self.c2 * tau
+        return np.block([[X, Xp], [Xp.T, -np.diag(tau)]])
+
+    def certify(self, kappa, T_p: float = 0.0) -> dict:
+        """Solve for kappa.  Valid iff W = -D F D, re-evaluated in numpy from the returned P, tau,
+        is positive definite, P > 0, zero slack, and the solver status is optimal (or
+        optimal_inaccurate: the numpy check decides; the status is recorded)."""
+        t0 = time.perf_counter()
+        A = self.scaled_A(kappa, T_p)
+        self.A.value = A
+        status = solve(self.prob, max_threads=1)
+        self.n_solves += 1
+        out = {"status": status, "valid": False, "min_eig": None, "P_min_eig": None, "slack_trace": 0.0,
+               "dim": int(self.n + self.model.net.N), "reduced_states": int(self.n)}
+        if self.P.value is not None and self.tau.value is not None:
+            P = 0.5 * (self.P.value + self.P.value.T)
+            tau = np.maximum(np.asarray(self.tau.value, float), 0.0)
+            out.update(min_eig=min_eig(-self.matrix(A, P, tau)), P_min_eig=min_eig(P),
+                       tau=tau.tolist())
+            out["valid"] = bool(status in ("optimal", "optimal_inaccurate") and out["min_eig"] > 0
+                                and out["P_min_eig"] > 0)
+        out["solve_s"] = time.perf_counter() - t0
+        return out
+
+
+# ------------------------------------------------------------------ sampled loop, sharing prediction
+def sampled_radius(model: ExtendedModel, slope=None, h: float = 1e-3) -> float:
+    """Spectral radius of the sampled extended loop on the invariant subspace: the plant
+    [V, I_t, I_l] held-input exact (ZOH over h [s]), the law's v and delta by forward Euler
+    (what dcmg_model.local_law.LocalLaw.step does at the control period h).  < 1: stable."""
+    m, N, nL = model.net, model.net.N, model.net.nL
+    Af = model.full(slope)
+    ip = np.r_[0:2 * N, 3 * N:3 * N + nL]  # plant states in x
+    il = np.r_[2 * N:3 * N, 3 * N + nL:4 * N + nL]  # law states (v, delta)
+    Ku = np.zeros((N, Af.shape[0]))  # u = Ku x (deviations): the law's part of the I rows, times L_t
+    Ku[:, :] = Af[N:2 * N, :] * m.L_t[:, None]
+    Ku[np.arange(N), np.arange(N)] += 1.0  # remove the plant's own -V/L_t and -R_t I/L_t
+    Ku[np.arange(N), N + np.arange(N)] += m.R_t
+    App = Af[np.ix_(ip, ip)].copy()
+    App[N:2 * N, :] = 0.0
+    App[N:2 * N, :N] = -np.diag(1.0 / m.L_t)
+    App[N:2 * N, N:2 * N] = -np.diag(m.R_t / m.L_t)
+    Bu = np.zeros((ip.size, N))
+    Bu[N + np.arange(N), np.arange(N)] = 1.0 / m.L_t
+    n = ip.size
+    key = ("zoh", h, None if slope is None else np.asarray(slope, float).tobytes())
+    EM = model.cache.get(key) if model.cache is not None else None
+    if EM is None:  # the plant's ZOH depends on the slope and h only (shared by the candidates)
+        Mx = np.zeros((n + N, n + N))
+        Mx[:n, :n] = App * h
+        Mx[:n, n:] = Bu * h
+        EM = sl.expm(Mx)
+        if model.cache is not None:
+            model.cache[key] = EM
+    E, G = EM[:n, :n], EM[:n, n:]
+    nx = Af.shape[0]
+    Ad = np.zeros((nx, nx))
+    Ad[np.ix_(ip, np.arange(nx))] = G @ Ku
+    Ad[np.ix_(ip, ip)] += E
+    Ad[np.ix_(il, np.arange(nx))] = h * Af[il, :]
+    Ad[il, il] += 1.0
+    T = model.embedding()
+    return float(np.abs(np.linalg.eigvals(T.T @ Ad @ T)).max())
+
+
+def _x_of(e: dict) -> np.ndarray:
+    return np.concatenate([e["V"], e["I_t"], e["v"], e["I_l"], e["delta"]])
+
+
+def event_responses(grid: Grid, p_states: list[LoadState], events, K0, k, kappa, Y_A) -> list[dict]:
+    """For each load event (s0 -> s1) with the references held at the nominal operating point
+    (p_states[0]): the held equilibria before and after, the initial error e0 = x(s0) - x(s1)
+    and the slope at s1 (for the linearised response).  Independent of the magnitude of kappa."""
+    ref = p_states[0].op
+    out = []
+    for s0, s1 in events:
+        e0 = held_equilibrium(grid, s0.loads, ref.V_r, ref.u_s, ref.I_t, K0, k, kappa, s0.op.closed)
+        e1 = held_equilibrium(grid, s1.loads, ref.V_r, ref.u_s, ref.I_t, K0, k, kappa, s1.op.closed)
+        out.append({"x0": _x_of(e0) - _x_of(e1), "s1": e1["s"], "slope": linear_slope(s1.loads, e1["V"], Y_A),
+                    "t": float(s1.t)})
+    return out
+
+
+def predicted_spread(model: ExtendedModel, responses: list[dict], window=(1.0, 2.0), n_t: int = 21) -> list[float]:
+    """Per event: the largest sharing spread max_i |s_i - mean s| / mean s of the linearised
+    extended loop (references held) over `window` [s after the event], within each consensus
+    component of two or more DGs (what the secondary layer equalises; an isolated DG, e.g. an
+    absent one, is not judged).  The events with the same slope share one pair of matrix
+    exponentials (the probe events all have the nominal one)."""
+    N = model.net.N
+    P_n = model.net.P_n
+    comps = [c for c in consensus_components(model.kappa) if len(c) >= 2]
+    T = model.embedding()
+    ts = np.linspace(window[0], window[1], n_t)
+    out = [0.0] * len(responses)
+    groups: list[tuple[np.ndarray, list[int]]] = []
+    for n, r in enumerate(responses):
+        for sl_, idx in groups:
+            if np.array_equal(sl_, r["slope"]):
+                idx.append(n)
+                break
+        else:
+            groups.append((np.asarray(r["slope"]), [n]))
+    for sl_, idx in groups:
+        Ar = model.reduced(sl_)
+        X0 = np.column_stack([T.T @ responses[n]["x0"] for n in idx])
+        step = sl.expm(Ar * (ts[1] - ts[0])) if n_t > 1 else None
+        m0 = ts[0] / (ts[1] - ts[0]) if n_t > 1 else 0.0
+        if n_t > 1 and abs(m0 - round(m0)) < 1e-9 and round(m0) >= 1:  # e^{A t0} = step^m: one expm
+            E = np.linalg.matrix_power(step, int(round(m0))) @ X0
+        else:
+            E = sl.expm(Ar * ts[0]) @ X0
+        S1 = np.column_stack([responses[n]["s1"] for n in idx])
+        worst = np.zeros(len(idx))
+        for j in range(n_t):
+            s_all = S1 + E[N:2 * N] / P_n[:, None]
+            for comp in comps:
+                s = s_all[comp]
+                mean = np.mean(s, axis=0)
+                ok = np.abs(mean) > 1e-12
+                w = np.where(ok, np.max(np.abs(s - mean), axis=0) / np.where(ok, np.abs(mean), 1.0), 0.0)
+                worst = np.maximum(worst, w)
+            if step is not None and j < n_t - 1:
+                E = step @ E
+        for m, n in enumerate(idx):
+            out[n] = float(worst[m])
+    return out
+
+
+def unique_slopes(slopes) -> list[np.ndarray]:
+    """The distinct slope vectors (a held-reference pair often repeats one)."""
+    out: list[np.ndarray] = []
+    for s in slopes:
+        if not any(np.allclose(s, u, rtol=1e-12, atol=1e-15) for u in out):
+            out.append(np.asarray(s))
+    return out
+
+
+# ------------------------------------------------------------------ the gains and the stage
+@dataclass
+class StageOptions:
+    """Options of the secondary stage (units in brackets)."""
+
+    rates: tuple = tuple(np.geomspace(1.0, 1e6, 19))  # quasi-static loop rates c lambda_W tried [1/s]
+    T_ps: tuple = (0.0, 0.03, 0.1, 0.3)  # proportional times T_p tried [s]
+    window: tuple = (1.0, 2.0)  # [s after an event] where the predicted sharing spread is judged
+    target: float = 0.0005  # predicted worst spread in the window to reach (a tenth of the paper's 0.5 %: the stage ends need 0.1 %)
+    probe: float = 0.25  # the probe events: one DG's load current stepped by this fraction (constant current)
+    h: float = 1e-3  # [s] control period of the controllers (forward Euler of v and delta)
+    h_margin: float = 2.0  # the sampled loop must be stable at h_margin * h too (timing margin; see margin_factor)
+    refine: int = 3  # bisection steps towards the largest admissible magnitude, per T_p
+    max_certify: int = 4  # certification attempts
+    max_N: int = 16  # larger grids: not attempted (a dense LMI; stated as the reason)
+
+
+def link_weights(k, shape=None) -> tuple[np.ndarray, str]:
+    """Symmetric link weights W (max 1) of the designed consensus links: |k_ij| symmetrised, or
+    the topology shape when the certified k is 0 (its links then carry only the secondary
+    layer); (W, where from)."""
+    k = np.abs(np.asarray(k, float))
+    Wm = np.maximum(k, k.T)
+    np.fill_diagonal(Wm, 0.0)
+    if Wm.max() > 0:
+        return Wm / Wm.max(), "consensus links (|k_ij|)"
+    if shape is not None:
+        S = np.abs(np.asarray(shape, float))
+        S = np.maximum(S, S.T)
+        np.fill_diagonal(S, 0.0)
+        if S.max() > 0:
+            return S / S.max(), "topology shape (the certified k is 0)"
+    return Wm, "none"
+
+
+def natural_rate(net: NetworkedModel, W: np.ndarray) -> float:
+    """lambda_W [1/s per (V/s per A/kW)]: the spectral radius of Lap(W) diag(P_n)^-1 (Y_A + B R^-1 B^T),
+    the rate of the secondary loop per unit c when the primary loop holds V = V_r + delta."""
+    Lg = (net.B / net.R[None, :]) @ net.B.T
+    return float(np.abs(np.linalg.eigvals(laplacian(W) @ np.diag(1.0 / net.P_n) @ (np.diag(net.Y_A) + Lg))).max())
+
+
+def margin_factor(mod0: ExtendedModel, slopes, h: float, want: float, iters: int = 10) -> tuple[float, float]:
+    """(m, f_c): the sampling-margin factor asked of the secondary layer and the primary loop's
+    critical factor f_c (kappa = 0: the largest f <= 2 want found with spectral radius < 1 at
+    f h, bisection).  m = min(want, 1 + (f_c - 1) / 2): the secondary layer must keep the loop
+    stable at m h, i.e. it may not take more than half of the timing margin the primary loop
+    has, and no more than `want` is asked (2 h: a late command held one more tick).  A primary
+    loop unstable at h itself gives m = f_c = 1 (nothing more than h is asked)."""
+    rad = lambda f: max(sampled_radius(mod0, x, f * h) for x in slopes)  # noqa: E731
+    if rad(1.0) >= 1.0:
+        return 1.0, 1.0
+    lo, hi = 1.0, 2.0 * want
+    if rad(hi) < 1.0:
+        f_c = hi
+    else:
+        for _ in range(iters):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if rad(mid) < 1.0 else (lo, mid)
+        f_c = lo
+    return float(min(want, 1.0 + 0.5 * (f_c - 1.0))), float(f_c)
+
+
+def probe_events(grid: Grid, states: list[LoadState], frac: float) -> list[tuple[LoadState, LoadState]]:
+    """The probe events of the stage: from the nominal state, one DG's load current stepped up
+    by `frac` of its nominal load current at V_r, as constant current, one event per DG.  The
+    gains are chosen for any single load step, declared or not (the drills and a real grid
+    have events no scenario names); only the loads and the topology of the events are read
+    (:func:`event_responses`), so no operating point is computed for them."""
+    nom = states[0]
+    I0 = nom.loads.current(nom.op.V_r)
+    out = []
+    for i in range(grid.N):
+        ld = nom.loads.copy()
+        ld.I[i] += frac * abs(float(I0[i]))
+        if I0[i] != 0.0:
+            out.append((nom, LoadState(t=-2.0 - i, loads=ld, op=nom.op)))
+    return out
+
+
+def choose_kappa(grid: Grid, states: list[LoadState], sector: Sector, events, K0, k, shape=None,
+                 opts: StageOptions | None = None):
+    """The secondary gains kappa = c W and the proportional time T_p (module doc), every
+    accepted candidate certified.  Returns the artifact's Secondary (codesign.artifact)."""
+    from .artifact import Secondary
+    o = opts or StageOptions()
+    t0 = time.perf_counter()
+    N = grid.N
+    W, src = link_weights(k, shape)
+    fig = {"links_from": src, "window_s": list(o.window), "h_s": o.h}
+
+    def none(reason, **extra):
+        fig.update(extra, time_s=time.perf_counter() - t0)
+        return Secondary(kappa=np.zeros((N, N)).tolist(), c=0.0, certified=False, figures=clean(fig), reason=reason)
+
+    if not W.any():
+        return none("no consensus link to carry the secondary layer")
+    if N > o.max_N:
+        return none(f"N = {N} > {o.max_N}: the dense certificate of the extended loop is not attempted")
+    evs = list(events or []) + probe_events(grid, states, o.probe)
+    try:
+        held, rec = held_states(grid, states, K0, k, W)
+        out = [r for r in rec if not r["in_window"]]
+        sec = extended_sector(grid, states, held)
+        resp = event_responses(grid, states, evs, K0, k, W, sector.Y_A)
+    except ValueError as e:
+        return none(f"the extended loop has no equilibrium for a declared state: {e}")
+    fig["held_equilibria"] = {"pairs": len(rec),
+                              "max_abs_delta_V": max((r["max_abs_delta_V"] for r in rec), default=0.0),
+                              "outside_window": out}
+    fig["events"] = {"declared": len(events or []), "probe": len(evs) - len(events or []), "probe_frac": o.probe}
+    net = NetworkedModel.of(grid, sec.Y_A)
+    lam = natural_rate(net, W)
+    fig["lambda_W"] = lam
+    slopes = unique_slopes([linear_slope(s.loads, s.op.V_r, sec.Y_A) for s in held])
+    sub = slopes[:: max(1, len(slopes) // 6)]
+    scan = []
+    cache: dict = {}
+    mod0 = ExtendedModel(net, K0, k, 0.0 * W, 0.0, cache)
+    m, f_c = margin_factor(mod0, sub, o.h, o.h_margin)
+    fig["sampling_margin"] = {"primary_critical_factor": f_c, "asked_factor": m}
+
+    def row(rate, T_p):
+        c = float(rate / lam)
+        mod = ExtendedModel(net, K0, k, c * W, float(T_p), cache)
+        mx = max(float(np.linalg.eigvals(mod.reduced(sl_)).real.max()) for sl_ in slopes)
+        rad = max(sampled_radius(mod, sl_, o.h) for sl_ in sub) if mx < 0 else float("inf")
+        rad2 = max(sampled_radius(mod, sl_, m * o.h) for sl_ in sub) if rad < 1 else float("inf")
+        ok = bool(mx < 0 and rad < 1.0 and rad2 < 1.0)
+        spread = predicted_spread(mod, resp, o.window, 11) if ok else []
+        return {"rate_1_s": float(rate), "c": c, "T_p": float(T_p), "max_real_eig": mx,
+                "sampled_radius": rad, "sampled_radius_margin": rad2, "predicted_spread": spread,
+                "worst": max(spread, default=float("inf")), "admissible": ok}
+
+    for T_p in o.T_ps:
+        last_ok = None
+        for rate in o.rates:
+            r = row(rate, T_p)
+            scan.append(r)
+            if r["admissible"]:
+                last_ok = rate
+            elif last_ok is not None and r["max_real_eig"] < 0:
+                lo, hi = last_ok, rate  # refine towards the largest admissible magnitude
+                for _ in range(o.refine):
+                    mid = float(np.sqrt(lo * hi))
+                    rm = row(mid, T_p)
+                    scan.append(rm)
+                    lo, hi = (mid, hi) if rm["admissible"] else (lo, mid)
+                break  # larger magnitudes only go further out of the unit circle
+    fig["scan"] = scan
+    cands = order_candidates(scan, o.target)
+    if not cands:
+        return none("no magnitude keeps the linearised extended loop stable (continuous, sampled at h and "
+                    f"{m:.3g} h)")
+    lmi = ExtendedLMI(ExtendedModel(net, K0, k, W), sec)
+    tried = []
+    for cand in cands[: o.max_certify]:
+        r = lmi.certify(cand["c"] * W, cand["T_p"])
+        tried.append({"c": cand["c"], "T_p": cand["T_p"],
+                      **{kk: r[kk] for kk in ("valid", "status", "min_eig", "P_min_eig", "solve_s")}})
+        if r["valid"]:
+            fig.update(tried=tried, chosen=cand, time_s=time.perf_counter() - t0)
+            cert = {kk: r[kk] for kk in ("status", "min_eig", "P_min_eig", "slack_trace", "dim", "reduced_states")}
+            cert.update(solver="CLARABEL", eps=lmi.eps, coordinates=coordinates_text(W),
+                        sector={"a": sec.a.tolist(), "b": sec.b.tolist(), "Y_A": sec.Y_A.tolist()},
+                        covers="the declared load states at their references and at the held-reference "
+                               "equilibria of the extended loop (every pair reference state x load state)")
+            return Secondary(kappa=(cand["c"] * W).tolist(), c=float(cand["c"]), T_p=float(cand["T_p"]),
+                             certified=True, certificate=clean(cert), figures=clean(fig))
+    fig["tried"] = tried
+    return none(f"no candidate magnitude certified ({len(tried)} tried: {[t['status'] for t in tried]})")
+
+
+def order_candidates(scan: list[dict], target: float) -> list[dict]:
+    """The admissible candidates in the order they are certified: those whose predicted worst
+    spread reaches the target, the smallest integral gain c first (what drives the deltas
+    during an electrical transient and integrates the sensor noise; then the smaller T_p),
+    then the others, best predicted first."""
+    adm = [s for s in scan if s["admissible"]]
+    hit = sorted((s for s in adm if s["worst"] <= target), key=lambda s: (s["c"], s["T_p"]))
+    rest = sorted((s for s in adm if s["worst"] > target), key=lambda s: (s["worst"], -s["c"]))
+    return hit + rest
+
+
+def clean(obj):
+    """obj as plain JSON values (what a design file gives back: lists, floats, no numpy)."""
+    import json
+
+    def fin(o):
+        if isinstance(o, float):
+            return o if np.isfinite(o) else None  # a JSON file has no inf (msgspec writes null)
+        if isinstance(o, dict):
+            return {k: fin(v) for k, v in o.items()}
+        if isinstance(o, list):
+            return [fin(v) for v in o]
+        return o
+    return fin(json.loads(json.dumps(obj, default=lambda o: o.tolist() if hasattr(o, "tolist") else float(o))))
+
+
+def coordinates_text(W) -> str:
+    comps = consensus_components(W)
+    return (f"reduced: delta~ = U xi, U an orthonormal basis of the zero-sum vectors of each of the "
+            f"{len(comps)} consensus component(s) {comps}; the sum of delta on each is conserved")
+
+
+def certify_kappa(grid: Grid, states: list[LoadState], K0, k, kappa, T_p: float = 0.0) -> dict:
+    """The certificate of the extended loop for given gains (no search): the sector over the
+    declared states and the held-reference equilibria, the LMI, its numpy re-check."""
+    kappa = check_kappa(kappa, grid.N)
+    held, _ = held_states(grid, states, K0, k, kappa)
+    sec = extended_sector(grid, states, held)
+    return ExtendedLMI(extended_model(grid, sec.Y_A, K0, k, kappa, T_p), sec).certify(kappa, T_p)
+
+
+def rescaled(p, s, prev, opts: StageOptions | None = None):
+    """The previous design's magnitude c and T_p on the links of the new solution s
+    (kappa = c W(s.k)): admissible as in the scan (stable, sampled at h and h_margin h) and
+    certified, or None.  The manager's re-designs after a lost link or an absent DG
+    (Designer.redesign_without) try it before a new scan: one LMI instead of the scan."""
+    from .artifact import Secondary
+    o = opts or StageOptions()
+    t0 = time.perf_counter()
+    W, src = link_weights(s.k, s.extra.get("shape"))
+    if not W.any() or p.grid.N > o.max_N:
+        return None
+    kap = prev.c * W
+    try:
+        held, _ = held_states(p.grid, p.states, s.K0, s.k, kap)
+    except ValueError:
+        return None
+    sec = extended_sector(p.grid, p.states, held)
+    net = NetworkedModel.of(p.grid, sec.Y_A)
+    cache: dict = {}
+    slopes = unique_slopes([linear_slope(x.loads, x.op.V_r, sec.Y_A) for x in held])
+    sub = slopes[:: max(1, len(slopes) // 6)]
+    mod = ExtendedModel(net, s.K0, s.k, kap, prev.T_p, cache)
+    mx = max(float(np.linalg.eigvals(mod.reduced(x)).real.max()) for x in slopes)
+    if not mx < 0:
+        return None
+    m, _ = margin_factor(ExtendedModel(net, s.K0, s.k, 0.0 * W, 0.0, cache), sub, o.h, o.h_margin)
+    rad = max(sampled_radius(mod, x, o.h) for x in sub)
+    rad2 = max(sampled_radius(mod, x, m * o.h) for x in sub)
+    if not (rad < 1.0 and rad2 < 1.0):
+        return None
+    lmi = ExtendedLMI(ExtendedModel(net, s.K0, s.k, W), sec)
+    r = lmi.certify(kap, prev.T_p)
+    if not r["valid"]:
+        return None
+    cert = {kk: r[kk] for kk in ("status", "min_eig", "P_min_eig", "slack_trace", "dim", "reduced_states")}
+    cert.update(solver="CLARABEL", eps=lmi.eps, coordinates=coordinates_text(W),
+                sector={"a": sec.a.tolist(), "b": sec.b.tolist(), "Y_A": sec.Y_A.tolist()},
+                covers="the declared load states at their references and at the held-reference "
+                       "equilibria of the extended loop (every pair reference state x load state)")
+    fig = {"links_from": src, "rescaled": {"c": prev.c, "T_p": prev.T_p}, "max_real_eig": mx,
+           "sampled_radius": rad, "sampled_radius_margin": rad2, "time_s": time.perf_counter() - t0}
+    return Secondary(kappa=kap.tolist(), c=float(prev.c), T_p=float(prev.T_p), certified=True,
+                     certificate=clean(cert), figures=clean(fig))
+
+
+def stage(p, s, keep=None, opts: StageOptions | None = None, rescale=None):
+    """The secondary stage of a design (codesign.pipeline.Designer): for Problem p and the
+    global stage's Solution s, kappa chosen and certified (:func:`choose_kappa`); with `keep`
+    (a previous Secondary, e.g. after a load change with the gains kept) its kappa is only
+    re-certified for p (the links of s must still carry it); with `rescale` (the Secondary of
+    the design a re-design starts from) its c and T_p on the new links (:func:`rescaled`);
+    else, or when these are not certified, chosen anew."""
+    from .artifact import Secondary
+    if rescale is not None and rescale.c > 0 and rescale.certified:
+        r = rescaled(p, s, rescale, opts)
+        if r is not None:
+            return r
+    if keep is not None and keep.c > 0:
+        kap = np.asarray(keep.kappa, float)
+        W, _ = link_weights(s.k, s.extra.get("shape"))
+        if kap.shape == (p.grid.N, p.grid.N) and not np.any((kap > 0) & (W == 0)):
+            t0 = time.perf_counter()
+            try:
+                r = certify_kappa(p.grid, p.states, s.K0, s.k, kap, keep.T_p)
+            except ValueError as e:
+                r = {"valid": False, "status": f"no equilibrium: {e}"}
+            fig = {**keep.figures, "kept": True, "time_s": time.perf_counter() - t0}
+            if r["valid"]:
+                cert = {**keep.certificate, **{kk: r[kk] for kk in ("status", "min_eig", "P_min_eig", "slack_trace")}}
+                return Secondary(kappa=kap.tolist(), c=keep.c, T_p=keep.T_p, certified=True,
+                                 certificate=clean(cert), figures=clean(fig))
+    return choose_kappa(p.grid, p.states, p.sector, p.extra_events, s.K0, s.k, s.extra.get("shape"), opts)
