@@ -277,10 +277,32 @@ def detection(d: Drill, N: int, cfgs, stats, recs: list[R.Reconfig], stamp: dict
     return det
 
 
-def triggers(recs: list[R.Reconfig]) -> list[dict]:
+def acked_active_s(r: R.Reconfig, acks, stamp: dict) -> float | None:
+    """Trigger -> every expected DG's 'active' ack of epoch r.epoch [s wall], from the recorded
+    acks and the plant's wall stamps of the trigger's tick and of the last ack's tick; None
+    when a DG never acknowledged or a stamp is missing.  The fallback for a record that the
+    manager could not complete (killed after the epoch was published, before its acks came
+    back: a restarted manager resumes the record as saved)."""
+    if r.tick_trigger is None or r.tick_trigger not in stamp:
+        return None
+    want = set(r.dgs) if r.dgs else None
+    got = {}
+    for a in acks:
+        if a.epoch == r.epoch and a.active:
+            got[a.dg] = min(got.get(a.dg, a.tick), a.tick)
+    if not got or (want is not None and not want <= set(got)):
+        return None
+    last = max(got[i] for i in (want if want is not None else got))
+    if last not in stamp:
+        return None
+    return max(0.0, (stamp[last] - stamp[r.tick_trigger]) * 1e-9)
+
+
+def triggers(recs: list[R.Reconfig], acks=(), stamp: dict | None = None) -> list[dict]:
     """The manager's triggers (every re-design but the initial one), each answered by one
     or two epochs: an immediate reaction, then the certified re-design, when the
-    configuration was not in its contingency table."""
+    configuration was not in its contingency table.  A trigger whose first epoch's record has
+    no 'active everywhere' time is timed from the recorded acks (:func:`acked_active_s`)."""
     trig: dict[int, list[R.Reconfig]] = {}
     for r in recs:
         if r.reason != "initial":
@@ -293,7 +315,10 @@ def triggers(recs: list[R.Reconfig]) -> list[dict]:
     for tid, rs in trig.items():
         cert = [r for r in rs if r.certified]
         last = rs[-1]
-        out.append({"reason": rs[0].reason, "epochs": [r.epoch for r in rs], "react_s": rs[0].all_active_s,
+        react, src = rs[0].all_active_s, "manager record"
+        if react is None and stamp:
+            react, src = acked_active_s(rs[0], acks, stamp), "recorded acks and plant stamps"
+        out.append({"reason": rs[0].reason, "epochs": [r.epoch for r in rs], "react_s": react, "react_from": src,
                     "certified": last.certified,
                     "certified_s": active_for(cert[0], tid) if cert else None,
                     "certify_s": cert[0].certify_s if cert else None,
@@ -425,8 +450,9 @@ def analyse(d: Drill, sc, run_dir: Path, injector_log=(), sensor_noise: dict | N
     rep["restarts"] = restarts(injector_log)
     rep["criteria"] += restart_criterion(rep["restarts"])
     stats = [m for m in st.get("status", []) if m.role == "controller"]
-    rep["detection"] = detection(d, N, cfgs, stats, recs, stamps(st, tel))
-    rep["triggers"] = triggers(recs)
+    stamp = stamps(st, tel)
+    rep["detection"] = detection(d, N, cfgs, stats, recs, stamp)
+    rep["triggers"] = triggers(recs, st.get("ack", []), stamp)
     rep["redesign_s"] = [t_["react_s"] for t_ in rep["triggers"]]
     rep["criteria"] += redesign_criteria(c, rep["detection"], rep["triggers"], recs)
     rep["manager"] = summary

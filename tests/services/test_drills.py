@@ -228,6 +228,30 @@ def test_judge_groups_triggers_from_typed_reconfigs():
     assert t5["max_real_eig_actual"] is None
 
 
+def test_judge_times_an_incomplete_record_from_the_acks():
+    """A manager killed after publishing an epoch, before its acks came back, leaves the
+    record without all_active_s (the restarted manager resumes it as saved): the judge times
+    that trigger from the recorded 'active' acks and the plant's stamps (trigger tick -> the
+    last expected DG's ack tick), and says so; a DG that never acked leaves it None."""
+    from services import protocol as P
+    from services.drill_judge import acked_active_s, triggers
+
+    V = P.SCHEMA_VERSION
+    stamp = {k: 1_000_000_000 + k * 2_000_000 for k in range(400)}  # 2 ms of wall time a tick
+    rec = _reconfig(2, "initial load estimate", 160, trigger=1, answers=[1], tick_trigger=100, dgs=[0, 1, 2])
+    acks = [P.ConfigAck(V, i, 2, 160, False, 110) for i in range(3)]
+    acks += [P.ConfigAck(V, 0, 2, 160, True, 160), P.ConfigAck(V, 1, 2, 160, True, 161),
+             P.ConfigAck(V, 2, 2, 160, True, 163), P.ConfigAck(V, 2, 2, 160, True, 170),
+             P.ConfigAck(V, 1, 3, 300, True, 300)]
+    assert acked_active_s(rec, acks, stamp) == pytest.approx(63 * 2e-3)
+    (t,) = triggers([_reconfig(1, "initial", 0), rec], acks, stamp)
+    assert t["react_s"] == pytest.approx(0.126) and t["react_from"] == "recorded acks and plant stamps"
+    assert acked_active_s(rec, [a for a in acks if a.dg != 2], stamp) is None  # DG 2 never acked
+    done = _reconfig(2, "x", 160, trigger=1, answers=[1], tick_trigger=100, dgs=[0, 1, 2], all_active_s=0.2)
+    (t,) = triggers([done], acks, stamp)
+    assert t["react_s"] == 0.2 and t["react_from"] == "manager record"
+
+
 def _series(g, T, share, h=1e-3, gone=None):
     """A judge Series of grid `g` over [0, T] s: V at V_ref everywhere, shares
     `share(t)` [A/kW] per DG."""
