@@ -325,7 +325,7 @@ def run_up(opts: UpOptions, hook=None) -> int:
             plant = sup.spawn_service("plant", "plant", PlantOptions(
                 **base("plant"), mode=mode, period=opts.period, duration=sc.duration,
                 stats_out=str(stats_path), timeout=opts.timeout, rt_priority=opts.rt_priority,
-                sensor_noise=opts.sensor_noise, sensor_seed=opts.sensor_seed))
+                sensor_noise=opts.sensor_noise, sensor_seed=opts.sensor_seed, design=str(out / "design.json")))
             if opts.monitor:
                 sup.spawn_service("monitor", "monitor", MonitorOptions(**base("monitor")))
             expected = {"recorder", "manager", "plant", *(f"controller/{i}" for i in range(N))}

@@ -147,6 +147,8 @@ class PlantOptions(ServiceOptions, kw_only=True):
     rt_priority: RtPriority = 0
     sensor_noise: SensorNoise = "on"
     sensor_seed: SensorSeed = 0
+    design: opt(str | None, "design.json the converters start on (the launcher's; default: ask the "
+                            "manager's `design` queryable)") = None
 
 
 class ControllerOptions(ServiceOptions, kw_only=True):

@@ -277,7 +277,11 @@ class Plant(Service):
 
         N = self.N
         self.arr = grid_arrays(self.grid)
-        design = fetch_design(self)
+        if self.opts.design:  # the launcher's file: no start-up dependency on the manager's queryable
+            from codesign.artifact import load_design
+            design = load_design(self.opts.design)
+        else:
+            design = fetch_design(self)
         if design is None:  # stopped while waiting
             return
         x, idx = initial_state(self.scenario, design)

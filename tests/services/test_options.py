@@ -24,7 +24,7 @@ CHANGED = {
     O.PlantOptions: O.PlantOptions(
         scenario=SCEN, zenoh=ZEN, mode="realtime", period=2e-3, duration=1.5, substeps=3,
         timeout=0.25, wait_start=False, stats_out="/tmp/s.json", telemetry_every=7,
-        trace_batch=10, rt_priority=20, sensor_noise="off", sensor_seed=4),
+        trace_batch=10, rt_priority=20, sensor_noise="off", sensor_seed=4, design="d.json"),
     O.ControllerOptions: O.ControllerOptions(
         scenario=SCEN, zenoh=ZEN, dg=3, mode="realtime", peer_timeout=0.125, log_every=9,
         transfer="integrator", transfer_ticks=0, rt_priority=5),
