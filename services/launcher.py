@@ -302,7 +302,10 @@ def run_up(opts: UpOptions, hook=None) -> int:
                 names.append("monitor")
             from .zsession import free_port
 
-            eps = {n: f"tcp/127.0.0.1:{free_port()}" for n in names}
+            ports: set[int] = set()
+            while len(ports) < len(names):  # distinct: two children never get the same port
+                ports.add(free_port())
+            eps = {n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, sorted(ports))}
 
             def base(name) -> dict:
                 """The scenario and zenoh options of child `name`: its own endpoint; it connects

@@ -75,6 +75,9 @@ class ManagerCore:
         self.cert_done: list[CertDone] = []
         self.orphans: dict[int, float] = {}  # triggers whose certification was superseded -> clock
         self.tick = -1
+        # the newest plant tick seen on the telemetry key, set by the subscriber before the event
+        # queue (the worker's `tick` lags it while it is busy): activation ticks count from it
+        self.tick_seen = -1
         self.live: set[int] = set()
         self.seen_ctl: set[int] = set()
         self.u_last = self.VI_last = self.Il_last = None  # the latest telemetry's u, (V, I_t), I_l
@@ -247,6 +250,12 @@ class ManagerCore:
                     self.table.wake.set()  # the contingencies of the configuration with its estimate
         if why:
             self._trigger(why, t, msg.tick, measured=True)
+
+    def note_tick(self, msg: P.Telemetry) -> None:
+        """(zenoh callback thread, no lock: one int store) the newest tick of a usable telemetry
+        sample (the worker's own check decides what it does with the sample)."""
+        if msg.tick > self.tick_seen and not self.check_telemetry(msg):
+            self.tick_seen = msg.tick
 
     def _track_u(self, tick: int, u) -> None:
         """(lock held) u_mean += a (u - u_mean), a = 1 - exp(-dt / HOLD_TAU) for the dt since

@@ -115,7 +115,7 @@ class Reconfigurer:
         if lead is not None:
             rec.lead = R.LeadRecord(tau=lead.tau, V=lead.V.tolist(), I=lead.I.tolist(), residual=lead.residual)
         with c.lock:
-            a = c.tick + c.opts.margin
+            a = max(c.tick, c.tick_seen) + c.opts.margin  # from the newest tick the plant has published
             old = c.book.peers()
             rec.dgs = sorted(c.live) if c.live else list(range(c.N))
             cfgs = c.book.publish(new, a, rec.reason, absent, lead, rec, answers[rec.trigger], answers)

@@ -70,7 +70,7 @@ class Manager(Service):
         core.send = lambda cfgs: [pub[c.dg].put(P.encode(c)) for c in cfgs.values()]
         core.say = lambda text: self.publish_status(self.status_msg(core.tick, core.epoch, text=text))
         put = core.events.put
-        self.subscribe(k.telemetry, P.Telemetry, lambda m, _s: put((m, time.monotonic())))
+        self.subscribe(k.telemetry, P.Telemetry, lambda m, _s: (core.note_tick(m), put((m, time.monotonic()))))
         self.subscribe(f"{k.base}/ack/*", P.ConfigAck, lambda m, _s: put((m, time.monotonic())))
         self.subscribe(f"{k.base}/status/controller/*", P.Status, lambda m, _s: put((m, time.monotonic())))
         self.subscribe(k.status("plant"), P.Status, self.on_plant_status)

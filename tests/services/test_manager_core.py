@@ -299,3 +299,18 @@ def test_held_command_is_the_trailing_mean_of_the_commands(paper):
     core.on_telemetry(_telemetry(sc, 10 * 60 + 20, u=[60.0] * N), 0.0)  # 20 ticks after the last
     a = 1.0 - math.exp(-20 * 1e-3 / P.HOLD_TAU)
     assert core.u_mean[0] == pytest.approx(m0 + a * (60.0 - m0), rel=1e-12)
+
+
+def test_activation_counts_from_the_newest_telemetry_tick(paper):
+    """The subscriber notes the newest usable telemetry tick before the event queue
+    (note_tick); a malformed sample does not move it."""
+    sc, d0 = paper
+    core, _, _ = _core(sc, d0)
+    try:
+        core.note_tick(_telemetry(sc, 120))
+        bad = msgspec.structs.replace(_telemetry(sc, 5000), V=[48.0])
+        core.note_tick(bad)
+        core.note_tick(_telemetry(sc, 90))
+        assert core.tick_seen == 120 and core.tick == -1  # the worker has not seen them yet
+    finally:
+        _close(core)
