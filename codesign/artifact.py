@@ -192,13 +192,13 @@ class Design(msgspec.Struct, forbid_unknown_fields=True):
         eq, K = self.equilibrium, self.local[i].K0
         row = self.global_.k[i]
         drop = set(int(j) for j in drop)
+        sec = sec_peers(design_kappa(self), i, drop)
         return LocalLaw(dg=int(i), K0=(float(K[0]), float(K[1]), float(K[2])), V_r=float(eq.V_r[i]),
                         u_s=float(eq.u_s[i]), I_t_ref=float(eq.I_t[i]),
                         P_n=float(grid_arrays(self.grid).P_n[i]), h=float(h),
                         peers=tuple(Peer(j, float(row[j])) for j in range(self.grid.N)
                                     if j != i and row[j] != 0.0 and j not in drop),
-                        lead=lead, sec=(sec := sec_peers(design_kappa(self), i, drop)),
-                        sec_tp=design_tp(self) if sec else 0.0)
+                        lead=lead, sec=sec, sec_tp=design_tp(self) if sec else 0.0)
 
     @property
     def certified(self) -> bool:

@@ -567,6 +567,26 @@ def natural_rate(net: NetworkedModel, W: np.ndarray) -> float:
     return float(np.abs(np.linalg.eigvals(laplacian(W) @ np.diag(1.0 / net.P_n) @ (np.diag(net.Y_A) + Lg))).max())
 
 
+def loop_checks(mod: ExtendedModel, slopes, sub, h: float, m: float) -> tuple[float, float, float, bool]:
+    """(max Re eig over `slopes`, sampled radius at h and at m h over `sub`, admissible): the
+    checks every candidate gain passes (reduced loop stable, sampled loop stable at h and m h);
+    the radii are not computed (inf) once an earlier check fails."""
+    mx = max(float(np.linalg.eigvals(mod.reduced(x)).real.max()) for x in slopes)
+    rad = max(sampled_radius(mod, x, h) for x in sub) if mx < 0 else float("inf")
+    rad2 = max(sampled_radius(mod, x, m * h) for x in sub) if rad < 1 else float("inf")
+    return mx, rad, rad2, bool(mx < 0 and rad < 1.0 and rad2 < 1.0)
+
+
+def certificate_record(r: dict, lmi: "ExtendedLMI", W, sec: Sector) -> dict:
+    """The artifact's certificate dict of a valid ExtendedLMI result `r`."""
+    cert = {kk: r[kk] for kk in ("status", "min_eig", "P_min_eig", "slack_trace", "dim", "reduced_states")}
+    cert.update(solver="CLARABEL", eps=lmi.eps, coordinates=coordinates_text(W),
+                sector={"a": sec.a.tolist(), "b": sec.b.tolist(), "Y_A": sec.Y_A.tolist()},
+                covers="the declared load states at their references and at the held-reference "
+                       "equilibria of the extended loop (every pair reference state x load state)")
+    return clean(cert)
+
+
 def margin_factor(mod0: ExtendedModel, slopes, h: float, want: float, iters: int = 10) -> tuple[float, float]:
     """(m, f_c): the sampling-margin factor asked of the secondary layer and the primary loop's
     critical factor f_c (kappa = 0: the largest f <= 2 want found with spectral radius < 1 at
@@ -650,10 +670,7 @@ def choose_kappa(grid: Grid, states: list[LoadState], sector: Sector, events, K0
     def row(rate, T_p):
         c = float(rate / lam)
         mod = ExtendedModel(net, K0, k, c * W, float(T_p), cache)
-        mx = max(float(np.linalg.eigvals(mod.reduced(sl_)).real.max()) for sl_ in slopes)
-        rad = max(sampled_radius(mod, sl_, o.h) for sl_ in sub) if mx < 0 else float("inf")
-        rad2 = max(sampled_radius(mod, sl_, m * o.h) for sl_ in sub) if rad < 1 else float("inf")
-        ok = bool(mx < 0 and rad < 1.0 and rad2 < 1.0)
+        mx, rad, rad2, ok = loop_checks(mod, slopes, sub, o.h, m)
         spread = predicted_spread(mod, resp, o.window, 11) if ok else []
         return {"rate_1_s": float(rate), "c": c, "T_p": float(T_p), "max_real_eig": mx,
                 "sampled_radius": rad, "sampled_radius_margin": rad2, "predicted_spread": spread,
@@ -687,13 +704,8 @@ def choose_kappa(grid: Grid, states: list[LoadState], sector: Sector, events, K0
                       **{kk: r[kk] for kk in ("valid", "status", "min_eig", "P_min_eig", "solve_s")}})
         if r["valid"]:
             fig.update(tried=tried, chosen=cand, time_s=time.perf_counter() - t0)
-            cert = {kk: r[kk] for kk in ("status", "min_eig", "P_min_eig", "slack_trace", "dim", "reduced_states")}
-            cert.update(solver="CLARABEL", eps=lmi.eps, coordinates=coordinates_text(W),
-                        sector={"a": sec.a.tolist(), "b": sec.b.tolist(), "Y_A": sec.Y_A.tolist()},
-                        covers="the declared load states at their references and at the held-reference "
-                               "equilibria of the extended loop (every pair reference state x load state)")
             return Secondary(kappa=(cand["c"] * W).tolist(), c=float(cand["c"]), T_p=float(cand["T_p"]),
-                             certified=True, certificate=clean(cert), figures=clean(fig))
+                             certified=True, certificate=certificate_record(r, lmi, W, sec), figures=clean(fig))
     fig["tried"] = tried
     return none(f"no candidate magnitude certified ({len(tried)} tried: {[t['status'] for t in tried]})")
 
@@ -761,27 +773,18 @@ def rescaled(p, s, prev, opts: StageOptions | None = None):
     slopes = unique_slopes([linear_slope(x.loads, x.op.V_r, sec.Y_A) for x in held])
     sub = slopes[:: max(1, len(slopes) // 6)]
     mod = ExtendedModel(net, s.K0, s.k, kap, prev.T_p, cache)
-    mx = max(float(np.linalg.eigvals(mod.reduced(x)).real.max()) for x in slopes)
-    if not mx < 0:
-        return None
     m, _ = margin_factor(ExtendedModel(net, s.K0, s.k, 0.0 * W, 0.0, cache), sub, o.h, o.h_margin)
-    rad = max(sampled_radius(mod, x, o.h) for x in sub)
-    rad2 = max(sampled_radius(mod, x, m * o.h) for x in sub)
-    if not (rad < 1.0 and rad2 < 1.0):
+    mx, rad, rad2, ok = loop_checks(mod, slopes, sub, o.h, m)
+    if not ok:
         return None
     lmi = ExtendedLMI(ExtendedModel(net, s.K0, s.k, W), sec)
     r = lmi.certify(kap, prev.T_p)
     if not r["valid"]:
         return None
-    cert = {kk: r[kk] for kk in ("status", "min_eig", "P_min_eig", "slack_trace", "dim", "reduced_states")}
-    cert.update(solver="CLARABEL", eps=lmi.eps, coordinates=coordinates_text(W),
-                sector={"a": sec.a.tolist(), "b": sec.b.tolist(), "Y_A": sec.Y_A.tolist()},
-                covers="the declared load states at their references and at the held-reference "
-                       "equilibria of the extended loop (every pair reference state x load state)")
     fig = {"links_from": src, "rescaled": {"c": prev.c, "T_p": prev.T_p}, "max_real_eig": mx,
            "sampled_radius": rad, "sampled_radius_margin": rad2, "time_s": time.perf_counter() - t0}
     return Secondary(kappa=kap.tolist(), c=float(prev.c), T_p=float(prev.T_p), certified=True,
-                     certificate=clean(cert), figures=clean(fig))
+                     certificate=certificate_record(r, lmi, W, sec), figures=clean(fig))
 
 
 def stage(p, s, keep=None, opts: StageOptions | None = None, rescale=None):
