@@ -11,6 +11,8 @@ neither, so the graph stays acyclic: problem <- paper <- formulations <- pipelin
 
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass, field
 from typing import Callable, ClassVar
 
@@ -75,12 +77,25 @@ class Problem:
             self._model = NetworkedModel.of(self.grid, self.sector.Y_A)
         return self._model
 
+    @functools.cached_property
+    def cross_island(self) -> tuple[tuple[int, int], ...]:
+        """The pairs (i, j) of DGs in different islands of the grid's lines (docs/theory.md
+        "Islands"): proportional sharing across islands is meaningless, so no consensus or
+        secondary link crosses them; the LMIs of the islands are then decoupled (the
+        certificate is block-diagonal over the islands)."""
+        from dcmg_model.islands import labels
+
+        lab = labels(self.grid)
+        N = self.grid.N
+        return tuple((i, j) for i in range(N) for j in range(N) if lab[i] != lab[j])
+
     @property
     def forbidden(self) -> tuple[tuple[int, int], ...]:
         """Every pair (i, j) the design may not use (options' and this call's), normalised;
         a pair out of range is a DesignError naming it."""
         try:
-            return check_forbidden(self.grid.N, tuple(self.options.forbidden_links) + tuple(self.lost))
+            return check_forbidden(self.grid.N, tuple(self.options.forbidden_links) + tuple(self.lost)
+                                   + self.cross_island)
         except ValueError as e:
             raise DesignError("redesign (input)", str(e)) from None
 

@@ -27,7 +27,7 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 from .network import arrays, laplacian
-from .schema import Grid, GridError, connected_components
+from .schema import Grid, GridError
 
 
 class InfeasibleOperatingPoint(GridError):
@@ -74,6 +74,16 @@ class OperatingPoint:
     active: np.ndarray  # DGs that share current (not tripped)
     closed: np.ndarray  # lines in service
     loads: Loads = field(repr=False)
+    # islands (dcmg_model/islands.py): per DG the index of its island; per island its
+    # sharing ratio [A/kW] (nan: de-energised); per DG whether its island is de-energised
+    # (no source: V_r = I_t = u_s = 0 there).  One island: [0]*N, [I_s], all False.
+    island: np.ndarray | None = None
+    I_s_island: tuple = ()
+    dead: np.ndarray | None = None
+
+    @property
+    def n_islands(self) -> int:
+        return 1 if self.island is None else int(self.island.max()) + 1
 
 
 def _bordered_newton(Lap, loads: "Loads", w: np.ndarray, c: float, V0: np.ndarray,
@@ -117,18 +127,9 @@ def _bordered_newton(Lap, loads: "Loads", w: np.ndarray, c: float, V0: np.ndarra
     return (V, Is) if res <= 1e-11 * max(1.0, np.max(np.abs(w * Is))) else None
 
 
-def _check_connected(grid: Grid, closed: np.ndarray) -> None:
-    edges = [e for e, c in zip(grid.endpoints(), closed) if c]
-    comps = connected_components(grid.N, edges)
-    if len(comps) > 1:
-        parts = "; ".join("{" + ", ".join(grid.dgs[i].name for i in c) + "}" for c in comps)
-        raise GridError(f"grid {grid.name!r}: the closed lines leave islands {parts}; "
-                        "one current-sharing ratio cannot balance separate islands")
-
-
 def operating_point(grid: Grid, loads: Loads | None = None, closed=None, active=None,
                     alpha_V: float | None = None, alpha_I: float | None = None,
-                    V_bar: np.ndarray | float | None = None, held=None,
+                    V_bar: np.ndarray | float | None = None, held=None, V_fix=None,
                     _search_scale: bool = True) -> OperatingPoint:
     """(V_r, I_s) of the theorem, with I_tE, line currents and u_S (see module doc).
 
@@ -143,6 +144,10 @@ def operating_point(grid: Grid, loads: Loads | None = None, closed=None, active=
     enters the balance as its Norton equivalent (conductance 1/R_t, current u/R_t); they
     are out of the sharing, and the point is chosen for the others.  Their I_t and u_s in
     the result are that current and u.
+    V_fix: {DG index: V [V]} at most one node per island whose voltage is fixed instead of
+    minimising the cost (the synchronism check of a reclose, docs/theory.md "Islands"): the
+    point of the island's curve of balanced points with V_n = V (within the window and I_s
+    bounds, else InfeasibleOperatingPoint).
     """
     a = arrays(grid)
     N = grid.N
@@ -167,9 +172,20 @@ def operating_point(grid: Grid, loads: Loads | None = None, closed=None, active=
         active = active.copy()
         active[list(held)] = False
         loads = Loads(loads.Y + g, loads.I - inj, loads.P.copy())  # the balance below sees it as a load
+    from .islands import islands
+
+    parts = islands(grid, closed, ~(active | np.isin(np.arange(N), list(held))))
+    V_fix = {} if not V_fix else {int(n): float(v) for n, v in dict(V_fix).items()}
+    for n, v in V_fix.items():
+        if not 0 <= n < N or not (math.isfinite(v) and v > 0):
+            raise GridError(f"V_fix: DG {n} at {v!r} V: expected a DG index in 0..{N - 1} and a positive voltage")
+    if len(parts) > 1:  # a microgrid per island: the theorem on each (its own I_s)
+        return _per_island(grid, parts, loads_in, closed, active, held, alpha_V, alpha_I, V_bar, _search_scale,
+                           V_fix)
+    if len(V_fix) > 1:
+        raise GridError(f"V_fix: {len(V_fix)} nodes fixed in one island; at most one")
     if not active.any():
         raise GridError(f"grid {grid.name!r}: no active DG left to supply the load")
-    _check_connected(grid, closed)
     Lap = laplacian(grid, closed)
     w = a.P_n * active  # sharing weights
     V_bar = np.full(N, grid.V_ref) if V_bar is None else np.broadcast_to(np.asarray(V_bar, float), (N,)).copy()
@@ -231,6 +247,8 @@ def operating_point(grid: Grid, loads: Loads | None = None, closed=None, active=
         fail(f"no balanced point meets the window [{grid.V_min:.4g}, {grid.V_max:.4g}] V and "
              f"I_s in [{Is_lo:.4g}, {Is_hi:.4g}] A/kW; the closest has V = {np.min(V):.4g}..{np.max(V):.4g} V, "
              f"I_s = {Is:.4g} A/kW")
+    if V_fix:
+        return _fixed_node(grid, a, Lap, loads, loads_in, w, pts, viol, cost_of, V_fix, closed, active, held)
     # refine: bounded scalar minimisation of the cost around the best feasible scan point,
     # keeping feasibility (infeasible points cost +inf)
     cbest = min(feas, key=lambda c: cost_of(pts[c]))
@@ -254,19 +272,101 @@ def operating_point(grid: Grid, loads: Loads | None = None, closed=None, active=
     near = min(cs, key=lambda q: abs(q - c_opt))
     p = _bordered_newton(Lap, loads, w, c_opt, pts[near][0], pts[near][1], tol=1e-15)
     V, Is = p if p is not None else pts[cbest]
+    return _result(grid, a, Lap, loads, loads_in, w, V, Is, closed, active, held, cost_of((V, Is)))
+
+
+def _result(grid, a, Lap, loads, loads_in, w, V, Is, closed, active, held, cost) -> OperatingPoint:
+    N = grid.N
     I_t = w * Is
     bal = I_t - (Lap + np.diag(loads.Y)) @ V - loads.I - loads.P / V
     scale = max(1e-12, float(np.max(np.abs(I_t))), float(np.max(np.abs(loads.current(V)))))
-    B = a.B
-    I_line = (closed / a.R) * (B.T @ V)  # Eq:EqLineCompact
+    I_line = (closed / a.R) * (a.B.T @ V)  # Eq:EqLineCompact
     for j, u in held.items():
-        I_t[j] = (u - V[j]) / a.R_t[j]  # the held source's current (in the balance as Norton)
-    u_s = V + a.R_t * I_t  # Eq:Rm:SteadyStateControl (= u for a held DG)
+        I_t[j] = (u - V[j]) / a.R_t[j]
+    u_s = V + a.R_t * I_t  # Eq:Rm:SteadyStateControl
     share = I_t[active] / a.P_n[active]
     spread = float(np.max(np.abs(share - share.mean())) / share.mean()) if share.mean() > 0 else 0.0
     return OperatingPoint(V_r=V, I_s=float(Is), I_t=I_t, I_line=I_line, u_s=u_s,
-                          residual=float(np.max(np.abs(bal)) / scale), sharing_spread=spread,
-                          cost=cost_of((V, Is)), active=active, closed=closed, loads=loads_in)
+                          residual=float(np.max(np.abs(bal)) / scale), sharing_spread=spread, cost=cost,
+                          active=active, closed=closed, loads=loads_in, island=np.zeros(N, int),
+                          I_s_island=(float(Is),), dead=np.zeros(N, bool))
+
+
+def _fixed_node(grid, a, Lap, loads, loads_in, w, pts, viol, cost_of, V_fix, closed, active, held):
+    """The balanced point with V_n = target (V_fix = {n: target}): a root in the mean voltage c
+    of V_n(c) - target between two adjacent points of the continuation (brentq)."""
+    from scipy.optimize import brentq
+
+    (n, target), = V_fix.items()
+    cs = sorted(c for c, p in pts.items() if p is not None)
+    f_of = {c: pts[c][0][n] - target for c in cs}
+    name = grid.dgs[n].name
+    for c0, c1 in zip(cs, cs[1:]):
+        if f_of[c0] == 0.0 or f_of[c0] * f_of[c1] < 0:
+            def g(c):
+                near = min(cs, key=lambda q: abs(q - c))
+                p = _bordered_newton(Lap, loads, w, c, pts[near][0], pts[near][1])
+                return np.nan if p is None else p[0][n] - target
+            c = c0 if f_of[c0] == 0.0 else brentq(g, c0, c1, xtol=1e-12 * max(1.0, abs(c0)))
+            near = min(cs, key=lambda q: abs(q - c))
+            p = _bordered_newton(Lap, loads, w, c, pts[near][0], pts[near][1], tol=1e-15)
+            if p is None or viol(p) > 0:
+                break
+            return _result(grid, a, Lap, loads, loads_in, w, p[0], p[1], closed, active, held, cost_of(p))
+    raise InfeasibleOperatingPoint(f"grid {grid.name!r}: no operating point: no balanced point has V = {target:.4g} V "
+                                   f"at {name} within the window [{grid.V_min:.4g}, {grid.V_max:.4g}] V and the "
+                                   "I_s bounds")
+
+
+def _per_island(grid, parts, loads, closed, active, held, alpha_V, alpha_I, V_bar, search,
+                V_fix=None) -> OperatingPoint:
+    """The operating point of a grid the closed lines split into islands (docs/theory.md
+    "Islands"): the theorem on every energised island as a grid of its own (its DGs, its
+    lines, its loads: its own I_s, V_r and u_s); a de-energised island (no DG in service)
+    has V_r = I_t = u_s = 0 (its loads collapse).  The cost is the sum of the islands'.
+    InfeasibleOperatingPoint names the island that cannot carry its load and its largest
+    feasible load scale."""
+    from .islands import island_of, subgrid
+
+    N = grid.N
+    V, I_t, u_s = np.zeros(N), np.zeros(N), np.zeros(N)
+    I_line = np.zeros(grid.L)
+    dead = np.zeros(N, bool)
+    Is_isl, res, spread, cost = [], 0.0, 0.0, 0.0
+    V_bar = np.broadcast_to(np.asarray(V_bar if V_bar is not None else grid.V_ref, float), (N,))
+    for isl in parts:
+        ix = list(isl.dgs)
+        if not isl.energised:
+            dead[ix] = True
+            Is_isl.append(float("nan"))
+            continue
+        sub = subgrid(grid, isl)
+        pos = {g: n for n, g in enumerate(ix)}
+        try:
+            op = operating_point(sub, Loads(loads.Y[ix], loads.I[ix], loads.P[ix]), None, active[ix],
+                                 alpha_V, alpha_I, V_bar[ix], {pos[j]: u for j, u in held.items() if j in pos},
+                                 V_fix={pos[j]: v for j, v in (V_fix or {}).items() if j in pos},
+                                 _search_scale=search)
+        except InfeasibleOperatingPoint as e:
+            why = str(e).split(": no operating point: ", 1)[-1].replace("scale of this load", "scale of this island's load")
+            what = "cannot carry its load: " if e.max_load_scale is not None else ""
+            raise InfeasibleOperatingPoint(f"grid {grid.name!r}: island {isl.names(grid)} {what}"
+                                           f"no operating point: {why}", e.max_load_scale) from None
+        except GridError as e:
+            raise GridError(f"grid {grid.name!r}: island {isl.names(grid)}: {e}") from None
+        V[ix], I_t[ix], u_s[ix] = op.V_r, op.I_t, op.u_s
+        I_line[list(isl.lines)] = op.I_line
+        Is_isl.append(op.I_s)
+        res, spread, cost = max(res, op.residual), max(spread, op.sharing_spread), cost + op.cost
+    on = active & ~dead
+    Is = float(I_t[on].sum() / grid_P_n(grid)[on].sum()) if on.any() else 0.0
+    return OperatingPoint(V_r=V, I_s=Is, I_t=I_t, I_line=I_line, u_s=u_s, residual=res, sharing_spread=spread,
+                          cost=cost, active=active, closed=closed, loads=loads, island=island_of(parts, N),
+                          I_s_island=tuple(Is_isl), dead=dead)
+
+
+def grid_P_n(grid: Grid) -> np.ndarray:
+    return np.array([d.P_n for d in grid.dgs], float)
 
 
 def _max_load_scale(grid, loads, closed, active, alpha_V, alpha_I, V_bar, it=40) -> float | None:

@@ -47,3 +47,45 @@ def island_of(parts: list[Island], N: int) -> np.ndarray:
     for n, isl in enumerate(parts):
         out[list(isl.dgs)] = n
     return out
+
+
+def subgrid(grid: Grid, isl: Island) -> Grid:
+    """The island as a grid of its own: its DGs (in ascending order) and its closed lines,
+    their ends re-indexed to the island's DGs; the grid's window and I_s bounds."""
+    import msgspec
+
+    pos = {g: n for n, g in enumerate(isl.dgs)}
+    ends = grid.endpoints()
+    lines = [msgspec.structs.replace(grid.lines[l], from_=pos[ends[l][0]], to=pos[ends[l][1]]) for l in isl.lines]
+    return msgspec.structs.replace(grid, name=f"{grid.name} island {isl.names(grid)}",
+                                   dgs=[grid.dgs[i] for i in isl.dgs], lines=lines)
+
+
+def deenergised(grid: Grid, closed=None, sources=None) -> np.ndarray:
+    """Per DG (PCC): whether its island has no source (no DG in `sources`, default: none
+    tripped).  Their voltages decay to 0 (their loads collapse)."""
+    sources = np.ones(grid.N, bool) if sources is None else np.asarray(sources, bool)
+    out = np.zeros(grid.N, bool)
+    for isl in islands(grid, closed, ~sources):
+        if not isl.energised:
+            out[list(isl.dgs)] = True
+    return out
+
+
+def labels(grid: Grid, closed=None) -> np.ndarray:
+    """Per DG, the index of its island (islands of the closed lines, in the order of
+    :func:`islands`)."""
+    return island_of(islands(grid, closed), grid.N)
+
+
+def describe(grid: Grid, op) -> str:
+    """The islands of an operating point in words: each island's DGs and I_s, the
+    de-energised ones named as such ("" for one island)."""
+    if op.island is None or op.n_islands <= 1:
+        return ""
+    out = []
+    for n in range(op.n_islands):
+        names = "{" + ", ".join(grid.dgs[i].name for i in np.nonzero(op.island == n)[0]) + "}"
+        Is = op.I_s_island[n] if n < len(op.I_s_island) else float("nan")
+        out.append(f"{names} de-energised" if Is != Is else f"{names} I_s {Is:.4f} A/kW")
+    return "islands " + "; ".join(out)

@@ -97,6 +97,7 @@ class HierarchicalLaw:
         self.T_p = T_p if self.S else 0.0
         self.P_n = grid_arrays(grid).P_n
         self.active = np.ones(N, bool)
+        self.island = np.zeros(N, int)  # per DG its island (set_operating_point): no link crosses islands
         if V_r is None or u_s is None or I_t_ref is None:
             op = operating_point(grid)
             V_r = op.V_r if V_r is None else V_r
@@ -114,10 +115,11 @@ class HierarchicalLaw:
 
     def _update(self) -> None:
         a = self.active.astype(float)
-        ke = self.k * a[:, None] * a[None, :]  # links to/from tripped DGs drop out
+        same = (self.island[:, None] == self.island[None, :]).astype(float)
+        ke = self.k * a[:, None] * a[None, :] * same  # links to/from tripped DGs and across islands drop out
         self.Lk = np.diag(ke.sum(axis=1)) - ke  # u_G = Lk (I_t / P_n)
         self._Lk_T = (self.Lk / self.P_n[None, :]).T  # u_G = I_t @ _Lk_T
-        self.kappa_eff = self.kappa * a[:, None] * a[None, :]  # the secondary links in force
+        self.kappa_eff = self.kappa * a[:, None] * a[None, :] * same  # the secondary links in force
         self.Lkappa = np.diag(self.kappa_eff.sum(axis=1)) - self.kappa_eff  # d delta/dt = -Lkappa s
         self._Lkap_T = (self.Lkappa / self.P_n[None, :]).T
         self._a = a
@@ -129,6 +131,10 @@ class HierarchicalLaw:
         self.u_s = _vec("u_s", op.u_s, self.N)
         self.I_t_ref = _vec("I_t_ref", op.I_t, self.N)
         self.version += 1
+        isl = getattr(op, "island", None)
+        if isl is not None and not np.array_equal(isl, self.island):  # a split or a merge
+            self.island = np.asarray(isl, int).copy()
+            self._update()
 
     def set_active(self, active) -> None:
         """DGs in service; tripped ones leave the consensus and freeze their integrator."""
@@ -162,7 +168,7 @@ class HierarchicalLaw:
         dropped); h [s] is the control period of its forward-Euler integrators."""
         from .local_law import LocalLaw, Peer
 
-        a = self._a
+        a = self._a * (self.island == self.island[i])
         row = self.k[i] * a * a[i]
         srow = self.kappa[i] * a * a[i]
         K = self.K0[i]

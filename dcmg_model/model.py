@@ -26,7 +26,8 @@ I_t = 0 held (breaker on the converter side; its PCC capacitor and load stay on
 the grid) and its controller integrator frozen.  Below ``CPL_V_MIN`` the CPL is
 modelled as the resistor that draws P at CPL_V_MIN (a converter load cannot draw
 constant power at zero volts); this never acts in a normal operating window and
-keeps collapsing runs finite.
+keeps collapsing runs finite; so is the constant-current part (the loads of a de-energised
+island collapse with its voltage).
 
 Controller laws are objects with ``.u(V, I_t, v)``, ``.dv(V, I_t, v)`` and
 ``.jac()``; both laws here are affine in the state, so ``.jac()`` is constant.
@@ -103,15 +104,19 @@ class StateIndex:
 
 
 # ---------------------------------------------------------------- plant
-def _cpl(P: np.ndarray, V: np.ndarray):
-    """CPL current P/V and its derivative dI/dV = -P/V^2 (resistive below CPL_V_MIN)."""
+def _cpl(P: np.ndarray, V: np.ndarray, I=None):
+    """CPL current P/V and its derivative dI/dV = -P/V^2 (resistive below CPL_V_MIN).  With
+    I (the constant-current part) given: I + P/V and its derivative, both parts resistive
+    below CPL_V_MIN (a load cannot draw a fixed current from a collapsed bus either: a
+    de-energised island's loads collapse to 0 with its voltage)."""
     low = V < CPL_V_MIN
+    I0 = 0.0 if I is None else I
     if not low.any():
         iv = 1.0 / V
-        return P * iv, -P * iv * iv
+        return I0 + P * iv, -P * iv * iv
     Vs = np.where(low, CPL_V_MIN, V)
-    cur = np.where(low, P * V / CPL_V_MIN**2, P / Vs)
-    der = np.where(low, P / CPL_V_MIN**2, -P / Vs**2)
+    cur = np.where(low, P * V / CPL_V_MIN**2 + I0 * V / CPL_V_MIN, I0 + P / Vs)
+    der = np.where(low, P / CPL_V_MIN**2 + I0 / CPL_V_MIN, -P / Vs**2)
     return cur, der
 
 
@@ -128,9 +133,9 @@ def plant_rhs(x_plant: np.ndarray, u: np.ndarray, arrays: GridArrays, state: Pla
     cl = state.closed.astype(float)
     V_t = np.minimum(np.maximum(u, 0.0), a.V_dc)
     ld = state.loads
-    cpl, _ = _cpl(ld.P, V)
+    cpl, _ = _cpl(ld.P, V, ld.I)  # I + P/V
     Bc = a.B * cl
-    dV = I_t - (ld.Y * V + ld.I + cpl) - Bc @ I_l
+    dV = I_t - (ld.Y * V + cpl) - Bc @ I_l
     dI = (-V - a.R_t * I_t + V_t)
     dl = Bc.T @ V - a.R * I_l
     if w is not None:
@@ -187,12 +192,9 @@ class ClosedLoop:
             return self._rhs_sec(x, V, I_t, v, I_l)
         u = self.law.u(V, I_t, v)
         V_t = np.minimum(np.maximum(u, 0.0), self.a.V_dc)
-        if V.min() >= CPL_V_MIN:
-            cpl = self.P / V
-        else:
-            cpl = _cpl(self.P, V)[0]
+        cpl = self.I + self.P / V if V.min() >= CPL_V_MIN else _cpl(self.P, V, self.I)[0]  # I + P/V
         dx = np.empty_like(x)
-        dx[:N] = (I_t - self.Y * V - self.I - cpl - self.Bc @ I_l) * self.invC
+        dx[:N] = (I_t - self.Y * V - cpl - self.Bc @ I_l) * self.invC
         dx[N:2 * N] = (V_t - V - self.a.R_t * I_t) * self.onL
         dx[2 * N:3 * N] = self.law.dv(V, I_t, v) * self.on
         dx[3 * N:] = (self.BcT @ V - self.a.R * I_l) * self.clL
@@ -204,9 +206,9 @@ class ClosedLoop:
         d = x[3 * N + L:]
         u = self.law.u(V, I_t, v, d)
         V_t = np.minimum(np.maximum(u, 0.0), self.a.V_dc)
-        cpl = self.P / V if V.min() >= CPL_V_MIN else _cpl(self.P, V)[0]
+        cpl = self.I + self.P / V if V.min() >= CPL_V_MIN else _cpl(self.P, V, self.I)[0]  # I + P/V
         dx = np.empty_like(x)
-        dx[:N] = (I_t - self.Y * V - self.I - cpl - self.Bc @ I_l) * self.invC
+        dx[:N] = (I_t - self.Y * V - cpl - self.Bc @ I_l) * self.invC
         dx[N:2 * N] = (V_t - V - self.a.R_t * I_t) * self.onL
         dx[2 * N:3 * N] = self.law.dv(V, I_t, v, d) * self.on
         dx[3 * N:3 * N + L] = (self.BcT @ V - self.a.R * I_l) * self.clL
@@ -243,7 +245,7 @@ class ClosedLoop:
         N, L = self.N, self.L
         J = self._base_jac().copy()
         V, I_t, v = x[:N], x[N:2 * N], x[2 * N:3 * N]
-        _, dcpl = _cpl(self.P, V)
+        _, dcpl = _cpl(self.P, V, self.I)
         J[np.arange(N), np.arange(N)] -= dcpl * self.invC
         if self.S:
             u = self.law.u(V, I_t, v, x[3 * N + L:])
@@ -302,6 +304,21 @@ def held_mask(state: PlantState, S: int = 0) -> np.ndarray:
     return held
 
 
+def dead_mask(grid: Grid, state: PlantState, S: int = 0) -> np.ndarray:
+    """The states of de-energised islands (dcmg_model/islands.py: no DG in service): their PCC
+    voltages and line currents, 0 at equilibrium (the loads collapse).  Length 3N + L + S."""
+    from .islands import deenergised
+
+    N, L = grid.N, grid.L
+    m = np.zeros(3 * N + L + int(S), bool)
+    dead = deenergised(grid, state.closed, ~np.asarray(state.tripped, bool))
+    if dead.any():
+        m[:N] = dead
+        ends = grid.endpoints()
+        m[3 * N:3 * N + L] = [bool(dead[a] and dead[b]) for a, b in ends]
+    return m
+
+
 def secondary_components(law, state: PlantState) -> list[list[int]]:
     """The connected components of the secondary graph (kappa links in force) among the DGs
     in service, singletons included: sum_{i in C} delta_i is conserved on each (symmetric
@@ -358,7 +375,8 @@ def initial_guess(grid: Grid, state: PlantState, law, arrays: GridArrays | None 
             share = I_t.sum() / a.P_n[state.active].sum()
             V = law.V_nom - law.m * share
     I_l = state.closed * (a.B.T @ V) / a.R
-    I_t = (state.loads.current(V) + (a.B * state.closed) @ I_l) * state.active
+    ld = state.loads
+    I_t = (ld.Y * V + _cpl(ld.P, V, ld.I)[0] + (a.B * state.closed) @ I_l) * state.active
     u0 = law.u(V, I_t, np.zeros(N))
     du, _ = law.jac()
     kv = np.diag(du[:, 2 * N:3 * N]).copy()
@@ -389,8 +407,11 @@ def steady_state(grid: Grid, state: PlantState, law, x0=None, tol: float = 1e-11
     if frozen is not None:
         held = held | np.asarray(frozen, bool)
     N, L = grid.N, grid.L
+    dead = dead_mask(grid, state, S)  # de-energised islands: V = I_l = 0
+    held = held | dead
     x0[N:2 * N][state.tripped] = 0.0
     x0[3 * N:3 * N + L][~state.closed] = 0.0
+    x0[dead] = 0.0
     xh = x0[held]
     scale = np.maximum(np.abs(cl.rhs(0.0, initial_guess(grid, state, law, a))), 1.0)
     sums = []  # (row replaced, the component's delta positions, their conserved sum)
@@ -426,7 +447,7 @@ def steady_state(grid: Grid, state: PlantState, law, x0=None, tol: float = 1e-11
             break
     res = F(x)
     bad = np.max(np.abs(res) / scale)
-    if not np.all(np.isfinite(x)) or bad > 1e-6 or np.any(x[:N] <= 0):
+    if not np.all(np.isfinite(x)) or bad > 1e-6 or np.any(x[:N][~dead[:N]] <= 0):
         raise GridError(f"grid {grid.name!r}: no closed-loop steady state found for this load state "
                         f"(scaled residual {bad:.3g}, min V = {np.min(x[:N]):.4g} V)")
     return x
@@ -449,7 +470,8 @@ def eigenvalues(grid: Grid, state: PlantState, law, x=None) -> np.ndarray:
     the conserved modes of the secondary layer removed (:func:`reduced`)."""
     x = steady_state(grid, state, law) if x is None else x
     J = jacobian(x, grid_arrays(grid), state, law)
+    dead = dead_mask(grid, state, int(getattr(law, "S", 0)))  # a de-energised island is not regulated
     if not getattr(law, "S", 0):
-        keep = ~held_mask(state)
+        keep = ~held_mask(state) & ~dead
         return np.linalg.eigvals(J[np.ix_(keep, keep)])
-    return np.linalg.eigvals(reduced(J, law, state)[0])
+    return np.linalg.eigvals(reduced(J, law, state, frozen=dead)[0])

@@ -192,7 +192,7 @@ class ZOHPlant:
         cl = state.closed.astype(float)
         Bc = a.B * cl
         ld = state.loads
-        self.P, self.invC = ld.P, 1.0 / a.C_t
+        self.P, self.Il, self.invC = ld.P, ld.I, 1.0 / a.C_t
         self.V0 = np.maximum(np.asarray(V0, float), CPL_V_MIN)
         A = np.zeros((n, n))
         g0 = -self.P / self.V0**2  # d(P/V)/dV at V0
@@ -222,7 +222,8 @@ class ZOHPlant:
         self.F1b = self.F1 @ self.b
 
     def _r(self, V):
-        cur = self.P / V if V.min() >= 1.0 else _cpl(self.P, V)[0]
+        # the constant-current part I is in b; below CPL_V_MIN it collapses too (model._cpl)
+        cur = self.P / V if V.min() >= CPL_V_MIN else _cpl(self.P, V, self.Il)[0] - self.Il
         # -(P/V)/C minus its linearisation (-(2P/V0 - P V/V0^2))/C
         return -(cur - 2 * self.P / self.V0 - self.g0 * V) * self.invC
 
@@ -316,8 +317,11 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
         if op is not None:
             law.set_operating_point(op)
             if log:
+                from .islands import describe
+
+                isl = describe(grid, op)
                 events_log.append({"t": t, "kind": "redesign",
-                                   "description": f"V_r mean {np.mean(op.V_r):.4f} V, I_s {op.I_s:.4f} A/kW"})
+                                   "description": isl or f"V_r mean {np.mean(op.V_r):.4f} V, I_s {op.I_s:.4f} A/kW"})
 
     if hasattr(law, "set_active"):
         law.set_active(state.active)
@@ -366,7 +370,14 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
                 law.set_active(state.active)
             # offline, the operating point follows every step of a ramp (an ideal manager;
             # without a bumpless transfer a single late switch would step u); logged at its end
+            isl0 = np.array(getattr(law, "island", np.zeros(N, int)))
             do_redesign(t0, log=any(not isinstance(e, RampStep) or e.final for e in groups[k - 1][1]))
+            if idx.S and not np.array_equal(isl0, getattr(law, "island", isl0)):
+                # the islands changed: every secondary state restarts at 0, so that each new
+                # island's sum of delta is 0 (what the live manager's configs do: delta_reset)
+                x[idx.delta] = 0.0
+                if ctrl is not None:
+                    ctrl.delta = np.zeros_like(np.asarray(ctrl.delta, float))
         if silent and stages:
             stages[-1].update(t1=t1, V_r=np.array(law.V_r, float).tolist())
         else:

@@ -13,6 +13,8 @@ from __future__ import annotations
 from array import array
 
 import numpy as np
+
+from dcmg_model.model import CPL_V_MIN, _cpl
 from msgspec import Raw
 
 from . import protocol as P
@@ -99,10 +101,11 @@ class TickPublisher:
         xl = xp.tolist()
         V, I_t, I_l = xl[:N], xl[N:2 * N], xl[2 * N:]
         Y, I, Pw = self._Y, self._I, self._P
-        try:
+        if min(V) >= CPL_V_MIN:
             I_load = [Y[i] * V[i] + I[i] + Pw[i] / V[i] for i in range(N)]  # Loads.current
-        except ZeroDivisionError:
-            I_load = self.state.loads.current(xp[:N]).tolist()
+        else:  # a collapsed bus (a de-energised island): I and P parts resistive (dcmg_model.model._cpl)
+            ld = self.state.loads
+            I_load = (ld.Y * xp[:N] + _cpl(ld.P, xp[:N], ld.I)[0]).tolist()
         t_k = k * self.h
         enc, V_ = P.encode, P.SCHEMA_VERSION
         mV, mI, mL, mIl = self.readings(k, V, I_t, I_load, I_l)

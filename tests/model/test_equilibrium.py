@@ -99,11 +99,14 @@ def test_infeasible_cpl_reports_largest_scale():
         operating_point(g, loads.scaled(min(1.0, s * 1.01)), _search_scale=False)
 
 
-def test_open_line_islanding_is_a_clear_error():
+def test_open_line_leaves_islands_each_with_its_own_point():
+    """Issue 12: a line whose opening splits the grid gives a microgrid per island (the
+    theorem on each: tests/model/test_islands.py), no longer an error."""
     g = scenarios.paper_grid()
     closed = np.array([False, True, True, True])  # L1 open: DG1 islanded
-    with pytest.raises(GridError, match=r"islands \{DG1\}"):
-        operating_point(g, closed=closed)
+    op = operating_point(g, closed=closed)
+    assert op.n_islands == 2 and list(op.island) == [0, 1, 1, 1] and op.I_line[0] == 0
+    assert op.I_t[0] == pytest.approx(Loads.nominal(g).current(op.V_r)[0], rel=1e-9)  # DG1 carries its own load
     # opening a line inside the loop keeps the grid connected and feasible
     op = operating_point(g, closed=np.array([True, True, False, True]))
     assert op.I_line[2] == 0 and op.residual <= 1e-9

@@ -205,8 +205,10 @@ def test_solver_process_solves_off_the_manager_process(paper):
         assert g.certified and solve_s > 0 and "redesign_without" in how
         assert not {(0, 1), (1, 0)} & _links(g)
         assert R.cache == {}  # solved in the other process; the caller keeps it
-        with pytest.raises(GridError, match="islands"):  # line L1 open islands DG1
-            sp.solve(((), (), (0,), 0))
+        g1, _, _ = sp.solve(((), (), (0,), 0))  # line L1 open islands DG1: a design per island
+        assert g1.certified and not {l for l in _links(g1) if 0 in l}
+        with pytest.raises(GridError, match=r"\(0, 9\)"):  # the solver's error comes back named
+            sp.solve((((0, 9),), (), (), 0))
     finally:
         sp.close()
     assert not sp.proc.is_alive()
