@@ -89,3 +89,19 @@ def describe(grid: Grid, op) -> str:
         Is = op.I_s_island[n] if n < len(op.I_s_island) else float("nan")
         out.append(f"{names} de-energised" if Is != Is else f"{names} I_s {Is:.4f} A/kW")
     return "islands " + "; ".join(out)
+
+
+def describe_state(grid: Grid, closed, tripped=None) -> str:
+    """The islands of the closed lines in words, the de-energised ones marked ("" for one
+    island)."""
+    parts = islands(grid, closed, tripped)
+    if len(parts) <= 1:
+        return ""
+    return "islands " + "; ".join(isl.names(grid) + ("" if isl.energised else " de-energised") for isl in parts)
+
+
+def cross_pairs(grid: Grid, closed=None) -> list[tuple[int, int]]:
+    """The ordered pairs (i, j) of DGs in different islands of the closed lines: the links a
+    design may not have (sharing across islands is meaningless)."""
+    lab = labels(grid, closed)
+    return [(i, j) for i in range(grid.N) for j in range(grid.N) if lab[i] != lab[j]]

@@ -9,7 +9,9 @@ pre-position, delta keeps correcting what they miss, and since every DG switches
 same activation tick, sum delta is unchanged (docs/theory.md "Secondary layer").  A first
 config with v0 = None starts bumplessly from the first measurement: v_i such that
 u_i = V_i + R_t,i I_ti, the filter's equilibrium command (dI_t/dt = 0); a config's delta0
-(None: 0) is the secondary state a controller (re)starts with.
+(None: 0) is the secondary state a controller (re)starts with, and a config with delta_reset
+(the manager's epoch of a split or a merge of islands) restarts delta_i at 0 at its
+activation tick (every DG of the epoch at the same tick: the sum over each new island is 0).
 """
 
 from __future__ import annotations
@@ -102,6 +104,9 @@ class ConfigIntake:
                 self.delta = cfg.delta0 if cfg.delta0 is not None else 0.0
             elif self.prev is None:  # bumpless transfer at the next command, from this law
                 self.prev = (self.base, self.config.stale_ticks)
+            if cfg.delta_reset and self.config is not None:  # the islands changed: each island's sum 0
+                self.delta = 0.0
+                self.counters["delta_reset"] += 1
             self.config, self.epoch = cfg, cfg.epoch
             self._put(cfg.law)
             switched = cfg

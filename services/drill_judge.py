@@ -13,6 +13,7 @@ under ``_series``); each criterion is ``{"name", "value", "limit", "pass", "note
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,6 +40,7 @@ class Series:
     share: np.ndarray  # I_t / P_n (ticks x N)
     gone: np.ndarray  # tripped or leaving: out of the sharing (ticks x N)
     devavg: np.ndarray | None = None  # devmax of V's SMOOTH_S trailing mean (the steady band, ripple out)
+    island: np.ndarray | None = None  # per tick and DG its island of the closed lines (dcmg_model.islands)
 
     @property
     def band(self) -> np.ndarray:
@@ -64,7 +66,22 @@ def series(grid, tel, cfgs, h: float) -> Series:
     dev_avg = np.where(tripped, 0.0, np.abs(Va - Vr) / Vr)
     P_n = np.array([g.P_n for g in grid.dgs])
     return Series(ticks, ticks * h, V, Vr, dev.max(axis=1), It / P_n, gone,
-                  dev_avg.max(axis=1) if V.size else None)
+                  dev_avg.max(axis=1) if V.size else None, island_series(grid, [m.closed for m in tel]))
+
+
+def island_series(grid, closed_rows) -> np.ndarray:
+    """(ticks x N) each DG's island of the closed lines per tick (one computation per breaker
+    state)."""
+    from dcmg_model.islands import labels
+
+    memo: dict[tuple, np.ndarray] = {}
+    out = np.zeros((len(closed_rows), grid.N), int)
+    for n, c in enumerate(closed_rows):
+        key = tuple(bool(x) for x in c)
+        if key not in memo:
+            memo[key] = labels(grid, np.array(key, bool))
+        out[n] = memo[key]
+    return out
 
 
 def manager_record(run_dir: Path):
@@ -96,9 +113,13 @@ def _moving_mean(x: np.ndarray, m: int) -> np.ndarray:
     return (c[k] - c[lo]) / (k - lo)[:, None]
 
 
-def spread(share: np.ndarray, act: np.ndarray) -> np.ndarray:
+def spread(share: np.ndarray, act: np.ndarray, island: np.ndarray | None = None) -> np.ndarray:
     """The current-sharing spread per tick, max_i |s_i - mean(s)| / mean(s) over the DGs
-    under control (`act`, ticks x N); 0 where fewer than two are or the mean is <= 0."""
+    under control (`act`, ticks x N); 0 where fewer than two are or the mean is <= 0.  With
+    `island` (ticks x N labels): the largest of the spreads within each island (proportional
+    sharing holds per island; across islands it is meaningless)."""
+    if island is not None and island.size and island.max() > 0:
+        return np.max([spread(share, act & (island == n)) for n in range(int(island.max()) + 1)], axis=0)
     n = act.sum(axis=1)
     s = np.where(act, share, 0.0)
     mean = s.sum(axis=1) / np.maximum(n, 1)
@@ -132,7 +153,7 @@ SMOOTH_S = 0.1  # [s] trailing mean of V and of the shares before the band after
 def sharing_series(ser: Series, act: np.ndarray, h: float) -> np.ndarray:
     """The sharing spread per tick of the shares' SMOOTH_S trailing mean over the DGs
     under control `act` (under_control)."""
-    return spread(_moving_mean(ser.share, max(1, int(round(SMOOTH_S / h)))), act)
+    return spread(_moving_mean(ser.share, max(1, int(round(SMOOTH_S / h)))), act, ser.island)
 
 
 def judge_faults(d: Drill, ser: Series, recs: list[R.Reconfig], tl, ends: dict | None = None) -> list[dict]:
@@ -170,7 +191,8 @@ def judge_faults(d: Drill, ser: Series, recs: list[R.Reconfig], tl, ends: dict |
             # the former figure: the spread of the mean shares over the window's last 10 %
             last = np.nonzero(win)[0][-max(1, int(0.1 * win.sum())):]
             a = act[last[-1]]
-            ent["sharing_end"] = float(spread(ser.share[last].mean(axis=0)[None], a[None])[0])
+            isl = ser.island[last[-1]][None] if ser.island is not None else None
+            ent["sharing_end"] = float(spread(ser.share[last].mean(axis=0)[None], a[None], isl)[0])
         else:
             ent["band_after"] = ent["ripple_after"] = ent["sharing_spread"] = ent["sharing_end"] = None
         # settling: from the fault, the first time after which V stays in band_after until t_next
@@ -358,6 +380,63 @@ def redesign_criteria(c: Criteria, det: list[dict], trig: list[dict], recs: list
     return out
 
 
+def island_events(grid, rows, statuses, h: float) -> tuple[list[dict], list[dict]]:
+    """(islands, criteria): every change of the islands in the truth rows (a split, a merge,
+    an island de-energised or re-energised: the plant's trace events) and, when an island
+    was de-energised, whether the manager said so (a status text of the manager naming it)."""
+    out, crit = [], []
+    for m in rows:
+        for e in m.events or ():
+            if "island" in e or "synchronism" in e:
+                out.append({"t": m.tick * h, "tick": m.tick, "what": e})
+    dead = [e for e in out if "de-energised" in e["what"]]
+    if dead:
+        said = [s for s in statuses if s.role == "manager" and "de-energised: island" in (s.text or "")]
+        crit.append(_crit("de-energised islands reported by the manager", len(said), len(dead), bool(said),
+                          "" if said else "no manager status names a de-energised island"))
+    return out, crit
+
+
+def recloses(grid, rows, plant_stats: dict | None) -> tuple[list[dict], list[dict]]:
+    """(recloses, criteria): every close of a line whose ends were in different islands (from
+    the truth rows: the tick the line closed, the true |dV| across it at that tick, before any
+    current flows through it) with
+    the synchronism check's answer that let it through (the plant's record); the criterion:
+    each such close was permitted by the check."""
+    from dcmg_model.islands import labels
+
+    ends = grid.endpoints()
+    recs = list((plant_stats or {}).get("recloses", []))
+    out = []
+    for prev, m in zip(rows, rows[1:]):
+        for l, (c0, c1) in enumerate(zip(prev.closed, m.closed)):
+            if c1 and not c0:
+                a, b = ends[l]
+                lab = labels(grid, np.array(prev.closed, bool))
+                if lab[a] == lab[b]:
+                    continue
+                name = grid.lines[l].name
+                r = next((r for r in recs if r["line"] == name and r["grant"] and r["answered_tick"] == m.tick), None)
+                out.append({"line": name, "tick": m.tick, "t": float(m.t),
+                            "dV_true": abs(m.V[a] - m.V[b]), "dV_true_pct": 100 * abs(m.V[a] - m.V[b])
+                            / grid.V_ref, "permitted": r is not None,
+                            "dV_measured": r.get("dV_measured") if r else None, "how": r.get("reason") if r else None,
+                            "requested_tick": r.get("requested_tick") if r else None})
+    refused = [r for r in recs if not r["grant"]]
+    pending = (plant_stats or {}).get("reclose_pending", [])
+    crit = []
+    if out or refused or pending:
+        bad = [x["line"] for x in out if not x["permitted"]]
+        worst = max((x["dV_true"] for x in out), default=None)
+        note = "; ".join(filter(None, [f"closed without a permit: {bad}" if bad else "",
+                                       f"refused: {[r['line'] for r in refused]}" if refused else "",
+                                       f"still held at the end: {pending}" if pending else "",
+                                       f"|dV| true at the closes {[round(x['dV_true'], 4) for x in out]} V"]))
+        crit.append(_crit("every reclose between islands through the synchronism check", len(out) - len(bad),
+                          len(out), not bad and bool(out), note))
+    return out, crit
+
+
 def plant_rows(st: dict) -> list:
     """The plant's per-tick ground truth (`truth`: TruthRow, noiseless states, sorted by
     tick, the closing row left out).  The judge never judges on the readings the control
@@ -456,6 +535,14 @@ def analyse(d: Drill, sc, run_dir: Path, injector_log=(), sensor_noise: dict | N
     rep["redesign_s"] = [t_["react_s"] for t_ in rep["triggers"]]
     rep["criteria"] += redesign_criteria(c, rep["detection"], rep["triggers"], recs)
     rep["manager"] = summary
+    ps = run_dir / "plant_stats.json"
+    try:
+        pstats = json.loads(ps.read_text()) if ps.exists() else None
+    except (OSError, ValueError):
+        pstats = None
+    rep["islands"], crit_i = island_events(grid, tel, st.get("status", []), h)
+    rep["recloses"], crit_r = recloses(grid, tel, pstats)
+    rep["criteria"] += crit_i + crit_r
     rep["passed"] = all(x["pass"] for x in rep["criteria"])
     rep["_series"] = {"t": t, "dev": ser.devmax, "V": ser.V, "Vr": ser.Vr, "share": ser.share,
                       "spread": sharing_series(ser, under_control(ser, recs), h), "faults": rep["faults"]}

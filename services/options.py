@@ -79,9 +79,9 @@ PLANT_TIMEOUT = 2.0  # [s] the plant's lockstep command timeout
 RT_PRIORITY_HELP = ("realtime mode: run under SCHED_FIFO priority P (1..99; 0 = normal "
                     "scheduling); dcmg up / drill: the plant and the controllers")
 RtPriority = opt(int, RT_PRIORITY_HELP, metavar="P", ge=0, le=99)
-CONTINGENCY_KINDS = ("links", "dgs", "lines", "loads")
-_KINDS_EXPECT = "a comma list of links, dgs, lines, loads; or none"
-_KINDS_RE = r"^\s*((none|links|dgs|lines|loads)\s*(,\s*(none|links|dgs|lines|loads)\s*)*)?$"
+CONTINGENCY_KINDS = ("splits", "links", "dgs", "lines", "loads")
+_KINDS_EXPECT = "a comma list of splits, links, dgs, lines, loads; or none"
+_KINDS_RE = r"^\s*((none|splits|links|dgs|lines|loads)\s*(,\s*(none|splits|links|dgs|lines|loads)\s*)*)?$"
 
 
 def kinds(text: str) -> tuple[str, ...]:
@@ -89,7 +89,7 @@ def kinds(text: str) -> tuple[str, ...]:
     out = tuple(k for k in (x.strip() for x in text.split(",")) if k and k != "none")
     bad = [k for k in out if k not in CONTINGENCY_KINDS]
     if bad:
-        raise OptionsError(f"{text!r}: unknown {bad} (links, dgs, lines, loads, none)")
+        raise OptionsError(f"{text!r}: unknown {bad} (splits, links, dgs, lines, loads, none)")
     return out
 
 
@@ -187,16 +187,23 @@ class ManagerOptions(ServiceOptions, kw_only=True):
                              "contingency table (certified re-designs of every single "
                              "contingency; the rest in the background)", ge=0) = 20.0
     contingencies: opt(str, "the single contingencies certified before the manager declares "
-                            "itself alive: comma-separated of links (a designed link lost), dgs "
+                            "itself alive: comma-separated of splits (a line outage that splits "
+                            "the grid into islands, first), links (a designed link lost), dgs "
                             "(a DG gone or back), lines (a line open or reclosed), loads (the "
                             "loads at each load state the design declares, as a load estimate's "
                             "band); 'none'",
-                       pattern=_KINDS_RE, expect=_KINDS_EXPECT) = "links,loads"
+                       pattern=_KINDS_RE, expect=_KINDS_EXPECT) = "splits,links,loads"
     background: opt(str, "the single contingencies certified on the low-priority solver "
                          "process after every certified re-design (same names; 'none')",
-                    pattern=_KINDS_RE, expect=_KINDS_EXPECT) = "links,dgs,lines,loads"
+                    pattern=_KINDS_RE, expect=_KINDS_EXPECT) = "splits,links,dgs,lines,loads"
     resume: opt(bool, "take over from manager_state.json in --out if it exists "
                       "(a restarted manager)") = False
+    sync_dv: opt(float, "synchronism check of a reclose between two energised islands: the largest "
+                        "|V_from - V_to| (100 ms means) that permits the close, as a fraction of V_ref",
+                 gt=0, le=0.1) = 0.005
+    sync_hold_s: opt(float, "[s] plant time the check must hold before the permit", gt=0) = 0.1
+    sync_timeout_s: opt(float, "[s] plant time after the request within which the check must hold, "
+                               "else the close is refused", gt=0) = 5.0
 
 
 class RecorderOptions(ServiceOptions, kw_only=True):

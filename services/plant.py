@@ -167,6 +167,7 @@ class Plant(Service):
         self.subscribe(k.events, P.EventMsg, self.on_event)
         self.subscribe(f"{k.base}/config/*", P.Config, self.on_config)
         self.subscribe(f"{k.base}/ack/*", P.ConfigAck, self.on_ack)
+        self.subscribe(k.permit, P.Permit, self.on_permit)
         self.live_sub = self.session.liveliness().declare_subscriber(
             k.alive("controller", "*"), self.on_liveliness, history=True)
         self.declare_alive()
@@ -242,6 +243,13 @@ class Plant(Service):
         with self.lock:
             self.events.pending.append(msg)
         self.counters["events_received"] += 1
+
+    def on_permit(self, msg: P.Permit, sample):
+        """The synchronism check's answer to a held close (applied at the next tick)."""
+        self.events.check_permit(msg)  # raises (counted by the subscriber) for a bad permit
+        with self.lock:
+            self.events.permits.append(msg)
+        self.counters["permits_received"] += 1
 
     def on_config(self, msg: P.Config, sample):
         with self.lock:
@@ -323,6 +331,8 @@ class Plant(Service):
             "commands_expected": int(n * N), "timeouts": self.timeouts, "step_overruns": self.step_overruns,
             "slip_s": self.slip_ns / 1e9, "latency_us": pct(lat_ns[lat_ns > 0] / 1e3),
             "events": self.events.applied, "N": N, "rt_priority": self.rt_priority,
+            "recloses": self.events.recloses,  # the synchronism check's answers (docs/drills.md)
+            "reclose_pending": [self.grid.lines[l].name for l in sorted(self.events.reclose)],
             "counters": dict(self.counters),
             "sensors": {"noise": self.opts.sensor_noise, "seed": self.opts.sensor_seed,
                         "saturated": self.sensors.saturated, "model": self.sensors.describe()},
@@ -350,7 +360,7 @@ class Plant(Service):
         xp[N:2 * N] = np.where(st.tripped, 0.0, xp[N:2 * N])  # breaker opens: current 0
         xp[2 * N:] = np.where(st.closed, xp[2 * N:], 0.0)
         self.zoh = FastZOH(ZOHPlant(self.arr, st, self.h, xp[:N], self.opts.substeps), xp)
-        self.out.set_state(st)
+        self.out.set_state(st, *self.events.contacts())
         return descr
 
     def _publish(self, k, descr, resend=False, only=None, final=False):

@@ -20,7 +20,14 @@ class PlantEvents:
       one step per tick (the same staircase as offline, dcmg_model.model.expand_ramps),
       live ramps included;
     * a leaving DG (DGLeaveEvent) has its breaker opened (a DGTripEvent) once its current
-      is below I_open or at its timeout, whichever comes first.
+      is below I_open or at its timeout, whichever comes first;
+    * a line close whose ends are in different islands (a reclose that merges two islands,
+      docs/theory.md "Islands") is held by the breaker's synchronism interlock (`reclose`,
+      published in the Telemetry) until the manager's Permit: granted, the line closes at
+      the next tick (the true |dV| at the close is recorded in `recloses`); refused, the
+      request is dropped and reported.  A later open of that line drops the request too;
+    * every change of the de-energised islands (no DG breaker closed) is an event of its
+      own in the trace ("island {...} de-energised: its loads collapse", "re-energised").
     """
 
     def __init__(self, grid, h: float, counters):
@@ -31,6 +38,11 @@ class PlantEvents:
         self.timeline: dict[int, list] = {}  # tick -> the scenario's events (and ramp steps)
         self.leave: dict[int, tuple[int, float]] = {}  # leaving DG -> (tick its breaker opens at the latest, I_open)
         self.applied: list[str] = []  # "t=...s: <description>" of every event applied
+        self.reclose: dict[int, int] = {}  # line held by the synchronism interlock -> tick requested
+        self.permits: list[P.Permit] = []  # the manager's answers, not yet applied
+        self.recloses: list[dict] = []  # every answered request: line, ticks, grant, dV measured / true
+        self.dead = [False] * grid.N  # per DG: its island is de-energised (the last events')
+        self._granted: set[int] = set()  # lines whose close a Permit of this tick lets through
 
     def check_live(self, msg: P.EventMsg) -> None:
         """Raise (GridError naming the field) for a live event the plant cannot apply."""
@@ -59,9 +71,9 @@ class PlantEvents:
         """Apply the events of tick k to `state` (the plant state xp decides when a leaving
         DG's breaker opens): their descriptions, or None when no event is due at k."""
         from dcmg_model.model import apply_event, ramp_steps
-        from dcmg_model.schema import DGLeaveEvent, DGTripEvent, LoadEvent
+        from dcmg_model.schema import DGLeaveEvent, DGTripEvent, LineEvent, LoadEvent
 
-        if not self.pending and k not in self.timeline and not self.leave:
+        if not self.pending and k not in self.timeline and not self.leave and not self.permits:
             return None
         N, h, grid = self.grid.N, self.h, self.grid
         evs = list(self.timeline.get(k, []))
@@ -74,10 +86,12 @@ class PlantEvents:
             live_ev = [m for m in self.pending if m.at_tick is None or m.at_tick <= k]
             self.pending = [m for m in self.pending if m not in live_ev]
             evs += [m.event for m in live_ev]
-        if not evs:
+        descr = self._answers(k, state, xp, evs)
+        if not evs and not descr:
             return None
-        descr = []
         for e in evs:
+            if isinstance(e, LineEvent) and self._interlocked(k, state, e, descr):
+                continue
             if isinstance(e, LoadEvent) and e.ramp > 0:  # a live ramp: its staircase from now
                 steps = ramp_steps(grid, state, e, h)  # step h: one per tick
                 e = steps[0]
@@ -91,9 +105,95 @@ class PlantEvents:
                 self.leave.pop(grid.dg_index(e.dg), None)
             if d:
                 descr.append(d)
+        descr += self._islands(state)
         self.applied += [f"t={k * h:.4f}s: {d}" for d in descr]
         self.counters["events_applied"] += len(descr)
         return descr
+
+    # ------------------------------------------------------------ islands and reclose
+    def _interlocked(self, k: int, state, e, descr: list) -> bool:
+        """Whether the line event e is held by (or drops a request of) the synchronism
+        interlock: a close of an open line whose ends are in different islands is held."""
+        from dcmg_model.islands import labels
+
+        l = self.grid.line_index(e.line)
+        name = self.grid.lines[l].name
+        if not e.closed:
+            if self.reclose.pop(l, None) is not None:
+                descr.append(f"line {name}: the held close request dropped (opened)")
+            return False
+        if state.closed[l] or l in self._granted:
+            return False
+        a, b = self.grid.endpoints()[l]
+        lab = labels(self.grid, state.closed)
+        if lab[a] == lab[b]:
+            return False  # both ends in one island: an ordinary close
+        if l not in self.reclose:
+            self.reclose[l] = k
+            self.counters["reclose_held"] += 1
+            descr.append(f"line {name} close requested: held by the synchronism interlock until the "
+                         "manager's permit (its ends are in different islands)")
+        return True
+
+    def _answers(self, k: int, state, xp, evs: list) -> list[str]:
+        """The manager's Permits for held closes: a grant adds the close to `evs` (applied
+        with the tick's events) and records the true |dV| now; a refusal drops the request."""
+        from dcmg_model.schema import LineEvent
+
+        out = []
+        self._granted = set()
+        permits, self.permits = self.permits, []
+        for p in permits:
+            if p.line not in self.reclose:
+                self.counters["permit_unexpected"] += 1
+                continue
+            t_req = self.reclose.pop(p.line)
+            ln = self.grid.lines[p.line]
+            a, b = self.grid.endpoints()[p.line]
+            dV = abs(float(xp[a]) - float(xp[b]))
+            rec = {"line": ln.name, "requested_tick": t_req, "answered_tick": k, "grant": bool(p.grant),
+                   "dV_measured": None if math.isnan(p.dV) else float(p.dV), "dV_true": dV,
+                   "V_ref": float(self.grid.V_ref), "reason": p.reason}
+            self.recloses.append(rec)
+            if p.grant:
+                self.counters["reclose_granted"] += 1
+                evs.append(LineEvent(t=k * self.h, line=p.line, closed=True))
+                self._granted.add(p.line)
+                out.append(f"line {ln.name} close permitted by the synchronism check ({p.reason}): |dV| = "
+                           f"{dV:.4f} V true at the close")
+            else:
+                self.counters["reclose_refused"] += 1
+                out.append(f"line {ln.name} close refused by the synchronism check: {p.reason}")
+        return out
+
+    def _islands(self, state) -> list[str]:
+        """The islands that became de-energised or energised again (trace events)."""
+        from dcmg_model.islands import deenergised, islands
+
+        dead = deenergised(self.grid, state.closed, ~state.tripped).tolist()
+        if dead == self.dead:
+            return []
+        out = []
+        for isl in islands(self.grid, state.closed):
+            now, was = dead[isl.dgs[0]], any(self.dead[i] for i in isl.dgs)
+            if now and not all(self.dead[i] for i in isl.dgs):
+                out.append(f"island {isl.names(self.grid)} de-energised: no DG in service, its loads collapse")
+            elif not now and was:
+                out.append(f"island {isl.names(self.grid)} re-energised")
+        self.dead = dead
+        return out
+
+    def check_permit(self, msg: P.Permit) -> None:
+        """ProtocolError naming the field of a Permit the plant cannot use."""
+        if not 0 <= msg.line < self.grid.L:
+            raise P.ProtocolError(f"permit line = {msg.line}: outside 0..{self.grid.L - 1}")
+        if not (math.isnan(msg.dV) or (math.isfinite(msg.dV) and msg.dV >= 0)):
+            raise P.ProtocolError(f"permit dV = {msg.dV!r} V: expected >= 0 (nan: not measured)")
+
+    def contacts(self) -> tuple[list, list]:
+        """(Telemetry.reclose, Telemetry.dead): [] when none is set (a small sample)."""
+        rc = [l in self.reclose for l in range(self.grid.L)] if self.reclose else []
+        return rc, (list(self.dead) if any(self.dead) else [])
 
 
 class ConfigAcks:

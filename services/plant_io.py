@@ -66,10 +66,13 @@ class TickPublisher:
         # completeness checks count seq >= 0 only) takes that cost before the run
         self.pub_batch.put(P.encode(P.TruthBatchRaw(P.SCHEMA_VERSION, -1, [])))
 
-    def set_state(self, st) -> None:
-        """Plain-list copies of the plant state `st` (loads, lines, breakers) after an event;
-        the first noise block of the sensors is drawn here (before the run)."""
+    def set_state(self, st, reclose=(), dead=()) -> None:
+        """Plain-list copies of the plant state `st` (loads, lines, breakers) after an event,
+        with the closes held by the synchronism interlock and the de-energised PCCs
+        (Telemetry.reclose, .dead; [] when none); the first noise block of the sensors is
+        drawn here (before the run)."""
         self.state = st
+        self._reclose, self._dead = list(reclose), list(dead)
         self._Y, self._I, self._P = st.loads.Y.tolist(), st.loads.I.tolist(), st.loads.P.tolist()
         self._closed, self._tripped = st.closed.tolist(), st.tripped.tolist()
         self._leaving = st.leaving.tolist() if st.leaving.any() else []  # (Telemetry.leaving)
@@ -116,12 +119,13 @@ class TickPublisher:
         if resend:
             return
         ct, uu, xi, dl = applied if applied is not None else (-1, [], [], [])
-        contacts = (self._closed, self._tripped, self._leaving)
+        contacts = (self._closed, self._tripped, self._leaving, self._reclose, self._dead)
         if k % self.telemetry_every == 0 or contacts != self._contacts or final:
             # at a fixed rate and when a status contact changes: never at a load event
             self._contacts = contacts
             self.pub_tel.put(enc(P.Telemetry(V_, k, t_k, mV, mI, mL, mIl, self._closed, self._tripped,
-                                             stamp, ct, uu, xi, final, self._leaving)))
+                                             stamp, ct, uu, xi, final, self._leaving, self._reclose,
+                                             self._dead)))
         row = enc(P.TruthRow(V_, k, t_k, V, I_t, I_load, I_l, self._closed, self._tripped,
                              Y, I, Pw, stamp, descr, ct, uu, xi, final, self._leaving, dl))
         rows = self._rows

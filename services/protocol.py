@@ -20,6 +20,7 @@ telemetry                    Telemetry           plant -> manager, monitor (ever
 truth                        TruthBatch          plant -> recorder (the ground truth of every tick, batched)
 log/<i>                      ControllerLog       controller i -> recorder (its shares, commands, batched)
 events                       EventMsg            anyone (manager, launcher, drills) -> plant
+permit                       Permit              manager -> plant (the synchronism check of a reclose)
 status/<role>[/<i>]          Status              every process -> manager, recorder, monitor
 ctl                          Control             launcher -> all (start / stop)
 design                       (queryable)         manager: replies with design.json bytes (the plant's x0)
@@ -133,6 +134,9 @@ class Config(msgspec.Struct, tag="config", **_S):
     manager: str = "manager"
     sig: bytes = b""
     delta0: float | None = None  # [V] initial secondary state delta_i (a (re)started controller; None: 0)
+    # the islands changed (a split or a merge, docs/theory.md "Islands"): at the activation tick
+    # delta_i restarts at 0 (every DG of the epoch at the same tick: each island's sum of delta is 0)
+    delta_reset: bool = False
 
     def check(self, N: int) -> "Config":
         """ProtocolError naming the field when the config is not a valid law of DG `dg`."""
@@ -189,6 +193,26 @@ class Telemetry(msgspec.Struct, tag="telemetry", **_S):
     xi: list[float] = []  # [V s] the controllers' integrator states v_i of cmd_tick
     final: bool = False  # the closing sample: only the commands of the last tick
     leaving: list[bool] = []  # DGs announced as leaving, breaker still closed (DGLeaveEvent)
+    # per line: a close requested and held by the breaker's synchronism interlock (the ends are
+    # in different islands): it closes on the manager's Permit (docs/protocol.md "Reclose")
+    reclose: list[bool] = []
+    # per DG: its PCC is de-energised (its island has no DG breaker closed: status contacts)
+    dead: list[bool] = []
+
+
+class Permit(msgspec.Struct, tag="permit", **_S):
+    """Manager -> plant on `permit`: the answer of the synchronism check to the close of
+    `line` that the plant holds (Telemetry.reclose): grant = True closes it at the plant's
+    next tick, False drops the request (both reported in the trace).  dV [V] the measured
+    |V_from - V_to| (100 ms means) the check decided on (nan: a dead-bus close, not measured)."""
+
+    v: int
+    line: int
+    grant: bool
+    tick: int  # the manager's latest telemetry tick when deciding
+    dV: float  # [V]
+    reason: str = ""
+    manager: str = "manager"
 
 
 class TruthRow(msgspec.Struct, tag="truth", **_S):
@@ -283,7 +307,7 @@ class Control(msgspec.Struct, tag="ctl", **_S):
 
 
 Message = Union[Measurement, Command, Share, Config, ConfigAck, Telemetry, TruthBatch,
-                ControllerLog, EventMsg, Status, Control]
+                ControllerLog, EventMsg, Status, Control, Permit]
 
 _ENC = msgspec.msgpack.Encoder()
 _DECODERS: dict[type, msgspec.msgpack.Decoder] = {}
@@ -361,6 +385,11 @@ class Keys:
 
     def status(self, role: str, i=None) -> str:
         return f"{self.base}/status/{role}" + ("" if i is None else f"/{i}")
+
+    @property
+    def permit(self) -> str:
+        """The synchronism check's answers (Permit): manager -> plant."""
+        return f"{self.base}/permit"
 
     @property
     def ctl(self) -> str:

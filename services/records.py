@@ -63,6 +63,23 @@ class Reconfig(msgspec.Struct, **_S):
     all_active_s_by_trigger: dict[str, float] = {}  # the same per answered trigger
     active_after_redesign_s: float | None = None  # [s] made -> active everywhere
     ticks: int | None = None  # plant tick of the last 'active' ack
+    islands: str = ""  # the islands of its operating point (dcmg_model.islands.describe; "" for one)
+    delta_reset: bool = False  # the islands changed: the secondary states restart at 0
+
+
+class SyncRecord(msgspec.Struct, **_S):
+    """One reclose request the manager's synchronism check answered (services/manager/sync.py)."""
+
+    line: str
+    requested_tick: int  # the first telemetry tick that showed the request
+    answered_tick: int | None = None  # the tick of the answer (None: unanswered)
+    grant: bool | None = None
+    dV: float | None = None  # [V] |V_from - V_to| of the 100 ms means when answered (None: dead bus)
+    limit: float = 0.0  # [V]
+    how: str = ""  # "dead-bus", "in sync", "synchronised", or why refused
+    sync_epochs: int = 0  # epochs published to bring the end voltages together
+    moved: list[int] = []  # the DGs of the island whose operating point was moved
+    target: float | None = None  # [V] the voltage asked at the moved island's end
 
 
 class HistoryEntry(msgspec.Struct, **_S):
@@ -81,6 +98,7 @@ class ManagerReport(msgspec.Struct, **_S):
     history: list[HistoryEntry]
     counters: dict[str, int]
     lost_links: list[list[int]]
+    syncs: list[SyncRecord] = []  # the synchronism check's answers to reclose requests
 
 
 class RefState(msgspec.Struct, **_S):

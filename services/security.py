@@ -301,7 +301,7 @@ def grants(grid: str, n_dg: int) -> dict[str, dict[str, list[str]]]:
 
     g: dict[str, dict[str, list[str]]] = {}
     g["manager"] = role({
-        "put": [K.config(star), K.events, K.status("manager")],
+        "put": [K.config(star), K.events, K.permit, K.status("manager")],
         "declare_queryable": [K.config(star), K.design],
         "reply": [K.config(star), K.design],
         "declare_subscriber": [K.telemetry, K.ack(star), K.status("**")],
@@ -309,7 +309,7 @@ def grants(grid: str, n_dg: int) -> dict[str, dict[str, list[str]]]:
     })
     g["plant"] = role({
         "put": [K.meas(star), K.telemetry, K.truth, K.status("plant")],
-        "declare_subscriber": [K.cmd(star), K.events, K.config(star), K.ack(star)],
+        "declare_subscriber": [K.cmd(star), K.events, K.config(star), K.ack(star), K.permit],
         "liveliness_token": [K.alive("plant")],
     })
     g["recorder"] = role({  # every stream, the ground truth included
@@ -320,7 +320,7 @@ def grants(grid: str, n_dg: int) -> dict[str, dict[str, list[str]]]:
     g["monitor"] = role({  # the control side's view: readings, commands, configs, status
         "put": [K.status("monitor")],
         "declare_subscriber": [K.telemetry, K.status("**"), K.meas(star), K.cmd(star),
-                               K.share(star), K.config(star), K.ack(star)],
+                               K.share(star), K.config(star), K.ack(star), K.permit],
         "liveliness_token": [K.alive("monitor")],
     })
     g["launcher"] = role({

@@ -40,6 +40,7 @@ from .detect import ChangeDetector, LostLinkDetector
 from .epochs import STATE_FILE, EpochBook
 from .reconfig import Reconfigurer
 from .redesign import Redesigner, SolverProcess
+from .sync import SyncCheck
 
 
 class Trigger(msgspec.Struct):
@@ -61,6 +62,7 @@ class ManagerCore:
         self.counters, self.name = counters, name
         self.send = lambda configs: None  # publishes configs (the service's Zenoh publishers)
         self.say = lambda text: None  # publishes a status text
+        self.send_permit = lambda permit: None  # publishes a synchronism check's Permit
         if not (opts.lead_tau >= 0 and math.isfinite(opts.lead_tau)):
             raise ValueError(f"lead_tau = {opts.lead_tau!r} s: expected a finite number >= 0 (0: no lead)")
         self.opts, self.grid, self.N = opts, scenario.grid, scenario.grid.N  # the grid only, never the events
@@ -95,6 +97,9 @@ class ManagerCore:
         st = self.change.state
         self._initial_pending = bool(opts.redesign_initial and not resume)  # once the first estimate is made
         self.lost = LostLinkDetector(self.N)
+        # the synchronism check of a reclose between islands (services/manager/sync.py)
+        self.sync = SyncCheck(self.grid, opts.period, opts.sync_dv, opts.sync_hold_s, opts.sync_timeout_s, name)
+        self.dead: list[bool] = []  # the de-energised PCCs of the latest telemetry
         self.book = EpochBook(self.grid, design, opts.period, opts.stale_ticks)
         self.book.start(self.book.make_configs(design, 1, 0, "initial", v0=None))
         self.lost.note_links(self.book.peers(), 0)
@@ -212,6 +217,10 @@ class ManagerCore:
                 return f"{f} has {len(getattr(msg, f))} entries, expected {n}"
         if len(msg.leaving) not in (0, N):
             return f"leaving has {len(msg.leaving)} entries, expected 0 or {N}"
+        if len(msg.reclose) not in (0, L):
+            return f"reclose has {len(msg.reclose)} entries, expected 0 or {L}"
+        if len(msg.dead) not in (0, N):
+            return f"dead has {len(msg.dead)} entries, expected 0 or {N}"
         if msg.u and len(msg.u) != N:
             return f"u has {len(msg.u)} entries, expected {N}"
         for f in ("V", "I_t", "I_load"):  # an unmetered line's I_l is NaN by design
@@ -248,8 +257,33 @@ class ManagerCore:
                 self._initial_pending = False
                 if self.table is not None:
                     self.table.wake.set()  # the contingencies of the configuration with its estimate
+            permits, syncs = self.sync.observe(msg.tick, msg.V, msg.closed, msg.reclose, msg.dead)
+            dead_was, self.dead = self.dead, list(msg.dead)
+        if self.dead != dead_was:
+            self._say_dead(msg)
+        for p in permits:
+            self.counters["permits_granted" if p.grant else "permits_refused"] += 1
+            name = self.grid.lines[p.line].name
+            log(self.name, f"reclose of line {name} {'permitted' if p.grant else 'refused'} at tick {msg.tick}: {p.reason}")
+            if not p.grant:
+                self.say(f"reclose of line {name} refused by the synchronism check: {p.reason}")
+            self.send_permit(p)
+        for _, reason in syncs:
+            self._trigger(reason, t, msg.tick)
         if why:
             self._trigger(why, t, msg.tick, measured=True)
+
+    def _say_dead(self, msg: P.Telemetry) -> None:
+        """The de-energised islands changed: said (status text) and logged."""
+        from dcmg_model.islands import islands
+
+        dead = set(i for i, d in enumerate(self.dead) if d)
+        parts = [isl.names(self.grid) for isl in islands(self.grid, msg.closed) if set(isl.dgs) <= dead]
+        text = ("de-energised: island " + "; island ".join(parts) + " (no DG in service: its loads are not "
+                "supplied)") if parts else "every island energised"
+        self.counters["deenergised_reports"] += 1
+        log(self.name, f"tick {msg.tick}: {text}")
+        self.say(text)
 
     def note_tick(self, msg: P.Telemetry) -> None:
         """(zenoh callback thread, no lock: one int store) the newest tick of a usable telemetry

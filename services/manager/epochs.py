@@ -59,24 +59,42 @@ class EpochBook:
         self.acks: dict[int, dict[str, set]] = {}
         self.clock: dict[int, dict] = {}  # epoch -> monotonic stamps: t_trigger, t_done, t_answers
         self.n_triggers = 0
+        self.islands = None  # per DG its island in the epoch in force (islands_changed)
 
     # ------------------------------------------------------------ configs
     def make_configs(self, d: Design, epoch: int, activation: int, reason: str, v0=None, absent=(),
-                     lead=None) -> dict[int, P.Config]:
-        """DG i's Config: d.local_law(i) less the links to absent DGs, with its lead."""
+                     lead=None, delta_reset: bool = False) -> dict[int, P.Config]:
+        """DG i's Config: d.local_law(i) less the links to absent DGs, with its lead;
+        delta_reset: the islands changed (every DG restarts its secondary state at 0)."""
         out = {}
         for i in range(self.N):
             law = d.local_law(i, self.h, lead=lead_of(lead, i, activation), drop=absent)
             out[i] = sign_config(P.Config(P.SCHEMA_VERSION, epoch, i, law, int(activation), self.stale_ticks,
                                           None if v0 is None else float(v0[i]), f"{d.formulation}:{epoch}",
-                                          reason, manager=security.expected_manager()))
+                                          reason, manager=security.expected_manager(),
+                                          delta_reset=bool(delta_reset)))
         return out
+
+    def islands_changed(self, closed) -> bool:
+        """Whether the islands of the closed lines `closed` differ from those of the epoch in
+        force (noted for the next call)."""
+        from dcmg_model.islands import labels
+
+        import numpy as np
+
+        lab = labels(self.grid, np.asarray(closed, bool))
+        changed = self.islands is not None and not np.array_equal(lab, self.islands)
+        self.islands = lab
+        return bool(changed)
 
     def peers(self) -> dict[int, set[int]]:
         return {i: set(c.law.peer_js()) for i, c in self.configs.items()}
 
     def start(self, configs: dict[int, P.Config]) -> None:
+        import numpy as np
+
         self.configs = configs
+        self.islands_changed(np.ones(self.grid.L, bool))  # the design's grid: every line closed
         self.history.append(R.HistoryEntry(epoch=1, activation_tick=0, reason="initial",
                                            V_r=list(self.design.equilibrium.V_r)))
 
@@ -85,7 +103,8 @@ class EpochBook:
         """The next epoch: design `new` in force from `activation`; returns its configs."""
         self.epoch += 1
         self.design = new
-        self.configs = self.make_configs(new, self.epoch, activation, reason, absent=absent, lead=lead)
+        self.configs = self.make_configs(new, self.epoch, activation, reason, absent=absent, lead=lead,
+                                         delta_reset=rec.delta_reset)
         rec.epoch, rec.activation_tick, rec.reason = self.epoch, activation, reason
         self.reconfigs.append(rec)
         self.clock[self.epoch] = {"t_trigger": t_trigger, "t_done": time.monotonic(), "t_answers": t_answers}
@@ -153,6 +172,8 @@ class EpochBook:
         r = doc.ref
         ref.loads.Y[:], ref.loads.I[:], ref.loads.P[:] = r.Y, r.I, r.P
         ref.closed[:], ref.tripped[:], ref.leaving[:] = r.closed, r.tripped, r.leaving
+        self.islands = None
+        self.islands_changed(ref.closed)  # the islands of the epoch in force
         peers = {int(i): set(js) for i, js in doc.peers.items()}
         k = doc.design.k
         absent = {j for j in range(self.N)
@@ -165,6 +186,6 @@ class EpochBook:
         self.n_triggers = max([rc.trigger for rc in self.reconfigs] + [0])
         return absent
 
-    def report(self, counters, lost) -> R.ManagerReport:
+    def report(self, counters, lost, syncs=()) -> R.ManagerReport:
         return R.ManagerReport(epoch=self.epoch, reconfigs=self.reconfigs, history=self.history,
-                               counters=dict(counters), lost_links=sorted(map(list, lost)))
+                               counters=dict(counters), lost_links=sorted(map(list, lost)), syncs=list(syncs))

@@ -52,6 +52,8 @@ class Reconfigurer:
             since = {f"{i}<-{j}": c.lost.lost_since.get((i, j)) for i, j in sorted(lost)}
         if c.redesigner is not None and c.u_mean is not None:
             c.redesigner.u_hold = list(c.u_mean)  # what the plant holds for a silent controller
+        if c.redesigner is not None:
+            c.redesigner.V_fix = c.sync.fix()  # the nodes a synchronism check holds
         carried = dict(orphans)  # earlier triggers waiting for their certified design
         for d in done:
             carried.update(d.req.also)
@@ -73,7 +75,8 @@ class Reconfigurer:
             if rd.gains(key, solve=False) is None and key not in rd.failed:
                 rec.phase = "reaction"
                 self._publish(rec, {tid: t_trig}, st, absent, lambda: _uncertified(reaction(c.grid, st, last, lost,
-                                                                                            absent, rd.u_hold)),
+                                                                                            absent, rd.u_hold,
+                                                                                            rd.V_fix)),
                               method="immediate reaction: links removed by the manager, not re-certified "
                                      "(the certified re-design follows)")
                 c.table.ask(CertRequest(key=key, trigger=tid, reason=reason, t_trig=t_trig,
@@ -114,8 +117,12 @@ class Reconfigurer:
         rec.answers, lead = sorted(answers), self._lead(st, absent, new)
         if lead is not None:
             rec.lead = R.LeadRecord(tau=lead.tau, V=lead.V.tolist(), I=lead.I.tolist(), residual=lead.residual)
+        from dcmg_model.islands import describe_state
+
+        rec.islands = describe_state(c.grid, st.closed, st.tripped)
         with c.lock:
             a = max(c.tick, c.tick_seen) + c.opts.margin  # from the newest tick the plant has published
+            rec.delta_reset = c.book.islands_changed(st.closed)  # a split or a merge: delta restarts at 0
             old = c.book.peers()
             rec.dgs = sorted(c.live) if c.live else list(range(c.N))
             cfgs = c.book.publish(new, a, rec.reason, absent, lead, rec, answers[rec.trigger], answers)

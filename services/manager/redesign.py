@@ -64,20 +64,28 @@ def gone_of(st, absent) -> set[int]:
     return {int(j) for j in absent} | {int(j) for j in np.nonzero(st.gone)[0]}
 
 
-def present_operating_point(grid, st, absent=(), u_hold=None):
+def present_operating_point(grid, st, absent=(), u_hold=None, V_fix=None):
+    """The operating point of the manager's view `st` (per island when the open lines split
+    the grid); V_fix {DG: V}: the nodes a synchronism check holds (services/manager/sync.py)."""
     from dcmg_model.equilibrium import operating_point
 
-    return operating_point(grid, st.loads, st.closed, ~st.gone, held=held_commands(st, absent, u_hold, grid))
+    return operating_point(grid, st.loads, st.closed, ~st.gone, held=held_commands(st, absent, u_hold, grid),
+                           V_fix=V_fix or None)
 
 
-def reaction(grid, st, last: Design, lost_links=(), absent=(), u_hold=None) -> Design:
+def reaction(grid, st, last: Design, lost_links=(), absent=(), u_hold=None, V_fix=None) -> Design:
     """The re-design without codesign: the operating point of the manager's view `st` (the
-    estimated loads, the breakers) with the gains of `last`, the lost links and those of gone DGs removed (k_ij = 0),
-    marked not re-certified (covers 'reaction') when a link was removed.  Raises
-    GridError when there is no operating point."""
+    estimated loads, the breakers) with the gains of `last`, the lost links, those of gone DGs
+    and those across islands of the closed lines removed (k_ij = 0), marked not re-certified
+    (covers 'reaction') when a link was removed.  Raises GridError when there is no
+    operating point."""
+    from dcmg_model.islands import cross_pairs
+
     gone = gone_of(st, absent)
-    d = last.without_links(lost_links, gone) if (lost_links or gone) else last
-    return d.with_equilibrium(present_operating_point(grid, st, absent, u_hold))
+    k = np.asarray(last.global_.k, float)
+    lost = list(lost_links) + [(i, j) for i, j in cross_pairs(grid, st.closed) if k[i, j] != 0.0]
+    d = last.without_links(lost, gone) if (lost or gone) else last
+    return d.with_equilibrium(present_operating_point(grid, st, absent, u_hold, V_fix))
 
 
 class _HeldLaw:
@@ -127,7 +135,9 @@ def actual_check(grid, st, d: Design, held=(), u_hold=None) -> ActualCheck:
             law = _HeldLaw(law, held, u_hold)
         S = int(getattr(law, "S", 0))
         cl = ClosedLoop(a, st, law)
-        extra = np.zeros(3 * N + L + S, bool)
+        from dcmg_model.model import dead_mask
+
+        extra = dead_mask(grid, st, S)  # a de-energised island is not regulated
         extra[[2 * N + j for j in held]] = True  # the integrator of a gone controller
         if S:
             extra[[3 * N + L + j for j in held]] = True  # and its secondary state
@@ -193,6 +203,7 @@ class Redesigner:
         self.failed: dict[Key, str] = {}  # configurations without a certified design -> why
         self.extra: list = []  # estimates whose band leaves the declared sector (LoadEstimate)
         self.u_hold = None  # the plant's last applied commands (the held ones of gone controllers)
+        self.V_fix: dict[int, float] = {}  # the nodes a synchronism check holds (sync.SyncCheck.fix)
         self.last_info: RedesignInfo | None = None
         self.n_solved = 0
         self._klock = threading.Lock()
@@ -317,12 +328,25 @@ class Redesigner:
         return self.cache[key]
 
     def neighbours(self, key: Key, kinds=("links", "dgs", "lines")) -> list:
-        """The single contingencies of a configuration: each designed link lost ("links"),
+        """The single contingencies of a configuration: each line outage that splits the grid
+        or an island ("splits", first: the most severe), each designed link lost ("links"),
         each DG gone or back ("dgs"), each line open or reclosed ("lines"), the loads at each
         declared state ("loads": the anticipated bands)."""
         edges, gone, open_l, nx = key
         base = self.gains(key, solve=False)
         out = []
+        if "splits" in kinds:  # the line outages that split the grid (or split an island), first
+            from dcmg_model.islands import labels
+
+            closed = np.ones(self.grid.L, bool)
+            closed[list(open_l)] = False
+            n0 = labels(self.grid, closed).max()
+            for l in range(self.grid.L):
+                if closed[l]:
+                    closed[l] = False
+                    if labels(self.grid, closed).max() > n0:
+                        out.append((edges, gone, tuple(sorted({*open_l, l})), nx))
+                    closed[l] = True
         if base is not None and "links" in kinds:
             und = sorted({(min(i, j), max(i, j)) for i, j in base[0].global_.links})
             out += [(tuple(sorted({*edges, e})), gone, open_l, nx) for e in und if e not in edges]
@@ -410,14 +434,14 @@ class Redesigner:
         Without a certified starting design: reaction()."""
         t0 = time.perf_counter()
         if not self.enabled:
-            d = reaction(grid, st, last, lost_links, absent, self.u_hold)
+            d = reaction(grid, st, last, lost_links, absent, self.u_hold, self.V_fix)
             info = RedesignInfo(method="links removed by the manager" if (lost_links or absent) else "gains kept",
                                 certified=d.certified, covers=d.certificate.covers.text())
         else:
             key = self.key(st, lost_links, absent, estimate)
             cached = key in self.cache
             g, solve_s, how = self.gains(key)
-            d = g.with_equilibrium(present_operating_point(grid, st, absent, self.u_hold))
+            d = g.with_equilibrium(present_operating_point(grid, st, absent, self.u_hold, self.V_fix))
             if estimate is not None and key[3] == 0:  # the starting sector covers the band
                 cov = msgspec.structs.replace(d.certificate.covers,
                                               estimate=msgspec.structs.replace(estimate.band, states=0))

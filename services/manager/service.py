@@ -69,6 +69,8 @@ class Manager(Service):
                for i in range(core.N)}
         core.send = lambda cfgs: [pub[c.dg].put(P.encode(c)) for c in cfgs.values()]
         core.say = lambda text: self.publish_status(self.status_msg(core.tick, core.epoch, text=text))
+        pub_permit = s.declare_publisher(k.permit, congestion_control=zenoh.CongestionControl.BLOCK)
+        core.send_permit = lambda p: pub_permit.put(P.encode(p))
         put = core.events.put
         self.subscribe(k.telemetry, P.Telemetry, lambda m, _s: (core.note_tick(m), put((m, time.monotonic()))))
         self.subscribe(f"{k.base}/ack/*", P.ConfigAck, lambda m, _s: put((m, time.monotonic())))
@@ -174,5 +176,5 @@ class Manager(Service):
         if core.out:
             d = Path(core.out)
             with core.lock:
-                R.write_atomic(d / REPORT_FILE, core.book.report(self.counters, core.lost.lost))
+                R.write_atomic(d / REPORT_FILE, core.book.report(self.counters, core.lost.lost, core.sync.records()))
                 (d / "design.json").write_bytes(design_dumps(core.design))

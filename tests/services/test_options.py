@@ -32,7 +32,7 @@ CHANGED = {
         scenario=SCEN, zenoh=ZEN, design="d.json", period=5e-4, margin=7, threshold=0.1,
         lead_tau=0.0, load_settle_ticks=0, stale_ticks=4, redesign_initial=True, redesign=False,
         out="/tmp/m", precompute_s=0.5, contingencies="none", background="links, dgs",
-        resume=True),
+        resume=True, sync_dv=0.01, sync_hold_s=0.2, sync_timeout_s=2.0),
     O.RecorderOptions: O.RecorderOptions(scenario=SCEN, zenoh=ZEN, out="/tmp/r",
                                          streams="trace,log"),
     O.MonitorOptions: O.MonitorOptions(scenario=SCEN, zenoh=ZEN, every=0.25, once=True, wait=0.0),

@@ -28,6 +28,9 @@ SAMPLES = [
     P.EventMsg(V, DGTripEvent(t=0.0, dg=1)),
     P.Status(V, "controller", 2, 7, 3, {"malformed": 1}, [1], {"v": 0.1}, "x"),
     P.Control(V, "start"),
+    P.Permit(V, 8, True, 1234, 0.012, "in sync"),
+    P.Telemetry(V, 7, 0.007, [48.0] * 2, [13.0] * 2, [12.0] * 2, [1.0], [False], [True, False], 99,
+                reclose=[True], dead=[True, False]),
 ]
 
 
@@ -51,7 +54,7 @@ def test_telemetry_carries_no_load_model_field():
     tel = set(P.Telemetry.__struct_fields__)
     assert not tel & {"Y", "I", "P", "events"}, tel
     assert tel == {"v", "tick", "t", "V", "I_t", "I_load", "I_l", "closed", "tripped", "stamp",
-                   "cmd_tick", "u", "xi", "final", "leaving"}
+                   "cmd_tick", "u", "xi", "final", "leaving", "reclose", "dead"}  # + status contacts
     assert {"Y", "I", "P", "events", "V", "I_t", "I_load", "I_l"} <= set(P.TruthRow.__struct_fields__)
     assert P.Keys("g").truth == "dcmg/g/truth"
     # a Telemetry payload of the schema before (with Y, I, P, events) is rejected, not misread
