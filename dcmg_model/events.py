@@ -24,10 +24,17 @@ class PlantState:
     tripped: np.ndarray  # bool[N]
     ramps: dict = field(default_factory=dict)  # (load field, DG) -> the ramp in progress there (RampStep.rid)
     leaving: np.ndarray | None = None  # bool[N]: announced as leaving, breaker still closed (DGLeaveEvent)
+    # [ohm] per line, a resistor in series with the line (a breaker's pre-charge resistor while it
+    # energises a dead bus: services/plant_events.py); None: none
+    R_extra: np.ndarray | None = None
 
     def __post_init__(self):
         if self.leaving is None:
             self.leaving = np.zeros(len(self.tripped), bool)
+
+    def R_lines(self, R: np.ndarray) -> np.ndarray:
+        """[ohm] the lines' series resistance in force: R (the grid's) plus R_extra."""
+        return R if self.R_extra is None else R + self.R_extra
 
     @property
     def gone(self) -> np.ndarray:
@@ -53,7 +60,7 @@ class PlantState:
 
     def copy(self) -> "PlantState":
         return PlantState(self.loads.copy(), self.closed.copy(), self.tripped.copy(), dict(self.ramps),
-                          self.leaving.copy())
+                          self.leaving.copy(), None if self.R_extra is None else self.R_extra.copy())
 
 
 _PART_FIELDS = {"Z": ("Y",), "I": ("I",), "P": ("P",), "ZIP": ("Y", "I", "P")}

@@ -137,7 +137,7 @@ def plant_rhs(x_plant: np.ndarray, u: np.ndarray, arrays: GridArrays, state: Pla
     Bc = a.B * cl
     dV = I_t - (ld.Y * V + cpl) - Bc @ I_l
     dI = (-V - a.R_t * I_t + V_t)
-    dl = Bc.T @ V - a.R * I_l
+    dl = Bc.T @ V - state.R_lines(a.R) * I_l
     if w is not None:
         w_v, w_c, w_l = w
         dV = dV + w_v
@@ -180,6 +180,7 @@ class ClosedLoop:
         self.onL = self.on / a.L_t
         self.clL = self.cl / a.L
         self.Y, self.I, self.P = state.loads.Y, state.loads.I, state.loads.P
+        self.R_l = state.R_lines(a.R)  # [ohm] the lines' resistance in force (a pre-charge resistor included)
         self.n_rhs = 0
         self.n_jac = 0
         self._J0 = None
@@ -197,7 +198,7 @@ class ClosedLoop:
         dx[:N] = (I_t - self.Y * V - cpl - self.Bc @ I_l) * self.invC
         dx[N:2 * N] = (V_t - V - self.a.R_t * I_t) * self.onL
         dx[2 * N:3 * N] = self.law.dv(V, I_t, v) * self.on
-        dx[3 * N:] = (self.BcT @ V - self.a.R * I_l) * self.clL
+        dx[3 * N:] = (self.BcT @ V - self.R_l * I_l) * self.clL
         return dx
 
     def _rhs_sec(self, x, V, I_t, v, I_l):
@@ -211,7 +212,7 @@ class ClosedLoop:
         dx[:N] = (I_t - self.Y * V - cpl - self.Bc @ I_l) * self.invC
         dx[N:2 * N] = (V_t - V - self.a.R_t * I_t) * self.onL
         dx[2 * N:3 * N] = self.law.dv(V, I_t, v, d) * self.on
-        dx[3 * N:3 * N + L] = (self.BcT @ V - self.a.R * I_l) * self.clL
+        dx[3 * N:3 * N + L] = (self.BcT @ V - self.R_l * I_l) * self.clL
         dx[3 * N + L:] = self.law.ddelta(V, I_t, v, d) * self.on
         return dx
 
@@ -236,7 +237,7 @@ class ClosedLoop:
             else:
                 J[iv, :3 * N] = ddv * self.on[:, None]
             J[il, iV] = self.BcT * self.clL[:, None]
-            J[il, il] = np.diag(-a.R * self.clL)
+            J[il, il] = np.diag(-self.R_l * self.clL)
             self._J0 = J
         return self._J0
 

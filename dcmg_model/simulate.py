@@ -202,7 +202,7 @@ class ZOHPlant:
         A[N:2 * N, :N] = np.diag(-on / a.L_t)
         A[N:2 * N, N:2 * N] = np.diag(-a.R_t * on / a.L_t)
         A[2 * N:, :N] = Bc.T * (cl / a.L)[:, None]
-        A[2 * N:, 2 * N:] = np.diag(-a.R * cl / a.L)
+        A[2 * N:, 2 * N:] = np.diag(-state.R_lines(a.R) * cl / a.L)
         self.b = np.zeros(n)
         self.b[:N] = -(ld.I + 2 * self.P / self.V0) * self.invC  # constant of the linearised CPL
         self.gu = on / a.L_t

@@ -61,6 +61,7 @@ def series(grid, tel, cfgs, h: float) -> Series:
     for m in cfgs:
         Vr[ticks >= m.activation_tick, m.dg] = m.law.V_r
     Vr = np.where(np.isnan(Vr), grid.V_ref, Vr)
+    Vr = np.where(Vr > 0, Vr, grid.V_ref)  # a de-energised island's DGs (V_r = 0) are tripped: not judged
     dev = np.where(tripped, 0.0, np.abs(V - Vr) / Vr)
     Va = _moving_mean(V, max(1, int(round(SMOOTH_S / h)))) if V.size else V
     dev_avg = np.where(tripped, 0.0, np.abs(Va - Vr) / Vr)
@@ -389,7 +390,7 @@ def island_events(grid, rows, statuses, h: float) -> tuple[list[dict], list[dict
         for e in m.events or ():
             if "island" in e or "synchronism" in e:
                 out.append({"t": m.tick * h, "tick": m.tick, "what": e})
-    dead = [e for e in out if "de-energised" in e["what"]]
+    dead = [e for e in out if e["what"].startswith("island ") and " de-energised:" in e["what"]]
     if dead:
         said = [s for s in statuses if s.role == "manager" and "de-energised: island" in (s.text or "")]
         crit.append(_crit("de-energised islands reported by the manager", len(said), len(dead), bool(said),

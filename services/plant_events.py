@@ -11,6 +11,14 @@ import math
 from . import protocol as P
 
 
+SHED_V = 0.05  # the resistive part of a dead bus's load is shed below this fraction of V_ref
+PRECHARGE_I = 0.05  # the pre-charge current at most this fraction of the smallest DG's rated current
+BYPASS_DV = 0.01  # the pre-charge resistor is bypassed once |dV| across it is below this fraction of V_ref
+PRECHARGE_TAUS = 10.0  # ... or, at the latest, after this many time constants R_pc C
+PICKUP_S = 0.3  # [s] a shed load waits this long with its bus in the voltage window
+PICKUP_RAMP_S = 0.2  # [s] ... and comes back over this ramp
+
+
 class PlantEvents:
     """The plant's event queue.
 
@@ -27,7 +35,17 @@ class PlantEvents:
       the next tick (the true |dV| at the close is recorded in `recloses`); refused, the
       request is dropped and reported.  A later open of that line drops the request too;
     * every change of the de-energised islands (no DG breaker closed) is an event of its
-      own in the trace ("island {...} de-energised: its loads collapse", "re-energised").
+      own in the trace ("island {...} de-energised", "re-energised");
+    * load shedding and pickup (docs/theory.md "Islands"): when an island is de-energised
+      its converter loads (I and P parts) drop out at once (undervoltage lockout) and the
+      resistive part once its bus is below SHED_V of V_ref (the feeder's undervoltage
+      relay); a dead-bus close energises the island through the breaker's pre-charge
+      resistor R_pc (the larger of 2 sqrt(L_l / C_island), a critically damped charge, and
+      V_ref / (PRECHARGE_I x the smallest DG's rated current): the energising current is a
+      small load step for the live end), bypassed once |dV| across the line is below
+      BYPASS_DV of V_ref (at the latest after PRECHARGE_TAUS time constants R_pc C_island);
+      a shed load is picked up again once its bus has been within the voltage window for
+      PICKUP_S, over a ramp of PICKUP_RAMP_S (a soft start), to the values it had.
     """
 
     def __init__(self, grid, h: float, counters):
@@ -43,6 +61,8 @@ class PlantEvents:
         self.recloses: list[dict] = []  # every answered request: line, ticks, grant, dV measured / true
         self.dead = [False] * grid.N  # per DG: its island is de-energised (the last events')
         self._granted: set[int] = set()  # lines whose close a Permit of this tick lets through
+        self.shed: dict[int, dict] = {}  # DG (PCC) -> its shed load {Y, I, P}, whether Y is still on, pickup clock
+        self.precharge: dict[int, int] = {}  # line energising a dead bus -> tick its pre-charge resistor is bypassed
 
     def check_live(self, msg: P.EventMsg) -> None:
         """Raise (GridError naming the field) for a live event the plant cannot apply."""
@@ -73,7 +93,8 @@ class PlantEvents:
         from dcmg_model.model import apply_event, ramp_steps
         from dcmg_model.schema import DGLeaveEvent, DGTripEvent, LineEvent, LoadEvent
 
-        if not self.pending and k not in self.timeline and not self.leave and not self.permits:
+        if (not self.pending and k not in self.timeline and not self.leave and not self.permits
+                and not self.shed and not self.precharge):
             return None
         N, h, grid = self.grid.N, self.h, self.grid
         evs = list(self.timeline.get(k, []))
@@ -86,7 +107,7 @@ class PlantEvents:
             live_ev = [m for m in self.pending if m.at_tick is None or m.at_tick <= k]
             self.pending = [m for m in self.pending if m not in live_ev]
             evs += [m.event for m in live_ev]
-        descr = self._answers(k, state, xp, evs)
+        descr = self._answers(k, state, xp, evs) + self._supply(k, state, xp)
         if not evs and not descr:
             return None
         for e in evs:
@@ -159,6 +180,9 @@ class PlantEvents:
                 self.counters["reclose_granted"] += 1
                 evs.append(LineEvent(t=k * self.h, line=p.line, closed=True))
                 self._granted.add(p.line)
+                dead_end = a if self.dead[a] else (b if self.dead[b] else None)
+                if dead_end is not None:  # a dead-bus close: through the pre-charge resistor
+                    rec["precharge_ohm"] = self._precharge(k, state, p.line, dead_end)
                 out.append(f"line {ln.name} close permitted by the synchronism check ({p.reason}): |dV| = "
                            f"{dV:.4f} V true at the close")
             else:
@@ -167,7 +191,8 @@ class PlantEvents:
         return out
 
     def _islands(self, state) -> list[str]:
-        """The islands that became de-energised or energised again (trace events)."""
+        """The islands that became de-energised or energised again (trace events); the
+        converter loads of a newly de-energised bus drop out (shed)."""
         from dcmg_model.islands import deenergised, islands
 
         dead = deenergised(self.grid, state.closed, ~state.tripped).tolist()
@@ -177,10 +202,72 @@ class PlantEvents:
         for isl in islands(self.grid, state.closed):
             now, was = dead[isl.dgs[0]], any(self.dead[i] for i in isl.dgs)
             if now and not all(self.dead[i] for i in isl.dgs):
-                out.append(f"island {isl.names(self.grid)} de-energised: no DG in service, its loads collapse")
+                out.append(f"island {isl.names(self.grid)} de-energised: no DG in service; its converter loads "
+                           "drop out, its resistive loads once the bus has collapsed")
+                ld = state.loads
+                for i in isl.dgs:
+                    if i not in self.shed:
+                        self.shed[i] = {"Y": float(ld.Y[i]), "I": float(ld.I[i]), "P": float(ld.P[i]),
+                                        "Y_on": True, "ok_since": None}
+                        ld.I[i] = ld.P[i] = 0.0
             elif not now and was:
                 out.append(f"island {isl.names(self.grid)} re-energised")
         self.dead = dead
+        return out
+
+    def _precharge(self, k: int, state, l: int, dead_end: int) -> float:
+        """Close line l onto the dead island of `dead_end` through the pre-charge resistor R_pc
+        (class doc; C the island's PCC capacitance); its latest bypass tick is noted."""
+        from dcmg_model.islands import labels
+
+        g = self.grid
+        lab = labels(g, state.closed)
+        C = sum(g.dgs[i].C_t for i in range(g.N) if lab[i] == lab[dead_end])
+        I_rated = min(1000.0 * d.P_n / g.V_ref for d in g.dgs)  # [A]
+        R_pc = max(2.0 * math.sqrt(g.lines[l].L / C), g.V_ref / (PRECHARGE_I * I_rated))
+        if state.R_extra is None:
+            import numpy as np
+
+            state.R_extra = np.zeros(g.L)
+        state.R_extra[l] = R_pc
+        self.precharge[l] = k + max(2, int(math.ceil(PRECHARGE_TAUS * R_pc * C / self.h)))
+        return R_pc
+
+    def _supply(self, k: int, state, xp) -> list[str]:
+        """Per tick while a bus is shed or a pre-charge runs: the resistive part of a collapsed
+        bus shed, a shed load picked up (ramped) once its bus has been in the window for
+        PICKUP_S, a pre-charge resistor bypassed at its time."""
+        from dcmg_model.model import ramp_steps
+        from dcmg_model.schema import LoadEvent
+
+        out, g = [], self.grid
+        for l, t_by in list(self.precharge.items()):
+            a, b = g.endpoints()[l]
+            dV = abs(float(xp[a]) - float(xp[b]))
+            if dV <= BYPASS_DV * g.V_ref or k >= t_by:
+                del self.precharge[l]
+                state.R_extra[l] = 0.0
+                out.append(f"line {g.lines[l].name}: pre-charge resistor bypassed (|dV| = {dV:.3f} V)")
+        for i, sh in list(self.shed.items()):
+            V = float(xp[i])
+            if sh["Y_on"] and V < SHED_V * g.V_ref:
+                sh["Y_on"] = False
+                state.loads.Y[i] = 0.0
+                out.append(f"load at {g.dgs[i].name}: resistive part shed (bus at {V:.2f} V)")
+            if self.dead[i] or self.precharge or not (g.V_min <= V <= g.V_max):  # pickup after the bypass
+                sh["ok_since"] = None
+                continue
+            sh["ok_since"] = k if sh["ok_since"] is None else sh["ok_since"]
+            if (k - sh["ok_since"]) * self.h >= PICKUP_S:
+                del self.shed[i]
+                for part, f in (("Z", "Y"), ("I", "I"), ("P", "P")):
+                    steps = ramp_steps(g, state, LoadEvent(t=(k + 1) * self.h, dg=i, part=part, value=sh[f],
+                                                           ramp=PICKUP_RAMP_S), self.h)
+                    for j, st_ in enumerate(steps):
+                        self.timeline.setdefault(k + 1 + j, []).append(st_)
+                self.counters["loads_picked_up"] += 1
+                out.append(f"load at {g.dgs[i].name} picked up again (cold-load pickup over "
+                           f"{PICKUP_RAMP_S:g} s, its bus in the window for {PICKUP_S:g} s)")
         return out
 
     def check_permit(self, msg: P.Permit) -> None:

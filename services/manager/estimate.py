@@ -136,14 +136,16 @@ class LoadEstimate:
     band: EstimateBand
     states: list[Loads] = field(default_factory=list)  # the band's load states
 
-    def holds(self, other: "LoadEstimate") -> bool:
+    def holds(self, other: "LoadEstimate", skip=None) -> bool:
         """Whether this band's box (current at V0, slope) contains `other`'s: then so does
-        its tight sector (the sector's bounds are monotone in the box, module doc)."""
+        its tight sector (the sector's bounds are monotone in the box, module doc).  `skip`:
+        a boolean per DG left out (the shed loads of a de-energised island)."""
         b, o = self.band, other.band
-        return bool(np.all(np.array(o.I_lo) >= np.array(b.I_lo) - 1e-12)
-                    and np.all(np.array(o.I_hi) <= np.array(b.I_hi) + 1e-12)
-                    and np.all(np.array(o.g_lo) >= np.array(b.g_lo) - 1e-12)
-                    and np.all(np.array(o.g_hi) <= np.array(b.g_hi) + 1e-12))
+        keep = np.ones(len(b.I_lo), bool) if skip is None else ~np.asarray(skip, bool)
+        return bool(np.all((np.array(o.I_lo) >= np.array(b.I_lo) - 1e-12)[keep])
+                    and np.all((np.array(o.I_hi) <= np.array(b.I_hi) + 1e-12)[keep])
+                    and np.all((np.array(o.g_lo) >= np.array(b.g_lo) - 1e-12)[keep])
+                    and np.all((np.array(o.g_hi) <= np.array(b.g_hi) + 1e-12)[keep]))
 
     def widened(self, factor: float) -> "LoadEstimate":
         """The same estimate with its current band `factor` times as wide (what a re-design

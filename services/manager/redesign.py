@@ -219,14 +219,19 @@ class Redesigner:
         """(edges lost, DGs gone, lines open, n): n = 0 when the estimate's band is inside the
         declared sector (or there is no estimate), else the number of the band added that
         holds it (a new one, WIDEN times as wide in current, when none does)."""
+        from dcmg_model.islands import deenergised
+
         with self._klock:
-            gone = tuple(sorted(gone_of(st, absent)))
+            # a de-energised island (no DG in service) drops out of the certificate: its DGs are
+            # not "gone" from an energised system, and its loads (shed) are not judged
+            dead = deenergised(self.grid, np.asarray(st.closed, bool), ~np.asarray(st.tripped, bool))
+            gone = tuple(sorted(j for j in gone_of(st, absent) if not dead[j]))
             edges = tuple(sorted({(min(int(i), int(j)), max(int(i), int(j))) for i, j in lost_links}))
             open_l = tuple(int(l) for l in np.nonzero(~np.asarray(st.closed, bool))[0])
             nx = 0
-            if estimate is not None and self.enabled and not self.inside(estimate):
+            if estimate is not None and self.enabled and not self.inside(estimate, dead):
                 n = next((n for n, e in enumerate(self.extra)  # a band that holds it, not known to fail
-                          if e.holds(estimate) and (edges, gone, open_l, n + 1) not in self.failed), -1)
+                          if e.holds(estimate, dead) and (edges, gone, open_l, n + 1) not in self.failed), -1)
                 if n < 0:  # certified for a current band WIDEN times the estimate's
                     self.extra.append(estimate.widened(WIDEN))
                     n = len(self.extra) - 1
@@ -250,12 +255,14 @@ class Redesigner:
                 self.anticipated.append(len(self.extra))
         return len(self.anticipated) - n0
 
-    def inside(self, estimate) -> bool:
+    def inside(self, estimate, dead=None) -> bool:
         """Whether the estimate's band lies inside the tight sector (errata 3) of the declared
         states, with their Y_A: then the starting certificate covers it.  The band's states
         are taken at their own operating points on the full grid; one without an operating
-        point is not inside (its certified design then fails and says why)."""
-        hit = self._inside.get(id(estimate))
+        point is not inside (its certified design then fails and says why).  The DGs of
+        `dead` (de-energised islands) are not checked."""
+        dead = np.zeros(self.grid.N, bool) if dead is None else np.asarray(dead, bool)
+        hit = self._inside.get((id(estimate), dead.tobytes()))
         if hit is None or hit[0] is not estimate:
             from codesign.errormodel import declared_load_states, tight_sector
             from dcmg_model.equilibrium import operating_point
@@ -266,6 +273,9 @@ class Redesigner:
             sec, g = self._sector, self.grid
             ok = True
             for ld in estimate.states:
+                if dead.any():  # a shed bus's estimate is meaningless: the declared load stands in for it
+                    d0 = self.declared[0]
+                    ld = type(ld)(*(np.where(dead, getattr(d0, f), getattr(ld, f)) for f in ("Y", "I", "P")))
                 try:
                     V_r = operating_point(g, ld).V_r
                 except _GE:
@@ -273,12 +283,13 @@ class Redesigner:
                     break
                 dY = ld.Y - sec.Y_A
                 lo, hi = -dY + ld.P / (V_r * g.V_max), -dY + ld.P / (V_r * g.V_min)
-                if np.any(lo < sec.a - 1e-12) or np.any(hi > sec.b + 1e-12):
+                live = ~dead  # the loads of a de-energised island are shed: not in the certificate
+                if np.any((lo < sec.a - 1e-12) & live) or np.any((hi > sec.b + 1e-12) & live):
                     ok = False
                     break
             if len(self._inside) >= 32:
                 self._inside.pop(next(iter(self._inside)))
-            hit = self._inside[id(estimate)] = (estimate, ok)
+            hit = self._inside[(id(estimate), dead.tobytes())] = (estimate, ok)
         return hit[1]
 
     def _source(self, open_l, nx: int):

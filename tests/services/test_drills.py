@@ -113,7 +113,7 @@ def test_example_drills_load():
 
 
 BUILTINS = ("plug-and-play", "paper-loads", "link-drop", "lossy-links", "controller-crash", "manager-crash",
-            "line-outage", "manager-away-load", "unknown-loads")
+            "line-outage", "manager-away-load", "unknown-loads", "islanding", "blackout-island")
 
 
 def test_builtins_load():
@@ -169,6 +169,40 @@ def test_new_builtins_are_what_issue_11_asks():
     assert abs(p.value - dg.load.Y * g.V_ref ** 2) < 0.05  # [W] the same power at V_ref
     assert any(x.dg != z.dg and x.t > z.t for x in u.events)
     assert u.duration <= 12.0
+
+
+def test_new_builtins_are_what_issue_12_asks(tmp_path):
+    """islanding: a grid of 8 or more DGs shipped with the drills, a line outage that splits it
+    under load, the reclose of that line later; blackout-island: an outage that leaves an
+    island without a DG in service, then the line that restores it."""
+    import numpy as np
+
+    from dcmg_model.islands import deenergised, islands
+    from dcmg_model.model import PlantState, apply_event
+    from dcmg_model.schema import LineEvent
+
+    d = D.load_drill("islanding")
+    (tmp_path / "a").mkdir()
+    sc, _ = D.scenario_for(d, tmp_path / "a")
+    g = sc.grid
+    assert g.N >= 8 and "drills/grids/" in d.grid
+    opens = [e for e in d.events if isinstance(e, LineEvent) and not e.closed]
+    (op,) = opens
+    closed = np.ones(g.L, bool)
+    closed[g.line_index(op.line)] = False
+    assert len(islands(g, closed)) == 2
+    assert any(isinstance(e, LineEvent) and e.closed and e.line == op.line and e.t > op.t for e in d.events)
+    assert d.criteria.certified
+    b = D.load_drill("blackout-island")
+    (tmp_path / "b").mkdir()
+    sc, _ = D.scenario_for(b, tmp_path / "b")
+    st = PlantState.initial(sc)
+    dead_seen = False
+    for e in sorted(sc.events, key=lambda e: e.t):
+        apply_event(sc.grid, st, e)
+        dead_seen |= bool(deenergised(sc.grid, st.closed, ~st.tripped).any())
+    assert dead_seen and st.closed.all()  # a DG-less island, then restored by the line
+    assert b.criteria.certified
 
 
 def test_sensor_noise_setting(tmp_path):
@@ -595,5 +629,42 @@ def test_builtin_drill(tmp_path, name):
     if any(isinstance(f, D.ProcessFault) and f.process.startswith("controller/") for f in d.faults):
         reasons = " ".join(r["reason"] for r in rep["reconfigs"])
         assert "left" in reasons and "joined" in reasons, reasons
+    if name == "islanding":
+        _islanding_figures(d, rep, tmp_path / name)
+    if name == "blackout-island":
+        assert any(" de-energised:" in e["what"] for e in rep["islands"]), rep["islands"]
+        assert any("dead-bus" in (r["how"] or "") for r in rep["recloses"]), rep["recloses"]
+        trace_events = " ".join(e["what"] for e in rep["islands"])
+        assert "re-energised" in trace_events, rep["islands"]
     failed = [c for c in rep["criteria"] if not c["pass"]]
     assert not failed, json.dumps(failed, indent=1)
+
+
+def _islanding_figures(d, rep, out):
+    """Issue 12, islanding: the split handled (every DG active on the island design) within
+    1 s of the outage, each re-design certified, the reclose only after the synchronism check
+    held (|dV| true at the close within the check's limit), and the live manager's per-island
+    operating point after the split that of `dcmg simulate`'s (the theorem per island with the
+    true loads) within 0.01 %."""
+    import numpy as np
+
+    from dcmg_model.equilibrium import operating_point
+    from dcmg_model.io import load_scenario
+    from dcmg_model.model import PlantState
+    from dcmg_model.schema import LineEvent
+
+    op_ev = next(e for e in d.events if isinstance(e, LineEvent) and not e.closed)
+    (split,) = [f for f in rep["faults"] if f["t"] == op_ev.t]
+    assert split["redesigns"] >= 1 and split["handled_t"] - op_ev.t <= 1.0, split
+    (rc,) = rep["recloses"]
+    assert rc["permitted"] and rc["dV_true"] <= 0.005 * 48.0 + 0.2, rc  # the limit plus the ripple
+    sc = load_scenario(out / "scenario.toml")
+    g = sc.grid
+    st = PlantState.initial(sc)
+    closed = np.ones(g.L, bool)
+    closed[g.line_index(op_ev.line)] = False
+    off = operating_point(g, st.loads, closed)
+    man = json.loads((out / "run" / "manager.json").read_text())
+    (ep,) = [h for h in man["history"] if "opened" in h["reason"]]
+    assert off.n_islands == 2
+    assert np.max(np.abs(np.array(ep["V_r"]) - off.V_r) / off.V_r) <= 1e-4, (ep["V_r"], off.V_r.tolist())
