@@ -8,7 +8,8 @@ For every stage [t0, t1) with the reference V_r in force during it:
 - ``settling_time_to_final`` [s]: the same into +/-band around the end-of-stage voltages
   (meaningful for droop, whose voltages settle away from V_r);
 - ``end_error_V`` [V], ``end_error_rel`` [-]: max_i |V_i - V_r,i| at the stage's last sample;
-- ``sharing_spread_end`` [-]: max_i |I_ti/P_ni - mean| / mean over the DGs in service at the
+- ``sharing_spread_end`` [-]: max_i |I_ti/P_ni - mean| / mean over the DGs in service (within
+  each island of the stage's closed lines: the largest of the islands') at the
   last sample; ``sharing_spread_integral`` [s]: its time integral over the stage;
   ``sharing_spread_mean`` [-] = integral / stage length;
 - ``sharing_spread_1s`` [-]: the spread at the first sample >= t0 + 1 s and
@@ -37,6 +38,21 @@ def sharing_spread(I_t: np.ndarray, P_n: np.ndarray, active=None) -> np.ndarray:
     dev = np.abs(r - mean[..., None]).max(axis=-1)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(np.abs(mean) > 1e-12, dev / np.abs(mean), 0.0)
+
+
+def island_spread(grid, I_t: np.ndarray, P_n: np.ndarray, active, closed=None) -> np.ndarray:
+    """The sharing spread per sample, the largest of the spreads within each island of the
+    closed lines (dcmg_model.islands): proportional sharing holds per island."""
+    from .islands import labels
+
+    active = np.asarray(active, bool)
+    lab = labels(grid, None if closed is None else np.asarray(closed, bool))
+    out = np.zeros(I_t.shape[:-1])
+    for n in range(int(lab.max()) + 1):
+        sel = active & (lab == n)
+        if sel.sum() >= 2:
+            out = np.maximum(out, sharing_spread(I_t, P_n, sel))
+    return out
 
 
 def _settling(t: np.ndarray, err: np.ndarray, tol: np.ndarray, t0: float):
@@ -75,7 +91,11 @@ def metrics(result, band: float = BAND) -> dict:
         V_r = np.asarray(st["V_r"], float)
         dev = VV - V_r
         active = np.asarray(st.get("active", [True] * g.N), bool)
-        spread = sharing_spread(II, P_n, active)
+        spread = island_spread(g, II, P_n, active, st.get("closed"))
+        live = V_r > 0  # a de-energised island (V_r = 0, docs/theory.md §13) has no voltage to hold
+        if not live.all():
+            V_r = np.where(live, V_r, 1.0)
+            dev = np.where(live, VV - V_r, 0.0)
         # the integral runs to the stage end t1 (hold the last sample)
         t_int = np.append(tt, t1) if tt[-1] < t1 else tt
         s_int = np.append(spread, spread[-1]) if tt[-1] < t1 else spread

@@ -96,7 +96,9 @@ def test_reference_lead_in_the_control_law(monkeypatch):
     lV, lI, lu = 0.4, -2.5, 0.4 + 0.0558 * -2.5
     runs = {}
     for lead in (False, True):
-        c = Controller(scenarios.paper(), 0, mode="realtime")
+        # lockstep: the law is checked, not the timing (realtime skips a measurement that a
+        # loaded machine hands over later than one period: a flaky failure at n = 302 once)
+        c = Controller(scenarios.paper(), 0, mode="lockstep")
         c.defer = lambda *a: None
         cfg = P.Config(P.SCHEMA_VERSION, 1, 0, _law(peers=(), K0=tuple(K0),
                                                     lead=P.Lead(10, tau, lV, lI, lu) if lead else None),
