@@ -388,7 +388,7 @@ def island_events(grid, rows, statuses, h: float) -> tuple[list[dict], list[dict
     out, crit = [], []
     for m in rows:
         for e in m.events or ():
-            if "island" in e or "synchronism" in e:
+            if any(w in e for w in ("island", "synchronism", "pre-charge", "shed", "picked up")):
                 out.append({"t": m.tick * h, "tick": m.tick, "what": e})
     dead = [e for e in out if e["what"].startswith("island ") and " de-energised:" in e["what"]]
     if dead:
