@@ -123,16 +123,22 @@ def test_bad_telemetry_is_counted_and_named_not_fatal(paper, capsys):
     core.handle(nan)
     core.handle(_telemetry(sc, 2, I_load=[10.0, 10.0, float("inf"), 10.0]))
     core.handle(_telemetry(sc, 2, u=[1.0]))
-    assert core.counters["rejected.telemetry"] == 4 and core.tick == -1
-    assert core.rejected == {"V": 1, "V[1]": 1, "I_load[2]": 1, "u": 1}
+    rc, dead = _telemetry(sc, 2), _telemetry(sc, 2)
+    rc.reclose = [True]  # issue 12: the interlock's contacts per line, the dead PCCs per DG
+    dead.dead = [True] * (N + 1)
+    core.handle(rc)
+    core.handle(dead)
+    assert core.counters["rejected.telemetry"] == 6 and core.tick == -1
+    assert core.rejected == {"V": 1, "V[1]": 1, "I_load[2]": 1, "u": 1, "reclose": 1, "dead": 1}
     err = capsys.readouterr().err + capsys.readouterr().out
     assert "V has 1 entries, expected 4" in err and "V[1] = nan is not finite" in err, err
     assert "I_load[2] = inf" in err and "u has 1 entries" in err
+    assert f"reclose has 1 entries, expected 0 or {L}" in err and f"dead has {N + 1} entries, expected 0 or {N}" in err
     # an unmetered line reads NaN: that is no error
     tel = _telemetry(sc, 3)
     tel.I_l = [0.0] * (L - 1) + [float("nan")]
     core.handle(tel)
-    assert core.tick == 3 and core.counters["rejected.telemetry"] == 4 and N == 4
+    assert core.tick == 3 and core.counters["rejected.telemetry"] == 6 and N == 4
 
 
 def _noisy_run(core, sc, loads_of, n, seed=0, t0=0.0):
