@@ -133,6 +133,46 @@ def check_drill(d: Drill, where: str = "drill") -> None:
                              f"and t = {f.t} < restart_at < duration = {d.duration}")
 
 
+def check_against(d: Drill, grid, where: str = "drill") -> None:
+    """Everything the drill names exists in its grid (ValueError naming the entry, before
+    any process starts): a process fault's controller/<i> is a DG of the grid, a link
+    fault's dst/src are DGs (or -1), a deferred step's `after` is a process the drill
+    restarts and its event's DG or line exists, every deferred delay >= 0."""
+    from dcmg_model.model import PlantState, apply_event
+    from dcmg_model.schema import GridError
+
+    from .faults import Fault, check
+
+    N = grid.N
+    span = f"the grid {grid.name!r} has DGs 0..{N - 1} ({', '.join(g.name for g in grid.dgs)})"
+    restarted = set()
+    for n, f in enumerate(d.faults):
+        at = f"{where}: faults[{n}]"
+        if isinstance(f, ProcessFault):
+            if f.process.startswith("controller/"):
+                tail = f.process.split("/", 1)[1]
+                if not tail.isdigit() or not 0 <= int(tail) < N:
+                    raise ValueError(f"{at}: process = {f.process!r}: no such controller; {span}")
+            if f.restart:
+                restarted.add(f.process)
+        else:
+            try:
+                check(Fault(f.kind, f.dst, f.src, f.p, f.delay_ticks, f.jitter_ticks, 0, -1, f.seed), N)
+            except ValueError as e:
+                raise ValueError(f"{at}: {e}; {span}") from None
+    for n, de in enumerate(d.deferred):
+        at = f"{where}: deferred[{n}]"
+        if de.after not in restarted:
+            raise ValueError(f"{at}: after = {de.after!r} is not a process this drill restarts "
+                             f"(restarted: {sorted(restarted) or 'none'})")
+        if not (de.delay >= 0):
+            raise ValueError(f"{at}: delay = {de.delay!r} s must be >= 0")
+        try:
+            apply_event(grid, PlantState.nominal(grid), de.event)
+        except GridError as e:
+            raise ValueError(f"{at}: event: {e}") from None
+
+
 def timeline(d: Drill) -> list[tuple[float, str]]:
     """(t, label) of every fault and event of the drill, sorted."""
     out = []

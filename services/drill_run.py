@@ -14,7 +14,7 @@ from dcmg_model.schema import GridError
 
 from . import faults as F
 from . import protocol as P
-from .drill_files import Drill, LinkFault, ProcessFault, event_label
+from .drill_files import Drill, LinkFault, ProcessFault, check_against, event_label
 from .drill_judge import analyse
 from .drill_report import write_report
 from .options import ScenarioOptions, UpOptions
@@ -140,6 +140,7 @@ def scenario_for(d: Drill, out: Path):
     from dcmg_model.schema import validate_scenario
 
     validate_scenario(sc)  # bad events (a negative ramp, an unknown DG) before any process starts
+    check_against(d, sc.grid, f"drill {d.name}")  # the processes, DGs and deferred steps it names
     path = out / "scenario.toml"
     path.write_text(dumps_toml(sc))
     return sc, path

@@ -102,6 +102,31 @@ def test_drill_file_errors(tmp_path):
         D.scenario_for(D.load_drill(str(p)), tmp_path)
 
 
+@pytest.mark.parametrize("body, match", [
+    ('[[faults]]\ntype = "process"\nt = 0.5\nprocess = "controller/9"\n',
+     r"faults\[0\]: process = 'controller/9': no such controller; the grid 'paper' has DGs 0..3"),
+    ('[[faults]]\ntype = "process"\nt = 0.5\nprocess = "controller/x"\n', "process = 'controller/x'"),
+    ('[[faults]]\ntype = "link"\nt = 0.5\nkind = "drop"\ndst = 4\n', r"faults\[0\]: fault drop: dst = 4 outside -1..3"),
+    ('[[faults]]\ntype = "link"\nt = 0.5\nkind = "cut"\n', "kind = 'cut'"),
+    ('[[faults]]\ntype = "process"\nt = 0.5\nprocess = "manager"\n[[deferred]]\nafter = "controller/1"\n'
+     'delay = 0.2\nevent = { kind = "line", t = 0.0, line = "L2", closed = false }\n',
+     r"deferred\[0\]: after = 'controller/1' is not a process this drill restarts \(restarted: \['manager'\]\)"),
+    ('[[faults]]\ntype = "process"\nt = 0.5\nprocess = "manager"\n[[deferred]]\nafter = "manager"\n'
+     'delay = 0.2\nevent = { kind = "line", t = 0.0, line = "L7", closed = false }\n',
+     r"deferred\[0\]: event: unknown line 'L7'"),
+    ('[[events]]\nkind = "dg_trip"\nt = 0.5\ndg = "DG9"\n', "unknown DG 'DG9'"),
+])
+def test_drill_naming_what_its_grid_lacks_fails_before_any_process(tmp_path, body, match):
+    """Issue 17 item 3: a drill that names a process, DG, line or link its grid does not
+    have is refused with the entry named, before any process starts (scenario_for runs
+    before the launcher)."""
+    p = tmp_path / "bad.toml"
+    p.write_text('name = "x"\nduration = 2.0\n' + body)
+    with pytest.raises(ValueError, match=match):
+        D.scenario_for(D.load_drill(str(p)), tmp_path)
+    assert not (tmp_path / "run").exists()
+
+
 def test_example_drills_load():
     from pathlib import Path
 
