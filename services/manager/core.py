@@ -324,6 +324,13 @@ class ManagerCore:
             else:
                 self.live.discard(i)
                 self.counters["controller_left"] += 1
+                done = self.book.recheck(self.live)  # records that waited for its ack only
+        if not put:
+            for rc in done:
+                log(self.name, f"epoch {rc.epoch} active at every live DG {rc.all_active_s * 1e3:.0f} ms after "
+                               f"'{rc.reason}' (controller {i} left before it switched)")
+            if done:
+                self._save_state()
         if put and rejoin:
             self._trigger(f"controller {i} joined", t)
         elif not put:

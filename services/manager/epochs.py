@@ -131,23 +131,41 @@ class EpochBook:
     def ack(self, msg: P.ConfigAck, live: set[int], t: float) -> tuple[R.Reconfig | None, bool]:
         """An acknowledgement (arrived at monotonic t).  Returns (the record completed by it,
         whether the switch was late)."""
-        a = self.acks.setdefault(msg.epoch, {"received": set(), "active": set()})
+        a = self.acks.setdefault(msg.epoch, {"received": set(), "active": set(), "t": None, "tick": None})
         a["received"].add(msg.dg)
         late = bool(msg.active and msg.tick > msg.activation_tick)
         if msg.active:
             a["active"].add(msg.dg)
+            a["t"], a["tick"] = t, msg.tick
         rc = next((r for r in self.reconfigs if r.epoch == msg.epoch), None)
         if rc is None or rc.all_active_s is not None:
             return None, late
-        if not a["active"] >= set(rc.dgs):
-            return None, late
-        ck = self.clock.get(msg.epoch, {})
+        return (rc if self._complete(rc, a, live) else None), late
+
+    def recheck(self, live: set[int]) -> list[R.Reconfig]:
+        """The records that a controller's leaving completes: every DG still live has switched
+        (its 'active' ack came), the one that left never will.  Timed at the last ack."""
+        out = []
+        for rc in self.reconfigs[-8:]:
+            a = self.acks.get(rc.epoch)
+            if rc.all_active_s is None and a is not None and self._complete(rc, a, live):
+                out.append(rc)
+        return out
+
+    def _complete(self, rc: R.Reconfig, a: dict, live) -> bool:
+        """Complete rc when every DG it expects that is still live (a controller that left
+        after the epoch was published never acknowledges) has acknowledged 'active'."""
+        want = set(rc.dgs) & set(live) if live else set(rc.dgs)
+        if not want or not a["active"] >= want or a["t"] is None:
+            return False
+        t = a["t"]
+        ck = self.clock.get(rc.epoch, {})
         rc.all_active_s = t - ck.get("t_trigger", t)
         rc.all_active_s_by_trigger = {str(k): t - v for k, v in (ck.get("t_answers") or {}).items()}
         if ck.get("t_done") is not None:
             rc.active_after_redesign_s = t - ck["t_done"]
-        rc.ticks = msg.tick
-        return rc, late
+        rc.ticks = a["tick"]
+        return True
 
     # ------------------------------------------------------------ saved state
     def state(self, ref, lost, band=None) -> R.ManagerState:

@@ -341,3 +341,25 @@ def test_the_declared_states_bands_are_certified_ahead(paper, tmp_path):
     # a band known to fail is not used: the estimate gets a band of its own
     R.failed[((), (), (), 1)] = "test"
     assert R.key(st, estimate=det.estimate)[3] == 2
+
+
+def test_a_controller_leaving_before_it_switched_completes_the_record(paper):
+    """Issue 17 (two controllers killed at once): an epoch published while controller 2 was
+    still live never gets its ack; when 2 leaves, the record completes at the last ack of
+    the DGs still live (the judge's 'active at every DG' is not None)."""
+    from services import protocol as P
+    from services import records as R
+    from services.manager import EpochBook
+
+    sc, d0 = paper
+    book = EpochBook(sc.grid, d0, 1e-3, 3)
+    book.start(book.make_configs(d0, 1, 0, "initial"))
+    rec = R.Reconfig(epoch=0, reason="controller 0 left", activation_tick=None, dgs=[1, 2, 3])
+    book.publish(d0, 100, "controller 0 left", {0}, None, rec, 10.0, {1: 10.0})
+    for dg, t in ((1, 10.2), (3, 10.3)):
+        rc, _ = book.ack(P.ConfigAck(P.SCHEMA_VERSION, dg, 2, 100, True, 100), {1, 2, 3}, t)
+        assert rc is None  # 2 is live and has not switched
+    assert book.recheck({1, 2, 3}) == [] and rec.all_active_s is None
+    (done,) = book.recheck({1, 3})  # controller 2 left
+    assert done is rec and rec.all_active_s == pytest.approx(0.3) and rec.ticks == 100
+    assert book.recheck({1, 3}) == []  # once
