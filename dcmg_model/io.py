@@ -101,8 +101,17 @@ def load_grid(path: str | Path) -> Grid:
     return grid_from_dict(_read_toml(path), str(path))
 
 
+GRID_FILE_DURATION = 10.0  # [s] the scenario of a grid file: its nominal loads, no events
+
+
 def load_scenario(path: str | Path) -> Scenario:
+    """A scenario TOML, or a grid TOML (top-level V_ref and dgs, no [grid] table): the grid's
+    nominal loads with no events over GRID_FILE_DURATION."""
     raw = _read_toml(path)
+    if isinstance(raw, dict) and "grid" not in raw and "dgs" in raw and "V_ref" in raw:
+        g = grid_from_dict(raw, str(path))
+        return Scenario(name=g.name, grid=g, duration=GRID_FILE_DURATION, events=[],
+                        description=f"grid file {path}: its nominal loads, no events")
     return scenario_from_dict(raw, str(path))
 
 

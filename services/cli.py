@@ -57,12 +57,25 @@ def subcommand(name: str, help: str, *args):
     return deco
 
 
+def package_version() -> str:
+    """The installed package's version (pyproject.toml's when run from a source tree)."""
+    try:
+        from importlib.metadata import PackageNotFoundError, version
+
+        return version("dcmg")
+    except PackageNotFoundError:  # pragma: no cover - a source tree without the package installed
+        import tomllib
+        from pathlib import Path
+
+        return tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"]["version"]
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="dcmg",
         description="DC microgrid: dissipativity-based control and communication-topology co-design.")
+    p.add_argument("--version", action="version", version=f"dcmg {package_version()}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    sub.required = True
     for sc in SUBCOMMANDS.values():
         sp = sub.add_parser(sc.name, help=sc.help, description=sc.help)
         for flags, kw in sc.args:
@@ -108,6 +121,9 @@ def _add_service_parsers(sub) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     ns = parser.parse_args(argv)  # argparse itself exits 2 with a one-line message on bad flags
+    if getattr(ns, "command", None) is None:  # bare `dcmg`: the help, not an error
+        parser.print_help()
+        return 0
     from dcmg_model.schema import GridError
 
     try:
@@ -159,7 +175,8 @@ def _progress_printer(label: str):
 # ---------------------------------------------------------------- dcmg simulate
 @subcommand(
     "simulate", "simulate a scenario offline; writes trace.parquet, metrics.json and figures",
-    arg("--scenario", default="paper", help="built-in name (paper, random) or a scenario TOML file"),
+    arg("--scenario", default="paper", help="built-in name (paper, random), a scenario TOML file, or a grid "
+        "TOML file (its nominal loads, no events, 10 s)"),
     arg("--n", type=int, default=None, help="number of DGs (random scenario)"),
     arg("--seed", type=int, default=None, help="random seed (random scenario)"),
     arg("--threshold", type=float, default=None, help="line distance threshold (random scenario)"),
