@@ -20,11 +20,11 @@ ensure_env() {
     fi
     # reinstall only when the project's metadata changed
     stamp="$VENV/.dcmg-installed"
-    want="$(sha256sum pyproject.toml | cut -d' ' -f1)"
+    want="$(cat pyproject.toml constraints.txt | sha256sum | cut -d' ' -f1)"
     if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
         echo "dev.sh: installing dcmg and its dependencies into $VENV" >&2
         "$VENV/bin/python" -m pip install --quiet --upgrade pip
-        "$VENV/bin/python" -m pip install --quiet -e ".[test]"
+        "$VENV/bin/python" -m pip install --quiet -c constraints.txt -e ".[test]"  # the tested versions
         echo "$want" > "$stamp"
     fi
 }

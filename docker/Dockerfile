@@ -15,11 +15,11 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 
 WORKDIR /opt/dcmg
 # the package from the repository (pyproject.toml: packages dcmg_model, codesign, services)
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md constraints.txt ./
 COPY dcmg_model ./dcmg_model
 COPY codesign ./codesign
 COPY services ./services
-RUN pip install . \
+RUN pip install -c constraints.txt . \
     && groupadd --system --gid 10001 dcmg \
     && useradd --system --uid 10001 --gid 10001 --home-dir /home/dcmg --create-home dcmg \
     && mkdir -p /data /run/dcmg/tls /run/dcmg/keys \

@@ -339,7 +339,14 @@ def test_dockerfile(dockerfile):
         assert pkg.split(".")[0] in copied, f"package {pkg} of pyproject.toml is not copied into the image"
     readme = py["project"].get("readme")
     assert readme is None or readme in copied, f"pyproject readme {readme} not copied"
-    assert any(i == "RUN" and re.search(r"pip install \.(\s|$)", a) for i, a in dockerfile)
+    # the tested versions: pip install -c constraints.txt . (the file copied, every line a pin)
+    assert any(i == "RUN" and re.search(r"pip install -c constraints\.txt \.(\s|$)", a) for i, a in dockerfile)
+    assert "constraints.txt" in copied
+    pins = [ln for ln in (ROOT / "constraints.txt").read_text().splitlines() if ln and not ln.startswith("#")]
+    assert pins and all(re.fullmatch(r"[A-Za-z0-9_.\-]+==[A-Za-z0-9_.+\-]+", ln) for ln in pins), pins
+    names = {ln.split("==")[0].lower().replace("_", "-") for ln in pins}
+    for dep in py["project"]["dependencies"]:
+        assert re.split(r"[<>=!~ ]", dep)[0].lower() in names, f"{dep} has no pin in constraints.txt"
     assert image_entrypoint(dockerfile) == ["dcmg"] and "dcmg" in py["project"]["scripts"]
     # HEALTHCHECK: exec form, its module exists and has the --probe flag
     hc = [a for i, a in dockerfile if i == "HEALTHCHECK"]
