@@ -93,12 +93,11 @@ def summary_table(design) -> str:
 
 
 def topology_figure(design, path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: the user's backend is left alone
     g = design.grid
     pos = np.array([[d.position.x, d.position.y] for d in g.dgs])
-    fig, axs = plt.subplots(1, 2, figsize=(9, 4.2))
+    fig = Figure(figsize=(9, 4.2))
+    axs = fig.subplots(1, 2)
     for ax, title in zip(axs, ("physical lines", f"communication ({design.graph} graph)")):
         ax.set_title(title)
         ax.set_aspect("equal")
@@ -121,7 +120,6 @@ def topology_figure(design, path) -> None:
     axs[1].text(0.0, -0.04, "blue: along a line, red: extra link; width ~ |k_ij|", fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def cmd_design(args) -> int:

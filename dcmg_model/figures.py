@@ -1,4 +1,8 @@
-"""Figures in the style of the paper's (matplotlib, Agg backend, PNG).
+"""Figures in the style of the paper's (matplotlib, PNG files).
+
+Drawn on matplotlib.figure.Figure objects and saved directly (no pyplot, no global backend
+change): importing this module leaves the user's matplotlib backend as it is (a notebook's
+inline plots keep working).
 
 - :func:`plot_voltages`: PCC voltages V_i(t) with the reference (Fig. voltagecurrent (a));
 - :func:`plot_currents`: per-unit currents I_ti/P_ni [A/kW] (Fig. voltagecurrent (b));
@@ -12,10 +16,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import numpy as np
+from matplotlib.figure import Figure
 
 _STYLE = {"font.size": 9, "axes.grid": True, "grid.alpha": 0.3, "lines.linewidth": 1.2,
           "figure.dpi": 120, "savefig.dpi": 150}
@@ -42,8 +44,9 @@ def _title(result, what: str) -> str:
 
 
 def plot_voltages(result, path) -> Path:
-    with plt.rc_context(_STYLE):
-        fig, ax = plt.subplots(figsize=(6.4, 3.4))
+    with matplotlib.rc_context(_STYLE):
+        fig = Figure(figsize=(6.4, 3.4))
+        ax = fig.subplots()
         for i, dg in enumerate(result.grid.dgs):
             ax.plot(result.t, result.V[:, i], label=dg.name)
         # reference in force (mean over DGs, per stage)
@@ -59,14 +62,14 @@ def plot_voltages(result, path) -> Path:
         _legend(ax, result.grid.N + 1)
         fig.tight_layout()
         fig.savefig(path)
-        plt.close(fig)
     return Path(path)
 
 
 def plot_currents(result, path) -> Path:
     P_n = np.array([d.P_n for d in result.grid.dgs])
-    with plt.rc_context(_STYLE):
-        fig, ax = plt.subplots(figsize=(6.4, 3.4))
+    with matplotlib.rc_context(_STYLE):
+        fig = Figure(figsize=(6.4, 3.4))
+        ax = fig.subplots()
         for i, dg in enumerate(result.grid.dgs):
             ax.plot(result.t, result.I_t[:, i] / P_n[i], label=dg.name)
         _mark_events(ax, result)
@@ -76,16 +79,15 @@ def plot_currents(result, path) -> Path:
         _legend(ax, result.grid.N)
         fig.tight_layout()
         fig.savefig(path)
-        plt.close(fig)
     return Path(path)
 
 
 def plot_average_voltage(results: dict, path) -> Path:
     """Average PCC voltage of each run in `results` ({label: SimResult}), side by side."""
     items = list(results.items())
-    with plt.rc_context(_STYLE):
-        fig, axes = plt.subplots(1, len(items), figsize=(3.4 * len(items) + 0.6, 3.2), sharey=True,
-                                 squeeze=False)
+    with matplotlib.rc_context(_STYLE):
+        fig = Figure(figsize=(3.4 * len(items) + 0.6, 3.2))
+        axes = fig.subplots(1, len(items), sharey=True, squeeze=False)
         for ax, (label, r) in zip(axes[0], items):
             ax.plot(r.t, r.V.mean(axis=1), color="tab:blue", label="mean $V_i$")
             ax.hlines([np.mean(st["V_r"]) for st in r.stages], [st["t0"] for st in r.stages],
@@ -100,7 +102,6 @@ def plot_average_voltage(results: dict, path) -> Path:
         fig.suptitle(f"Average voltage - {items[0][1].meta.get('scenario')}", fontsize=9)
         fig.tight_layout()
         fig.savefig(path)
-        plt.close(fig)
     return Path(path)
 
 

@@ -83,14 +83,12 @@ def _s(v) -> str:
 
 
 def _figure(ser, rep, path, h: float = 1e-3):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: the user's backend is left alone
 
     t = ser["t"]
     sp = ser.get("spread")
-    fig, ax = plt.subplots(2 if sp is None else 3, 1, figsize=(9, 6 if sp is None else 8), sharex=True)
+    fig = Figure(figsize=(9, 6 if sp is None else 8))
+    ax = fig.subplots(2 if sp is None else 3, 1, sharex=True)
     for i in range(ser["V"].shape[1]):
         ax[0].plot(t, ser["V"][:, i], lw=0.8, label=f"V {i}")
     ax[0].plot(t, ser["Vr"][:, 0], "k--", lw=0.6, label="V_r (DG 0)")
@@ -120,7 +118,6 @@ def _figure(ser, rep, path, h: float = 1e-3):
                  + ("" if sp is None else ", judged windows shaded"))
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 def _jd(o):

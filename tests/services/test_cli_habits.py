@@ -40,3 +40,19 @@ def test_a_file_of_another_kind_names_its_problem(tmp_path):
     p.write_text('name = "x"\nduration = 2.0\n')
     with pytest.raises(GridError, match=str(p)):
         scenarios.get(str(p))
+
+
+def test_figures_leave_the_users_matplotlib_backend_alone(tmp_path):
+    """Issue 16 item 7: importing the figure modules and drawing a figure never switches the
+    backend (they draw on matplotlib.figure.Figure and save it; no pyplot)."""
+    import subprocess
+    import sys
+
+    code = ("import matplotlib; matplotlib.use('svg'); import dcmg_model.figures, codesign.cli_support, "
+            "services.drill_report; from codesign.pipeline import design; import sys; "
+            "codesign.cli_support.topology_figure(design('paper'), sys.argv[1]); "
+            "print(matplotlib.get_backend())")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "t.png")], capture_output=True, text=True,
+                         env={**__import__("os").environ, "MPLBACKEND": ""}, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "svg" and (tmp_path / "t.png").stat().st_size > 1000
