@@ -108,6 +108,34 @@ def with_overrides(d: Drill, opts: DrillOptions) -> Drill:
     return d
 
 
+def run_all(opts: DrillOptions) -> int:
+    """`dcmg drill --all`: every built-in drill in turn, each judged and reported in
+    <out>/<name>; a summary line per drill (pass, its failed criteria, wall time) and a
+    total; 0 when all pass, 1 when one fails, 2 when one could not run."""
+    base = Path(opts.out or "out/drill")
+    rows, worst = [], 0
+    names = builtin_names()
+    for n, name in enumerate(names, 1):
+        print(f"dcmg drill --all: [{n}/{len(names)}] {name}", file=sys.stderr, flush=True)
+        t0 = time.monotonic()
+        try:
+            d = with_overrides(load_drill(name), opts)
+            rep = run_drill(d, base / name, listen=opts.listen, timeout=opts.timeout, rt_priority=opts.rt_priority)
+        except (ValueError, OSError) as e:
+            rows.append((name, "ERROR", str(e), time.monotonic() - t0))
+            worst = 2
+            continue
+        failed = [c["name"] for c in rep["criteria"] if not c["pass"]]
+        rows.append((name, "PASS" if rep["passed"] else "FAIL", "; ".join(failed), time.monotonic() - t0))
+        worst = max(worst, 0 if rep["passed"] else 1)
+    w = max(len(r[0]) for r in rows)
+    for name, verdict, why, wall in rows:
+        print(f"  {name:<{w}}  {verdict:5s} {wall:6.1f} s  {why}")
+    ok = sum(r[1] == "PASS" for r in rows)
+    print(f"dcmg drill --all: {ok} of {len(rows)} passed; reports in {base}/<name>/report.md")
+    return worst
+
+
 def run(ns) -> int:
     """`dcmg drill` with parsed arguments (a DrillOptions, or the Namespace of its parser)."""
     try:
@@ -119,8 +147,14 @@ def run(ns) -> int:
         for n in builtin_names():
             print(n)
         return 0
+    if opts.all:
+        if opts.drill is not None:
+            print(f"dcmg drill: error: --all runs every built-in drill; it takes no drill ({opts.drill!r})",
+                  file=sys.stderr)
+            return 2
+        return run_all(opts)
     if opts.drill is None:
-        print("dcmg drill: error: give a drill name or file (--list shows the built-in ones)",
+        print("dcmg drill: error: give a drill name or file (--list shows the built-in ones; --all runs them)",
               file=sys.stderr)
         return 2
     try:

@@ -269,6 +269,8 @@ class DrillOptions(Options, kw_only=True):
     sensor_noise: opt(OnOff | None, "override the drill's sensor noise (the plant's instruments, "
                                     "dcmg_model/sensors.py): on or off") = None
     list: opt(bool, "list the built-in drills and exit") = False
+    all: opt(bool, "run every built-in drill (each in <out>/<name>, default out/drill) and print "
+                   "a summary; exits 1 when one fails") = False
 
 
 # ---------------------------------------------------------------- the mapping

@@ -39,3 +39,26 @@ def test_sensor_noise_override(capsys):
     assert D.with_overrides(d, DrillOptions(drill="link-drop", sensor_noise="off")).sensor_noise is False
     assert D.with_overrides(d, DrillOptions(drill="link-drop", sensor_noise="on")).sensor_noise is True
     assert D.with_overrides(d, DrillOptions(drill="link-drop")).sensor_noise is True  # not given: the file's
+
+
+def test_all_runs_every_builtin_and_summarises(capsys, tmp_path, monkeypatch):
+    """`dcmg drill --all`: every built-in drill through run_drill (here a stand-in that fails
+    one of them), each in <out>/<name>, a summary line per drill, exit 1 when one fails;
+    --all with a drill name is refused."""
+    from services import drill as D
+
+    seen = []
+
+    def fake(d, out, **kw):
+        seen.append((d.name, out))
+        ok = d.name != "link-drop"
+        return {"passed": ok, "criteria": [{"name": "band during", "pass": ok}]}
+
+    monkeypatch.setattr(D, "run_drill", fake)
+    assert main(["drill", "--all", "--out", str(tmp_path)]) == 1
+    assert [n for n, _ in seen] == D.builtin_names() and all(o == tmp_path / n for n, o in seen)
+    out = capsys.readouterr().out
+    assert f"{len(seen) - 1} of {len(seen)} passed" in out
+    assert any(ln.split()[:2] == ["link-drop", "FAIL"] and "band during" in ln for ln in out.splitlines())
+    assert main(["drill", "link-drop", "--all"]) == 2
+    assert "takes no drill" in capsys.readouterr().err

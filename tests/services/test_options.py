@@ -46,7 +46,7 @@ CHANGED = {
         wall_timeout=9.0, rt_priority=1, sensor_noise="off", sensor_seed=5),
     O.DrillOptions: O.DrillOptions(drill="link-drop", out="/tmp/d", mode="realtime", period=2e-3,
                                    listen="tcp/127.0.0.1:3", timeout=1.0, rt_priority=2, list=True,
-                                   sensor_noise="off"),
+                                   sensor_noise="off", all=True),
 }
 
 # the modules whose add_parser(subparsers) is the service's own command line
