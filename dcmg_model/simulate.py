@@ -65,6 +65,13 @@ class SimResult:
     meta: dict
     stages: list = field(default_factory=list)
 
+    def to_pandas(self):
+        """The trace as a pandas DataFrame indexed by t [s] (the columns of trace_columns)."""
+        import pandas as pd
+
+        cols = trace_columns(self)
+        return pd.DataFrame(cols).set_index("t")
+
     @property
     def idx(self) -> StateIndex:
         g = self.grid

@@ -34,8 +34,8 @@ import msgspec
 
 from . import protocol as P
 from .options import (ControllerOptions, ManagerOptions, MonitorOptions, PlantOptions,
-                      RecorderOptions, ScenarioOptions, UpOptions, ZenohOptions, add_arguments,
-                      from_namespace, parser_for, to_argv, validate)
+                      OptionsError, RecorderOptions, ScenarioOptions, UpOptions, ZenohOptions,
+                      add_arguments, from_namespace, parser_for, to_argv, validate)
 from .runtime import log, set_pdeathsig, service_cli
 from .zsession import open_session, router_config
 
@@ -522,6 +522,53 @@ def build_result(streams_path, scenario, run: dict | None = None):
 def _args(p):
     """The `dcmg up` arguments (options.UpOptions) on parser `p`."""
     add_arguments(p, UpOptions)
+
+
+class UpResult(msgspec.Struct, kw_only=True):
+    """What :func:`up` ran: the exit code, the output directory and its files."""
+
+    rc: int
+    out: str
+
+    def trace(self):
+        """trace.parquet as a pandas DataFrame (one row per plant tick)."""
+        import pandas as pd
+
+        return pd.read_parquet(Path(self.out) / "trace.parquet")
+
+    def metrics(self) -> dict:
+        return json.loads((Path(self.out) / "metrics.json").read_text())
+
+    def manager(self):
+        """manager.json as its typed record (services.records.ManagerReport)."""
+        from .records import load_report
+
+        return load_report(Path(self.out) / "manager.json")
+
+
+def up(scenario="paper", **options) -> UpResult:
+    """The live system from Python (a notebook, a script): `dcmg up` with `scenario` (a
+    built-in name, a TOML path or a dcmg_model.schema.Scenario, written to <out>/scenario.toml)
+    and the UpOptions fields as keywords (out, duration, mode, design, sensor_noise, ...);
+    blocks until the run ends.  A free loopback port unless `listen` is given.  Raises
+    ValueError (an OptionsError) naming a bad option."""
+    from dcmg_model.io import dumps_toml
+    from dcmg_model.schema import Scenario
+
+    from .zsession import free_port
+
+    out = Path(options.pop("out", "out/up"))
+    if isinstance(scenario, Scenario):
+        out.mkdir(parents=True, exist_ok=True)
+        p = out / "scenario.toml"
+        p.write_text(dumps_toml(scenario))
+        scenario = str(p)
+    options.setdefault("listen", f"tcp/127.0.0.1:{free_port()}")
+    bad = sorted(set(options) - set(UpOptions.__struct_fields__))
+    if bad:
+        raise OptionsError(f"up(): unknown option(s) {bad}; the options are {sorted(UpOptions.__struct_fields__)}")
+    opts = UpOptions(scenario=ScenarioOptions(name=str(scenario)), out=str(out), **options)
+    return UpResult(rc=run_up(opts), out=str(out))
 
 
 def run(opts: UpOptions) -> int:

@@ -56,3 +56,39 @@ def test_figures_leave_the_users_matplotlib_backend_alone(tmp_path):
                          env={**__import__("os").environ, "MPLBACKEND": ""}, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == "svg" and (tmp_path / "t.png").stat().st_size > 1000
+
+
+def test_the_live_system_and_a_simulation_from_python(tmp_path):
+    """Issue 16 item 7: `services.launcher.up(scenario, **options)` runs the live system from a
+    script and returns its result (exit code, trace as a DataFrame, metrics, the manager's
+    typed record); `SimResult.to_pandas()` gives an offline run's trace; a bad option is a
+    ValueError naming it."""
+    import msgspec
+
+    from dcmg_model import scenarios
+    from dcmg_model.simulate import simulate
+    from services import launcher
+
+    from .conftest import kill_leftovers
+
+    from services.zsession import free_port
+
+    sc0 = scenarios.get("paper")
+    sc = msgspec.structs.replace(sc0, duration=0.3, events=[e for e in sc0.events if e.t == 0])
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    try:
+        r = launcher.up(sc, out=str(tmp_path / "up"), record="essential", sensor_noise="off", wall_timeout=120.0,
+                        listen=ep)
+    finally:
+        kill_leftovers(ep)
+    assert r.rc == 0
+    df = r.trace()
+    assert len(df) == 301 and "V_DG1" in df.columns
+    assert r.metrics()["scenario"] == "paper" and r.manager().epoch >= 1
+    from codesign.pipeline import design
+
+    res = simulate(sc, design(sc).law(sc.grid), control_period=1e-3)
+    pdf = res.to_pandas()
+    assert pdf.index.name == "t" and len(pdf) == len(res.t) and "u_DG4" in pdf.columns
+    with pytest.raises(ValueError, match="no_such"):
+        launcher.up("paper", out=str(tmp_path / "x"), no_such=1)
