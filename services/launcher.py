@@ -354,10 +354,12 @@ def run_up(opts: UpOptions, hook=None) -> int:
             reported: set[str] = set()
             if hook is not None:
                 hook.started(s, sup, keys)
+            progress = Progress(f"dcmg up {sc.name} ({mode})", sc.duration, opts.period)
             while not stopping():
                 if hook is not None:
                     hook.poll(s, sup)
                 now = time.monotonic()
+                progress.show(plant_status.get("tick"), now - t_start)
                 if plant_status.get("text") in (None, "waiting") and now >= nxt:
                     s.put(keys.ctl, P.encode(P.Control(P.SCHEMA_VERSION, "start")))
                     nxt = now + 0.25
@@ -375,6 +377,7 @@ def run_up(opts: UpOptions, hook=None) -> int:
                     rc = 1
                     break
                 stop.wait(0.02)
+            progress.done()
             # stop: recorder last so that it holds every sample
             s.put(keys.ctl, P.encode(P.Control(P.SCHEMA_VERSION, "stop")))
             others = [c for c in sup.children if c.name != "recorder"]
@@ -522,6 +525,36 @@ def build_result(streams_path, scenario, run: dict | None = None):
 def _args(p):
     """The `dcmg up` arguments (options.UpOptions) on parser `p`."""
     add_arguments(p, UpOptions)
+
+
+class Progress:
+    """A progress line on a terminal (stderr a TTY): plant time against the duration, the
+    wall time and the rate, rewritten in place at most twice a second; nothing when stderr
+    is not a terminal (logs and CI stay as they are)."""
+
+    def __init__(self, label: str, duration: float, period: float, stream=None):
+        self.label, self.T, self.h = label, float(duration), float(period)
+        self.stream = sys.stderr if stream is None else stream
+        self.on = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._next = 0.0
+        self.shown = 0
+
+    def show(self, tick, wall: float) -> None:
+        if not self.on or tick is None or wall < self._next:
+            return
+        self._next = wall + 0.5
+        t = max(int(tick), 0) * self.h
+        pct = min(100, int(100 * t / self.T)) if self.T > 0 else 100
+        rate = t / wall if wall > 0 else 0.0
+        self.stream.write(f"\r{self.label}: t = {t:6.2f} / {self.T:g} s ({pct:3d} %), wall {wall:5.1f} s, "
+                          f"{rate:4.2f}x real time ")
+        self.stream.flush()
+        self.shown += 1
+
+    def done(self) -> None:
+        if self.on and self.shown:
+            self.stream.write("\n")
+            self.stream.flush()
 
 
 class UpResult(msgspec.Struct, kw_only=True):

@@ -92,3 +92,26 @@ def test_the_live_system_and_a_simulation_from_python(tmp_path):
     assert pdf.index.name == "t" and len(pdf) == len(res.t) and "u_DG4" in pdf.columns
     with pytest.raises(ValueError, match="no_such"):
         launcher.up("paper", out=str(tmp_path / "x"), no_such=1)
+
+
+def test_up_progress_only_on_a_terminal():
+    """Issue 16 item 4: `dcmg up` shows a progress line on a terminal, nothing otherwise."""
+    import io
+
+    from services.launcher import Progress
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    tty, pipe = Tty(), io.StringIO()
+    for stream in (tty, pipe):
+        p = Progress("dcmg up paper (lockstep)", 10.0, 1e-3, stream)
+        p.show(2500, 1.0)
+        p.show(2600, 1.1)  # within 0.5 s: not rewritten
+        p.show(5000, 2.0)
+        p.done()
+    assert pipe.getvalue() == ""
+    out = tty.getvalue()
+    assert out.count("\r") == 2 and "t =   2.50 / 10 s ( 25 %)" in out and "2.50x real time" in out
+    assert out.endswith("\n")
