@@ -122,8 +122,44 @@ def topology_figure(design, path) -> None:
     fig.savefig(path, dpi=120)
 
 
+class Ticker:
+    """``with Ticker("co-design (N = 32)"):`` - on a terminal (stderr a TTY) a line with the
+    phase and its elapsed time, rewritten twice a second by a thread and closed with the
+    phase's time when the block ends; nothing when stderr is not a terminal."""
+
+    def __init__(self, label: str, stream=None):
+        self.label = label
+        self.stream = sys.stderr if stream is None else stream
+        self.on = bool(getattr(self.stream, "isatty", lambda: False)())
+
+    def __enter__(self):
+        import threading
+        import time
+
+        self.t0 = time.monotonic()
+        self._stop = threading.Event()
+        if self.on:
+            def run():
+                while not self._stop.wait(0.5):
+                    self.stream.write(f"\r{self.label}: {time.monotonic() - self.t0:6.1f} s")
+                    self.stream.flush()
+            self._th = threading.Thread(target=run, name="ticker", daemon=True)
+            self._th.start()
+        return self
+
+    def __exit__(self, *exc):
+        import time
+
+        self._stop.set()
+        if self.on:
+            self._th.join(1.0)
+            self.stream.write(f"\r{self.label}: {time.monotonic() - self.t0:6.1f} s{' (failed)' if exc[0] else ''}\n")
+            self.stream.flush()
+        return False
+
+
 def cmd_design(args) -> int:
-    from dcmg_model.schema import GridError
+    from dcmg_model.schema import GridError, Scenario
     from .artifact import save_design
     from .errormodel import DesignError
     from .formulations import Options
@@ -134,7 +170,15 @@ def cmd_design(args) -> int:
         opts = Options(structure=args.structure)
         designer = Designer(args.formulation, args.graph, opts)
         ver = not getattr(args, "no_verify", False)
-        d = designer.design(src, verify=ver, simulate=ver)
+        N = (src.grid if isinstance(src, Scenario) else src).N
+        with Ticker(f"dcmg design: co-design (N = {N})"):
+            d = designer.design(src)
+        if ver:
+            from .verify import verify as _verify
+
+            with Ticker("dcmg design: verification (eigenvalues, H-inf, nonlinear run)"):
+                d.verification, designer.last_report = _verify(d, src if isinstance(src, Scenario) else None,
+                                                               simulate=True)
     except DesignError as e:
         print(f"design failed at stage '{e.stage}': {e.reason}", file=sys.stderr)
         for k, v in e.nearest.items():
@@ -146,7 +190,8 @@ def cmd_design(args) -> int:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     save_design(d, args.out)
     fig = args.figure or str(Path(args.out).with_suffix("")) + ".topology.png"
-    topology_figure(d, fig)
+    with Ticker("dcmg design: topology figure"):
+        topology_figure(d, fig)
     print(summary_table(d))
     print(f"wrote {args.out} and {fig}")
     return 0 if d.certificate.valid else 1

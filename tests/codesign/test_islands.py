@@ -67,3 +67,24 @@ def test_offline_split_and_reclose_share_within_each_island(designed):
             s = r.I_t[k][op.island == n] / P_n[op.island == n]
             assert np.ptp(s) / s.mean() < 1e-3
     assert any("islands {DG1, DG2, DG3, DG4} I_s" in e["description"] for e in r.events)
+
+
+def test_design_progress_only_on_a_terminal():
+    """Issue 16 item 4: each phase of `dcmg design` (co-design, verification, figure) shows its
+    elapsed time on a terminal; nothing when stderr is not one."""
+    import io
+    import time
+
+    from codesign.cli_support import Ticker
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    tty, pipe = Tty(), io.StringIO()
+    for stream in (tty, pipe):
+        with Ticker("dcmg design: co-design (N = 4)", stream):
+            time.sleep(0.7)
+    assert pipe.getvalue() == ""
+    out = tty.getvalue()
+    assert "dcmg design: co-design (N = 4):    0." in out and out.endswith(" s\n") and out.count("\r") >= 2
