@@ -349,14 +349,17 @@ class Controller(Service):
     epoch = property(lambda self: self.cfgs.epoch)
 
     # ------------------------------------------------------------ setup
-    def setup(self):
-        import zenoh
+    def declare_publishers(self):
+        """cmd, share, ack and log, each with its stream's QoS in this mode (protocol.QOS)."""
+        k, i, pub, q, m = self.keys, self.dg, self.session.declare_publisher, P.qos, self.mode
+        self.pub_cmd = pub(k.cmd(i), **q("cmd", m))
+        self.pub_share = pub(k.share(i), **q("share", m))
+        self.pub_ack = pub(k.ack(i), **q("ack", m))
+        self.pub_log = pub(k.log(i), **q("log", m))
 
-        k, i, pub, block = self.keys, self.dg, self.session.declare_publisher, zenoh.CongestionControl.BLOCK
-        self.pub_cmd = pub(k.cmd(i), express=True, congestion_control=block)
-        self.pub_share = pub(k.share(i), express=True, congestion_control=block)
-        self.pub_ack = pub(k.ack(i), express=True, congestion_control=block)
-        self.pub_log = pub(k.log(i), congestion_control=block)
+    def setup(self):
+        k, i = self.keys, self.dg
+        self.declare_publishers()
         self.subscribe(k.config(i), P.Config, self.on_config)
         self.subscribe(k.meas(i), P.Measurement, self.on_meas)
         self.subscribe(F.set_key(k), F.FaultSet, self.on_faults)

@@ -89,7 +89,7 @@ def run_fault(ns) -> int:
     fs = F.FaultSet(F.SCHEMA_VERSION, faults, rev, "dcmg fault")
     keys = P.Keys(ns.grid)
     with open_session(client_config(ns.connect)) as s:
-        s.put(F.set_key(keys), F.encode(fs))
+        s.put(F.set_key(keys), F.encode(fs), **P.qos("faults"))  # reliable (protocol.QOS)
         time.sleep(0.2)  # let it leave before the session closes
     print(f"dcmg fault: published {ns.kind} on {F.set_key(keys)} (revision {rev})")
     return 0

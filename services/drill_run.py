@@ -51,7 +51,10 @@ class Injector:
         self.keys = keys
         payload = F.encode(self.fs)
         self.q = s.declare_queryable(F.state_key(keys), lambda q: q.reply(F.state_key(keys), payload))
-        s.put(F.set_key(keys), payload)
+        # the drill's one-shot messages through declared publishers, reliable (protocol.QOS)
+        self.pub_faults = s.declare_publisher(F.set_key(keys), **P.qos("faults"))
+        self.pub_events = s.declare_publisher(keys.events, **P.qos("events"))
+        self.pub_faults.put(payload)
 
         def on_tel(sample):
             try:
@@ -88,7 +91,7 @@ class Injector:
             if de.after in back:
                 self.deferred.remove(de)
                 at = back[de.after] + int(round(de.delay / self.d.period)) + 1
-                s.put(self.keys.events, P.encode(P.EventMsg(P.SCHEMA_VERSION, de.event, at, "drill")))
+                self.pub_events.put(P.encode(P.EventMsg(P.SCHEMA_VERSION, de.event, at, "drill")))
                 self.log.append({"what": event_label(de.event), "event_t": at * self.d.period, "tick": tick,
                                  "after": de.after, "ramp": getattr(de.event, "ramp", 0.0)})
                 log(ROLE, f"tick {tick}: {event_label(de.event)} sent for tick {at}")

@@ -295,6 +295,7 @@ def run_up(opts: UpOptions, hook=None) -> int:
 
             lsub = s.liveliness().declare_subscriber(f"{keys.base}/alive/**", on_alive, history=True)
             ssub = s.declare_subscriber(keys.status("plant"), on_plant_status)
+            pub_ctl = s.declare_publisher(keys.ctl, **P.qos("ctl"))  # start / stop (protocol.QOS)
             mode = opts.mode
             stats_path = out / "plant_stats.json"
             names = ["recorder", "manager", *(f"controller/{i}" for i in range(N)), "plant"]
@@ -361,7 +362,7 @@ def run_up(opts: UpOptions, hook=None) -> int:
                 now = time.monotonic()
                 progress.show(plant_status.get("tick"), now - t_start)
                 if plant_status.get("text") in (None, "waiting") and now >= nxt:
-                    s.put(keys.ctl, P.encode(P.Control(P.SCHEMA_VERSION, "start")))
+                    pub_ctl.put(P.encode(P.Control(P.SCHEMA_VERSION, "start")))
                     nxt = now + 0.25
                 if plant.poll() is not None:
                     break
@@ -379,7 +380,7 @@ def run_up(opts: UpOptions, hook=None) -> int:
                 stop.wait(0.02)
             progress.done()
             # stop: recorder last so that it holds every sample
-            s.put(keys.ctl, P.encode(P.Control(P.SCHEMA_VERSION, "stop")))
+            pub_ctl.put(P.encode(P.Control(P.SCHEMA_VERSION, "stop")))
             others = [c for c in sup.children if c.name != "recorder"]
             rec = [c for c in sup.children if c.name == "recorder"]
             sup.stop_all(grace=10.0, order=others)

@@ -148,7 +148,7 @@ class Plant(Service):
         self.times = TickTimes(self.n_steps + 1, N)
         self.sensors = SensorModel.for_grid(self.grid, opts.sensor_noise == "on", opts.sensor_seed)
         self.out = TickPublisher(N, self.h, max(1, int(opts.telemetry_every)), max(1, int(opts.trace_batch)),
-                                 self.defer, self.sensors, [ln.meter for ln in self.grid.lines])
+                                 self.defer, self.sensors, [ln.meter for ln in self.grid.lines], mode=self.mode)
         self.lockstep = Lockstep(self)
 
     @property

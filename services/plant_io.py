@@ -25,12 +25,6 @@ from . import protocol as P
 TRACE_BATCH_BYTES = 32 * 1024
 
 
-def _block():
-    import zenoh
-
-    return zenoh.CongestionControl.BLOCK
-
-
 class TickPublisher:
     """The per-tick samples of the plant (docs/protocol.md): Measurement, Telemetry (the
     instruments' readings) and TruthBatch (the ground truth), from plain floats (one
@@ -39,10 +33,10 @@ class TickPublisher:
     instruments); `meter`: per line, whether its current is measured (else NaN)."""
 
     def __init__(self, N: int, h: float, telemetry_every: int, trace_batch: int, defer,
-                 sensors=None, meter=None):
+                 sensors=None, meter=None, mode: str = "lockstep"):
         from dcmg_model.sensors import BLOCK, SensorModel
 
-        self.N, self.h = N, h
+        self.N, self.h, self.mode = N, h, mode
         self.telemetry_every = telemetry_every
         self.trace_batch = trace_batch
         self.defer = defer  # runs a function on the I/O worker
@@ -57,10 +51,10 @@ class TickPublisher:
 
     def declare(self, session, keys) -> None:
         N = self.N
-        self.pub_meas = [session.declare_publisher(keys.meas(i), express=True, congestion_control=_block())
-                         for i in range(N)]
-        self.pub_tel = session.declare_publisher(keys.telemetry, express=True, congestion_control=_block())
-        self.pub_batch = session.declare_publisher(keys.truth, congestion_control=_block())
+        q = P.qos  # the QoS of each stream in this mode (protocol.QOS)
+        self.pub_meas = [session.declare_publisher(keys.meas(i), **q("meas", self.mode)) for i in range(N)]
+        self.pub_tel = session.declare_publisher(keys.telemetry, **q("telemetry", self.mode))
+        self.pub_batch = session.declare_publisher(keys.truth, **q("truth", self.mode))
         # warm-up: the first sample on a key costs zenoh its route (measured: a ~10 ms stall of
         # the loop at the first batch); an empty batch with seq -1 (no rows; the recorder's
         # completeness checks count seq >= 0 only) takes that cost before the run

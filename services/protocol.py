@@ -333,6 +333,54 @@ def decode(data, typ: type):
     return msg
 
 
+# ---------------------------------------------------------------- QoS per stream
+# (docs/protocol.md "QoS"): the stream (the key's category) -> (priority, congestion control in
+# realtime, in lockstep, express, the message kind of its payloads).  The control path
+# (meas, cmd, share, telemetry) goes express at a real-time priority and, in realtime, is
+# dropped under congestion (a stale sample is worthless there and BLOCK can park the
+# publisher); in lockstep nothing is dropped.  Configurations, acks, permits and the one-shot
+# control messages are reliable (BLOCK) at an interactive priority through declared
+# publishers; the ground truth and the controllers' logs go at the lowest priority.  Every
+# payload carries an Encoding naming its message and schema version (generic Zenoh tools see
+# what it is).  Priorities take effect on a QoS transport (the deployment's router); the
+# low-latency transport of `dcmg up` (zsession.ENV_LOWLATENCY) has one lane.
+QOS = {
+    "meas": ("REAL_TIME", "DROP", "BLOCK", True, "Measurement"),
+    "cmd": ("REAL_TIME", "DROP", "BLOCK", True, "Command"),
+    "share": ("REAL_TIME", "DROP", "BLOCK", True, "Share"),
+    "telemetry": ("DATA_HIGH", "DROP", "BLOCK", True, "Telemetry"),
+    "config": ("INTERACTIVE_HIGH", "BLOCK", "BLOCK", False, "Config"),
+    "ack": ("INTERACTIVE_HIGH", "BLOCK", "BLOCK", True, "ConfigAck"),
+    "permit": ("INTERACTIVE_HIGH", "BLOCK", "BLOCK", True, "Permit"),
+    "events": ("INTERACTIVE_HIGH", "BLOCK", "BLOCK", False, "EventMsg"),
+    "ctl": ("INTERACTIVE_HIGH", "BLOCK", "BLOCK", False, "Control"),
+    "faults": ("INTERACTIVE_HIGH", "BLOCK", "BLOCK", False, "FaultSet"),
+    "status": ("DATA", "BLOCK", "BLOCK", False, "Status"),
+    "truth": ("BACKGROUND", "BLOCK", "BLOCK", False, "TruthBatch"),
+    "log": ("BACKGROUND", "BLOCK", "BLOCK", False, "ControllerLog"),
+}
+
+
+def encoding_name(stream: str) -> str:
+    """The Encoding of a stream's payloads: MessagePack, the message kind and schema version."""
+    return f"application/msgpack;dcmg.{QOS[stream][4]}/{SCHEMA_VERSION}"
+
+
+def qos(stream: str, mode: str = "lockstep") -> dict:
+    """The keyword arguments of ``session.declare_publisher`` (or ``session.put``) for a stream
+    in a timing mode (QOS); ValueError for an unknown stream or mode."""
+    import zenoh
+
+    if stream not in QOS:
+        raise ValueError(f"stream {stream!r}: no QoS policy (known: {', '.join(QOS)})")
+    if mode not in ("lockstep", "realtime"):
+        raise ValueError(f"mode {mode!r}: expected lockstep or realtime")
+    prio, cc_rt, cc_ls, express, _ = QOS[stream]
+    return {"priority": getattr(zenoh.Priority, prio),
+            "congestion_control": getattr(zenoh.CongestionControl, cc_rt if mode == "realtime" else cc_ls),
+            "express": express, "encoding": zenoh.Encoding(encoding_name(stream))}
+
+
 # ---------------------------------------------------------------- key expressions
 _BAD = re.compile(r"[^A-Za-z0-9_.\-]")
 

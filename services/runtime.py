@@ -110,6 +110,8 @@ class Service:
         import zenoh
 
         self.session = zenoh.open(peer_config(self.connect, self.listen, self.mesh))
+        self._pub_status = self.session.declare_publisher(self.keys.status(self.role, self.dg),
+                                                          **P.qos("status"))  # protocol.QOS
         self._io_thread = threading.Thread(target=self._io_loop, name="io", daemon=True)
         self._io_thread.start()
         return self.session
@@ -211,7 +213,11 @@ class Service:
 
     def publish_status(self, msg: P.Status | None = None) -> None:
         msg = msg or self.status_msg()
-        self.session.put(self.keys.status(self.role, self.dg), P.encode(msg))
+        pub = getattr(self, "_pub_status", None)
+        if pub is not None:
+            pub.put(P.encode(msg))
+        else:  # a session opened elsewhere (tests): a put with the stream's QoS
+            self.session.put(self.keys.status(self.role, self.dg), P.encode(msg), **P.qos("status"))
 
     def on_control(self, msg: P.Control, sample) -> None:
         if msg.cmd == "stop":

@@ -65,11 +65,10 @@ class Manager(Service):
         self._zenoh = zenoh
         self.q_design = s.declare_queryable(k.design, self.on_query_design)
         self.q_config = s.declare_queryable(f"{k.base}/config/*", self.on_query_config)
-        pub = {i: s.declare_publisher(k.config(i), congestion_control=zenoh.CongestionControl.BLOCK)
-               for i in range(core.N)}
+        pub = {i: s.declare_publisher(k.config(i), **P.qos("config")) for i in range(core.N)}  # protocol.QOS
         core.send = lambda cfgs: [pub[c.dg].put(P.encode(c)) for c in cfgs.values()]
         core.say = lambda text: self.publish_status(self.status_msg(core.tick, core.epoch, text=text))
-        pub_permit = s.declare_publisher(k.permit, congestion_control=zenoh.CongestionControl.BLOCK)
+        pub_permit = s.declare_publisher(k.permit, **P.qos("permit"))
         core.send_permit = lambda p: pub_permit.put(P.encode(p))
         put = core.events.put
         self.subscribe(k.telemetry, P.Telemetry, lambda m, _s: (core.note_tick(m), put((m, time.monotonic()))))
