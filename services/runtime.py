@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import collections
 import gc
+import logging
 import os
 import queue
 import signal
@@ -63,8 +64,38 @@ def pids_with(marker: str) -> list[int]:
     return out
 
 
-def log(role: str, msg: str) -> None:
-    print(f"[{role} {os.getpid()}] {msg}", file=sys.stderr, flush=True)
+LOG_ENV = "DCMG_LOG"  # the services' log level: debug | info (default) | warning | error
+_LEVELS = {"debug": 10, "info": 20, "warning": 30, "error": 40}
+
+
+class _StderrHandler(logging.Handler):
+    """One line per record on the *current* sys.stderr (a test's capture, a redirected
+    stream): ``[role pid] message``, ``[role pid] warning: message`` above info."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            pre = "" if record.levelno <= logging.INFO else f"{record.levelname.lower()}: "
+            sys.stderr.write(f"[{getattr(record, 'role', 'dcmg')} {record.process}] {pre}{record.getMessage()}\n")
+            sys.stderr.flush()
+        except Exception:  # noqa: BLE001 - logging must never break a service
+            self.handleError(record)
+
+
+def logger() -> logging.Logger:
+    """The services' logger ("dcmg"): level from $DCMG_LOG (default info), one line per
+    record with the role and the pid (_StderrHandler)."""
+    lg = logging.getLogger("dcmg")
+    if not lg.handlers:
+        lg.addHandler(_StderrHandler())
+        lg.propagate = False
+        name = os.environ.get(LOG_ENV, "info").strip().lower()
+        lg.setLevel(_LEVELS.get(name, logging.INFO))
+    return lg
+
+
+def log(role: str, msg: str, level: str = "info") -> None:
+    """A log line of `role` at `level` (debug, info, warning, error; DCMG_LOG filters)."""
+    logger().log(_LEVELS.get(level, logging.INFO), msg, extra={"role": role})
 
 
 def set_pdeathsig() -> None:
@@ -109,6 +140,7 @@ class Service:
     def open(self):
         import zenoh
 
+        zenoh.try_init_log_from_env()  # zenoh's own log (TLS, ACL, transport) from RUST_LOG, as the router's
         self.session = zenoh.open(peer_config(self.connect, self.listen, self.mesh))
         self._pub_status = self.session.declare_publisher(self.keys.status(self.role, self.dg),
                                                           **P.qos("status"))  # protocol.QOS
@@ -175,7 +207,7 @@ class Service:
                 fn(*args)
             except Exception as e:  # noqa: BLE001
                 self.counters["io_errors"] += 1
-                log(self.name, f"I/O task {getattr(fn, '__name__', fn)} failed: {e}")
+                log(self.name, f"I/O task {getattr(fn, '__name__', fn)} failed: {e}", "warning")
 
     def subscribe(self, key: str, typ: type, handler, raw: bool = False):
         """Declare a subscriber whose samples are decoded as `typ`; malformed payloads

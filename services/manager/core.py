@@ -236,7 +236,7 @@ class ManagerCore:
         if bad:
             self.counters["rejected.telemetry"] += 1
             self.rejected[bad.split(" ")[0]] = self.rejected.get(bad.split(" ")[0], 0) + 1
-            log(self.name, f"telemetry of tick {msg.tick} rejected: {bad}")
+            log(self.name, f"telemetry of tick {msg.tick} rejected: {bad}", "warning")
             return
         with self.lock:
             self.tick = msg.tick
@@ -264,7 +264,8 @@ class ManagerCore:
         for p in permits:
             self.counters["permits_granted" if p.grant else "permits_refused"] += 1
             name = self.grid.lines[p.line].name
-            log(self.name, f"reclose of line {name} {'permitted' if p.grant else 'refused'} at tick {msg.tick}: {p.reason}")
+            log(self.name, f"reclose of line {name} {'permitted' if p.grant else 'refused'} at tick {msg.tick}: {p.reason}",
+                "info" if p.grant else "warning")
             if not p.grant:
                 self.say(f"reclose of line {name} refused by the synchronism check: {p.reason}")
             self.send_permit(p)

@@ -101,7 +101,7 @@ class Reconfigurer:
             new = make()
         except (GridError, ValueError, ArithmeticError, np.linalg.LinAlgError) as e:
             c.counters["redesign_failed"] += 1
-            log(c.name, f"re-design after '{rec.reason}' failed: {e}; keeping epoch {c.epoch}")
+            log(c.name, f"re-design after '{rec.reason}' failed: {e}; keeping epoch {c.epoch}", "warning")
             c.say((
                 f"redesign failed ({e}); keeping the last certified design, epoch {c.epoch}"))
             return False

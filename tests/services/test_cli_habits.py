@@ -115,3 +115,22 @@ def test_up_progress_only_on_a_terminal():
     out = tty.getvalue()
     assert out.count("\r") == 2 and "t =   2.50 / 10 s ( 25 %)" in out and "2.50x real time" in out
     assert out.endswith("\n")
+
+
+def test_service_log_lines_have_role_pid_and_level(monkeypatch, capsys):
+    """Issue 16 item 2: one line format `[role pid] message` (`warning: ` above info), the level
+    from $DCMG_LOG, on the current stderr."""
+    import logging
+    import os
+
+    from services import runtime
+
+    monkeypatch.setattr(logging.getLogger("dcmg"), "handlers", [])
+    monkeypatch.setenv("DCMG_LOG", "warning")
+    runtime.log("manager", "an info line")
+    runtime.log("manager", "telemetry rejected", "warning")
+    err = capsys.readouterr().err
+    assert err == f"[manager {os.getpid()}] warning: telemetry rejected\n"
+    logging.getLogger("dcmg").setLevel(logging.INFO)
+    runtime.log("plant", "ticking")
+    assert capsys.readouterr().err == f"[plant {os.getpid()}] ticking\n"
