@@ -411,6 +411,14 @@ def run_up(opts: UpOptions, hook=None) -> int:
     if (out / "manager.json").exists():
         run["manager"] = json.loads((out / "manager.json").read_text())
     streams = out / "raw" / "streams.parquet"
+    if not streams.exists() and (out / "raw" / "streams.parts").is_dir():
+        from .recorder import combine_parts
+
+        try:  # the recorder died before it combined its parts: the trace up to its last flush
+            s_ = combine_parts(out / "raw")
+            log(ROLE, f"the recorder did not finish: {s_['samples']} samples recovered from its parts")
+        except Exception as e:  # noqa: BLE001 - reported, the run's result is what it is
+            log(ROLE, f"could not recover the recorder's parts: {e}", "warning")
     if streams.exists() and not got_signal:
         try:
             res = build_result(streams, sc, run)

@@ -10,6 +10,15 @@ sample delivery.  Output (in --out):
 * ``recorder.json``: counts per category, malformed samples, ticks seen, and the
   completeness checks of the batched streams (docs/protocol.md).
 
+Streaming: every FLUSH_S (0.5 s) the samples received since the last flush are written as
+one complete Parquet file ``streams.parts/part-NNNNNN.parquet`` (recv_ns, key, payload;
+written to a temporary name and renamed, so a part is whole or absent), so the recorder
+holds at most that much in memory while it runs and a SIGKILL loses at most the last
+half second; at a clean stop the parts are combined into ``streams.parquet`` (and removed).
+:func:`load_streams` reads the parts when ``streams.parquet`` is missing (a recorder
+killed), and :func:`combine_parts` makes ``streams.parquet`` from them afterwards (the
+launcher does, for the trace up to the crash).
+
 The per-tick streams reach the recorder batched: the plant's TruthBatch (`truth`, the
 ground truth of every tick: noiseless states, ZIP loads, breakers, commands applied,
 events) and each controller's ControllerLog (`log/<i>`, the shares and commands it
@@ -27,6 +36,7 @@ sent one by one; ``telemetry`` holds the readings samples when they were recorde
 
 from __future__ import annotations
 
+import collections
 import json
 import sys
 import threading
@@ -48,6 +58,10 @@ KINDS = {"meas": P.Measurement, "cmd": P.Command, "share": P.Share, "config": P.
 ESSENTIAL = "truth,log,config,ack,events,status,ctl,faults"
 
 
+FLUSH_S = 0.5  # [s] the samples are written out at least this often (streams.parts)
+PARTS = "streams.parts"
+
+
 def category(key: str) -> str:
     parts = str(key).split("/")
     return parts[2] if len(parts) > 2 else ""
@@ -61,13 +75,21 @@ class Recorder(Service):
         self.opts = opts
         self.out = Path(opts.out)
         self.streams = opts.streams
-        self.rows: list[tuple[int, str, bytes]] = []
+        # (recv_ns, key, payload) since the last flush; a deque: the zenoh callbacks append
+        # and the flush pops from the other end without a lock (both atomic)
+        self.rows: collections.deque = collections.deque()
         self.lock = threading.Lock()
+        self.parts = self.out / PARTS
+        self.n_parts = self.n_samples = 0
+        self._flushed = time.monotonic()
 
     def setup(self):
         rows = self.rows
         mono = time.monotonic_ns
         self.recording = True
+        self.parts.mkdir(parents=True, exist_ok=True)
+        for old in self.parts.glob("part-*.parquet"):  # a previous run's (a killed recorder)
+            old.unlink()
 
         def cb(sample):
             if self.recording:
@@ -84,12 +106,68 @@ class Recorder(Service):
         pass  # the recorder stops on SIGTERM/SIGINT only, after everything else
 
     def loop_once(self):
-        self.publish_status(self.status_msg(values={"samples": float(len(self.rows))}))
+        if time.monotonic() - self._flushed >= FLUSH_S:
+            self.flush()
+        self.publish_status(self.status_msg(values={"samples": float(self.n_samples + len(self.rows)),
+                                                    "parts": float(self.n_parts)}))
+
+    def flush(self) -> None:
+        """The samples received since the last flush as the next part file."""
+        with self.lock:
+            self._flushed = time.monotonic()
+            n = len(self.rows)
+            if not n:
+                return
+            batch = [self.rows.popleft() for _ in range(n)]
+            write_part(batch, self.parts / f"part-{self.n_parts:06d}.parquet")
+            self.n_parts += 1
+            self.n_samples += n
 
     def finish(self):
         self.recording = False  # (no undeclare here: the session's close does it)
-        write_streams(list(self.rows), self.out)
-        log(self.name, f"wrote {len(self.rows)} samples to {self.out / 'streams.parquet'}")
+        self.flush()
+        summary = combine_parts(self.out)
+        log(self.name, f"wrote {summary['samples']} samples to {self.out / 'streams.parquet'} "
+                       f"(from {self.n_parts} parts)")
+
+
+def write_part(rows, path: Path) -> None:
+    """One part: (recv_ns, key, payload) rows as a whole Parquet file (temporary name, then
+    renamed: a part is complete or absent)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.table({"recv_ns": pa.array([r[0] for r in rows], pa.int64()),
+                      "key": pa.array([r[1] for r in rows], pa.string()),
+                      "payload": pa.array([r[2] for r in rows], pa.binary())})
+    tmp = path.with_name(path.name + ".tmp")
+    pq.write_table(table, str(tmp), compression="none")
+    tmp.replace(path)
+
+
+def read_parts(out: Path) -> list[tuple[int, str, bytes]]:
+    """Every sample of the part files in `out`/streams.parts, in order."""
+    import pyarrow.parquet as pq
+
+    rows = []
+    for p in sorted((Path(out) / PARTS).glob("part-*.parquet")):
+        t = pq.read_table(str(p))
+        rows += list(zip(t.column("recv_ns").to_pylist(), t.column("key").to_pylist(),
+                         t.column("payload").to_pylist()))
+    return rows
+
+
+def combine_parts(out: Path) -> dict:
+    """streams.parquet and recorder.json from the part files (then removed); the summary."""
+    out = Path(out)
+    summary = write_streams(read_parts(out), out)
+    for p in (out / PARTS).glob("part-*.parquet"):
+        p.unlink()
+    try:
+        (out / PARTS).rmdir()
+    except OSError:
+        pass
+    return summary
 
 
 def write_streams(rows, out: Path) -> dict:
@@ -186,9 +264,17 @@ def load_streams(path) -> dict[str, list]:
     recorded (``--streams all``)."""
     import pyarrow.parquet as pq
 
-    t = pq.read_table(str(path), columns=["category", "payload"])
+    path = Path(path)
+    if path.exists():
+        t = pq.read_table(str(path), columns=["category", "payload"])
+        pairs = zip(t.column("category").to_pylist(), t.column("payload").to_pylist())
+    else:  # a recorder killed before it combined its parts: what it had flushed
+        parts = read_parts(path.parent)
+        if not parts and not (path.parent / PARTS).exists():
+            raise FileNotFoundError(f"{path}: no such file (and no {PARTS} beside it)")
+        pairs = ((category(k), d) for _, k, d in parts)
     out: dict[str, list] = {}
-    for c, data in zip(t.column("category").to_pylist(), t.column("payload").to_pylist()):
+    for c, data in pairs:
         typ = KINDS.get(c)
         if typ is None:
             continue
