@@ -460,7 +460,12 @@ class Controller(Service):
             switched = cfgs.activate_due(msg.tick)
             if switched is not None:
                 links.peers = switched.law.peer_js()
-                self.defer(links.undeclare, set(links.peers))
+                # keep the subscribers of the configs still pending too: their peers were
+                # declared when they were offered (prepare, maybe before this switch) and are
+                # never declared again; dropping them here left a later epoch without a
+                # subscriber for a peer it waits for (lockstep: every tick waited peer_timeout)
+                keep = set(links.peers).union(*(c.law.peer_js() for c in cfgs.pending))
+                self.defer(links.undeclare, keep)
                 self.defer(self._ack, switched, True, msg.tick)
             if msg.tripped_mask != cfgs.tmask:
                 cfgs.set_tripped(msg.tripped_mask, msg.tick)

@@ -129,6 +129,22 @@ def test_switch_at_activation_keeps_u_continuous(transfer):
         assert m1.xi == pytest.approx(m0.xi + H * new_law.dv(_state(m0.tick)[0], m0.tick), abs=1e-15)
 
 
+def test_switch_keeps_the_subscribers_of_a_config_still_pending():
+    """Two configs pending (two controllers rejoined in quick succession): epoch 2 (peer 1)
+    from tick 20, epoch 3 (peers 1, 2) from tick 30, both offered - and their peers declared -
+    before tick 20.  The switch to epoch 2 must not undeclare peer 2: nothing declares it
+    again before epoch 3 waits for its shares (lockstep: every tick waited peer_timeout)."""
+    c = _ctrl()
+    c.on_config(_cfg(1, _law(), 10, v0=0.0), None)
+    c.on_config(_cfg(2, _law(peers=((1, 0.8),)), 20), None)
+    c.on_config(_cfg(3, _law(peers=((1, 0.8), (2, 0.3))), 30), None)
+    _run(c, range(10, 21))
+    assert c.epoch == 2 and [x.epoch for x in c.pending] == [3]
+    assert [a for n, a in c.deferred if n == "undeclare"][-1] == ({1, 2},)
+    _run(c, range(21, 31))
+    assert c.epoch == 3 and [a for n, a in c.deferred if n == "undeclare"][-1] == ({1, 2},)
+
+
 def test_switch_from_a_law_with_a_lead_and_a_transfer_left():
     """A second switch while the first one's lead and transfer are still in force: u_old is
     the old law with what is left of them, so u stays continuous again."""
