@@ -83,11 +83,9 @@ class Problem:
         "Islands"): proportional sharing across islands is meaningless, so no consensus or
         secondary link crosses them; the LMIs of the islands are then decoupled (the
         certificate is block-diagonal over the islands)."""
-        from dcmg_model.islands import labels
+        from dcmg_model.islands import cross_pairs
 
-        lab = labels(self.grid)
-        N = self.grid.N
-        return tuple((i, j) for i in range(N) for j in range(N) if lab[i] != lab[j])
+        return tuple(cross_pairs(self.grid))
 
     @property
     def forbidden(self) -> tuple[tuple[int, int], ...]:

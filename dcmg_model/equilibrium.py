@@ -282,8 +282,8 @@ def _result(grid, a, Lap, loads, loads_in, w, V, Is, closed, active, held, cost)
     scale = max(1e-12, float(np.max(np.abs(I_t))), float(np.max(np.abs(loads.current(V)))))
     I_line = (closed / a.R) * (a.B.T @ V)  # Eq:EqLineCompact
     for j, u in held.items():
-        I_t[j] = (u - V[j]) / a.R_t[j]
-    u_s = V + a.R_t * I_t  # Eq:Rm:SteadyStateControl
+        I_t[j] = (u - V[j]) / a.R_t[j]  # the held source's current (in the balance as Norton)
+    u_s = V + a.R_t * I_t  # Eq:Rm:SteadyStateControl (= u for a held DG)
     share = I_t[active] / a.P_n[active]
     spread = float(np.max(np.abs(share - share.mean())) / share.mean()) if share.mean() > 0 else 0.0
     return OperatingPoint(V_r=V, I_s=float(Is), I_t=I_t, I_line=I_line, u_s=u_s,
@@ -359,14 +359,10 @@ def _per_island(grid, parts, loads, closed, active, held, alpha_V, alpha_I, V_ba
         Is_isl.append(op.I_s)
         res, spread, cost = max(res, op.residual), max(spread, op.sharing_spread), cost + op.cost
     on = active & ~dead
-    Is = float(I_t[on].sum() / grid_P_n(grid)[on].sum()) if on.any() else 0.0
+    Is = float(I_t[on].sum() / arrays(grid).P_n[on].sum()) if on.any() else 0.0
     return OperatingPoint(V_r=V, I_s=Is, I_t=I_t, I_line=I_line, u_s=u_s, residual=res, sharing_spread=spread,
                           cost=cost, active=active, closed=closed, loads=loads, island=island_of(parts, N),
                           I_s_island=tuple(Is_isl), dead=dead)
-
-
-def grid_P_n(grid: Grid) -> np.ndarray:
-    return np.array([d.P_n for d in grid.dgs], float)
 
 
 def _max_load_scale(grid, loads, closed, active, alpha_V, alpha_I, V_bar, it=40) -> float | None:

@@ -50,6 +50,7 @@ class PlantEvents:
 
     def __init__(self, grid, h: float, counters):
         self.grid = grid
+        self.ends = grid.endpoints()  # (from, to) DG indices per line
         self.h = h
         self.counters = counters
         self.pending: list[P.EventMsg] = []  # live events not yet applied
@@ -145,7 +146,7 @@ class PlantEvents:
             return False
         if state.closed[l] or l in self._granted:
             return False
-        a, b = self.grid.endpoints()[l]
+        a, b = self.ends[l]
         lab = labels(self.grid, state.closed)
         if lab[a] == lab[b]:
             return False  # both ends in one island: an ordinary close
@@ -170,7 +171,7 @@ class PlantEvents:
                 continue
             t_req = self.reclose.pop(p.line)
             ln = self.grid.lines[p.line]
-            a, b = self.grid.endpoints()[p.line]
+            a, b = self.ends[p.line]
             dV = abs(float(xp[a]) - float(xp[b]))
             rec = {"line": ln.name, "requested_tick": t_req, "answered_tick": k, "grant": bool(p.grant),
                    "dV_measured": None if math.isnan(p.dV) else float(p.dV), "dV_true": dV,
@@ -242,7 +243,7 @@ class PlantEvents:
 
         out, g = [], self.grid
         for l, t_by in list(self.precharge.items()):
-            a, b = g.endpoints()[l]
+            a, b = self.ends[l]
             dV = abs(float(xp[a]) - float(xp[b]))
             if dV <= BYPASS_DV * g.V_ref or k >= t_by:
                 del self.precharge[l]

@@ -13,9 +13,9 @@ from __future__ import annotations
 from array import array
 
 import numpy as np
+from msgspec import Raw
 
 from dcmg_model.model import CPL_V_MIN, _cpl
-from msgspec import Raw
 
 from . import protocol as P
 

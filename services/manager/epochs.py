@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import msgspec
+import numpy as np
 
 from codesign.artifact import Design
 from dcmg_model.local_law import LawError, Lead
@@ -80,8 +81,6 @@ class EpochBook:
         force (noted for the next call)."""
         from dcmg_model.islands import labels
 
-        import numpy as np
-
         lab = labels(self.grid, np.asarray(closed, bool))
         changed = self.islands is not None and not np.array_equal(lab, self.islands)
         self.islands = lab
@@ -91,8 +90,6 @@ class EpochBook:
         return {i: set(c.law.peer_js()) for i, c in self.configs.items()}
 
     def start(self, configs: dict[int, P.Config]) -> None:
-        import numpy as np
-
         self.configs = configs
         self.islands_changed(np.ones(self.grid.L, bool))  # the design's grid: every line closed
         self.history.append(R.HistoryEntry(epoch=1, activation_tick=0, reason="initial",
