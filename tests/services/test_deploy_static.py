@@ -1,7 +1,8 @@
 """Static checks of the container deployment (no Docker engine in CI).
 
-* docker/compose.yaml is JSON after its leading '#' comment lines (JSON is a subset of
-  YAML 1.2, so docker compose reads the same document; no YAML package needed);
+* docker/compose.yaml is YAML whose shared blocks are anchors in `x-*` extension fields,
+  merged with `<<:` (parsed with PyYAML's safe loader, which resolves anchors and merge keys
+  the way compose does);
 * every service runs `dcmg <subcommand> ...` and that argv parses with the real dcmg CLI
   parser (services.cli.build_parser): a missing subcommand or flag fails here;
 * every mounted host file exists in the repository or is produced by docker/make-certs.sh,
@@ -28,6 +29,7 @@ import tomllib
 from pathlib import Path, PurePosixPath
 
 import pytest
+import yaml
 
 from services import security as S
 
@@ -64,15 +66,11 @@ def interpolate(obj, env: dict | None = None):
 
 
 def load_compose(path: Path = COMPOSE) -> dict:
-    """The compose document: strict JSON after leading '#' comment lines, interpolated."""
-    lines = path.read_text().splitlines()
-    i = 0
-    while i < len(lines) and (lines[i].lstrip().startswith("#") or not lines[i].strip()):
-        i += 1
-    body = "\n".join(lines[i:])
-    assert "#" not in "".join(ln for ln in lines[i:] if ln.lstrip().startswith("#")), \
-        "comment lines are allowed only before the JSON document"
-    return interpolate(json.loads(body))
+    """The compose document, anchors and merge keys resolved, extension fields (x-*) dropped,
+    interpolated."""
+    doc = yaml.safe_load(path.read_text())
+    assert isinstance(doc, dict), f"{path}: not a YAML mapping"
+    return interpolate({k: v for k, v in doc.items() if not str(k).startswith("x-")})
 
 
 @pytest.fixture(scope="module")
@@ -131,6 +129,54 @@ def test_compose_has_the_services_of_issue_6(services):
     names = set(services)
     assert {"router", "plant", "manager", "recorder"} <= names, names
     assert {f"controller-{i}" for i in range(4)} <= names, names
+
+
+def test_compose_shares_its_repeated_blocks_through_anchors():
+    """The blocks every service repeats (image, user, restart, the router dependency, the Zenoh
+    client environment) are written once, as anchors merged with `<<:`; the raw YAML has no
+    copy of them."""
+    text = COMPOSE.read_text()
+    raw = yaml.compose(text)  # the node graph, before anchors are resolved
+    keys = {k.value for k, _ in raw.value}
+    assert {"x-client-env", "x-service", "x-controller"} <= keys, keys
+    body = [ln for ln in text.splitlines() if not ln.lstrip().startswith("#")]
+    for line in ("image: dcmg:latest", "DCMG_ZENOH_CONFIG: /etc/dcmg/zenoh/client.json5",
+                 "pull_policy: never", "DCMG_MANAGER_ID: manager"):
+        assert sum(ln.strip() == line for ln in body) <= 2, f"{line!r} is copied, not anchored"
+    services = load_compose()["services"]
+    for name, svc in services.items():
+        if name == "router":
+            continue
+        env = svc["environment"]
+        assert env["DCMG_ZENOH_CONFIG"] == "/etc/dcmg/zenoh/client.json5", name
+        assert env["DCMG_MANAGER_ID"] == "manager" and svc["pull_policy"] == "never", name
+        assert svc["depends_on"]["router"] == {"condition": "service_healthy"}, name
+    for i in range(4):
+        env = services[f"controller-{i}"]["environment"]
+        assert env["DCMG_CONFIG_KEY_FILE"] == "/run/dcmg/keys/config.key"
+        assert env["DCMG_IDENTITY"] == f"controller-{i}"
+
+
+def test_compose_yaml_is_plain_yaml_1_2():
+    """No value that YAML 1.1 and 1.2 read differently (compose reads 1.2, PyYAML 1.1): the
+    booleans-to-be (no, on, off) and base-60 numbers (7447:7447) are quoted."""
+    for node in _scalars(yaml.compose(COMPOSE.read_text())):
+        if node.style is None and isinstance(node.value, str):
+            v = node.value
+            assert v.lower() not in {"yes", "no", "on", "off", "y", "n"}, f"unquoted {v!r}"
+            assert not re.fullmatch(r"\d+(:\d+)+", v), f"unquoted {v!r} (base 60 in YAML 1.1)"
+
+
+def _scalars(node):
+    if isinstance(node, yaml.ScalarNode):
+        yield node
+    elif isinstance(node, yaml.SequenceNode):
+        for x in node.value:
+            yield from _scalars(x)
+    elif isinstance(node, yaml.MappingNode):
+        for k, v in node.value:
+            yield from _scalars(k)
+            yield from _scalars(v)
 
 
 def test_every_command_exists_in_the_cli(services, dockerfile):
