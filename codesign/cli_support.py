@@ -22,12 +22,19 @@ import numpy as np
 
 
 def add_design_parser(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser("design", help="co-design local/global controllers and the communication topology")
+    p = subparsers.add_parser("design", help="co-design local/global controllers and the communication topology",
+                              description="Co-design a grid: the operating point (V_r, I_s), the local "
+                                          "controllers and their certificates, the consensus gains and which "
+                                          "communication links exist; writes design.json and a topology figure.")
     p.add_argument("--scenario", required=True, help="built-in name (paper, random) or a TOML file")
     p.add_argument("--n", type=int, default=None, help="number of DGs (random)")
     p.add_argument("--seed", type=int, default=None, help="seed (random)")
-    p.add_argument("--formulation", choices=("paper", "robust"), default="robust")
-    p.add_argument("--graph", choices=("soft", "hard"), default="soft")
+    p.add_argument("--formulation", choices=("paper", "robust"), default="robust",
+                   help="paper: the paper's local and global LMIs as printed; robust: searched local gains "
+                        "with LMI certificates and the network dissipation LMI (docs/formulations.md)")
+    p.add_argument("--graph", choices=("soft", "hard"), default="soft",
+                   help="communication-cost model of the topology design: soft (weighted l1) or hard "
+                        "(mixed-integer link choice) (docs/theory.md)")
     p.add_argument("--structure", choices=("full", "pi"), default=None,
                    help="local gains: full = [k_V, k_I, k_v], pi = [k_V, 0, k_v] (default: robust full, paper pi)")
     p.add_argument("--out", required=True, help="design.json to write")
@@ -39,7 +46,10 @@ def add_design_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def add_verify_parser(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser("verify", help="independent verification of a design.json")
+    p = subparsers.add_parser("verify", help="independent verification of a design.json",
+                              description="Check a design.json independently of the solver that made it: "
+                                          "the certificate's eigenvalues, the linearised closed loop, the "
+                                          "H-infinity norm and a nonlinear simulation; exits 1 when a check fails.")
     p.add_argument("design", help="design.json")
     p.add_argument("--scenario", default=None,
                    help="scenario whose load sequence is simulated (default: the paper sequence on the design's grid)")
@@ -122,6 +132,15 @@ def topology_figure(design, path) -> None:
     fig.savefig(path, dpi=120)
 
 
+def progress_wanted(stream) -> bool:
+    """A progress line goes to `stream` only on a terminal, and not under -q ($DCMG_LOG =
+    warning or error, services/runtime.py)."""
+    import os
+
+    quiet = os.environ.get("DCMG_LOG", "").strip().lower() in ("warning", "error")
+    return not quiet and bool(getattr(stream, "isatty", lambda: False)())
+
+
 class Ticker:
     """``with Ticker("co-design (N = 32)"):`` - on a terminal (stderr a TTY) a line with the
     phase and its elapsed time, rewritten twice a second by a thread and closed with the
@@ -130,7 +149,7 @@ class Ticker:
     def __init__(self, label: str, stream=None):
         self.label = label
         self.stream = sys.stderr if stream is None else stream
-        self.on = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.on = progress_wanted(self.stream)
 
     def __enter__(self):
         import threading

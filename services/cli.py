@@ -70,6 +70,24 @@ def package_version() -> str:
         return tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"]["version"]
 
 
+def add_log_flags(p) -> None:
+    from .runtime import add_log_flags as add
+
+    add(p)
+
+
+def apply_log_flags(ns):
+    from .runtime import apply_log_flags as apply
+
+    return apply(ns)
+
+
+def show_defaults(p) -> None:
+    from .runtime import show_defaults as show
+
+    show(p)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="dcmg",
@@ -83,6 +101,10 @@ def build_parser() -> argparse.ArgumentParser:
         sp.set_defaults(_func=sc.func, _name=sc.name)
     _add_codesign_parsers(sub)
     _add_service_parsers(sub)
+    for sp in sub.choices.values():  # -v / -q on every subcommand (service_cli adds its own)
+        if "--verbose" not in sp._option_string_actions:
+            add_log_flags(sp)
+        show_defaults(sp)
     return p
 
 
@@ -124,6 +146,14 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(ns, "command", None) is None:  # bare `dcmg`: the help, not an error
         parser.print_help()
         return 0
+    restore = apply_log_flags(ns)
+    try:
+        return _call(ns)
+    finally:
+        restore()
+
+
+def _call(ns) -> int:
     from dcmg_model.schema import GridError
 
     try:
@@ -157,7 +187,9 @@ def load_scenario_arg(name: str, n: int | None = None, seed: int | None = None,
 
 
 def _progress_printer(label: str):
-    tty = sys.stderr.isatty()
+    from codesign.cli_support import progress_wanted
+
+    tty = progress_wanted(sys.stderr)
     last = [-1]
 
     def cb(t: float, T: float) -> None:
@@ -183,7 +215,7 @@ def _progress_printer(label: str):
     arg("--controller", choices=["hierarchical", "droop"], default=None,
         help="control law (default: hierarchical with --design, else droop)"),
     arg("--design", default=None, help="design.json from `dcmg design` (needed by hierarchical)"),
-    arg("--control-period", type=float, default=None, metavar="SECONDS",
+    arg("--period", "--control-period", dest="control_period", type=float, default=None, metavar="SECONDS",
         help="sample-and-hold controller at this period (default: continuous)"),
     arg("--redesign", action="store_true",
         help="re-choose the operating point (V_r, I_s, u_S) at every event, as the manager does "
@@ -194,7 +226,6 @@ def _progress_printer(label: str):
              "(default: on with --control-period, off in continuous mode)"),
     arg("--sensor-seed", type=int, default=0, help="seed of the sensors' noise (default: 0, the plant's)"),
     arg("--out", default="out/simulate", help="output directory"),
-    arg("--quiet", action="store_true", help="no progress on stderr"),
 )
 def cmd_simulate(ns) -> int:
     scenario = load_scenario_arg(ns.scenario, ns.n, ns.seed, ns.threshold)
@@ -203,7 +234,7 @@ def cmd_simulate(ns) -> int:
         raise CliError("--controller hierarchical needs --design FILE (its gains come from the "
                        "co-design); run `dcmg design` first")
     if ns.control_period is not None and not ns.control_period > 0:
-        raise CliError(f"--control-period = {ns.control_period} must be positive")
+        raise CliError(f"--period (--control-period) = {ns.control_period} must be positive")
     noise = ns.sensor_noise or ("on" if ns.control_period is not None else "off")
     if noise == "on" and ns.control_period is None:
         raise CliError("--sensor-noise on needs --control-period (the sensors are sampled with the controller)")

@@ -368,7 +368,7 @@ class Controller(Service):
                 if reply.ok is not None:
                     self.on_faults(P.decode(reply.ok.payload.to_bytes(), F.FaultSet), None)
         except Exception as e:  # noqa: BLE001
-            log(self.name, f"fault state query: {e}")
+            log(self.name, f"fault state query: {e}", "warning")
         # the current config from the manager (also after a restart)
         t0 = time.monotonic()
         while not self.stop.is_set() and self.config is None and not self.pending:
@@ -380,7 +380,7 @@ class Controller(Service):
                         except P.ProtocolError:
                             self.counters["malformed.config"] += 1
             except Exception as e:  # noqa: BLE001
-                log(self.name, f"config query: {e}")
+                log(self.name, f"config query: {e}", "warning")
             if self.config is None and not self.pending:
                 if time.monotonic() - t0 > 60:
                     raise RuntimeError(f"no config for DG {i} within 60 s")
@@ -420,6 +420,8 @@ class Controller(Service):
             self.links.declare(js)
             self._ack(msg, False, self.done_tick)
             self.prepared.set()
+            log(self.name, f"config epoch {msg.epoch} ({msg.reason}) received: peers {list(js)}, "
+                           f"activation tick {msg.activation_tick}", "debug")
 
         self.defer(prepare)
         self.counters["configs"] += 1
@@ -467,6 +469,7 @@ class Controller(Service):
                 keep = set(links.peers).union(*(c.law.peer_js() for c in cfgs.pending))
                 self.defer(links.undeclare, keep)
                 self.defer(self._ack, switched, True, msg.tick)
+                self.defer(log, self.name, f"epoch {switched.epoch} active at tick {msg.tick}", "debug")
             if msg.tripped_mask != cfgs.tmask:
                 cfgs.set_tripped(msg.tripped_mask, msg.tick)
                 links.tmask = msg.tripped_mask
@@ -544,7 +547,7 @@ class Controller(Service):
         if not self.lock.acquire(timeout=FINISH_LOCK_S):
             self.counters["finish_lock_timeout"] += 1
             log(self.name, f"stop: the control lock is held for more than {FINISH_LOCK_S} s; "
-                           "thread stacks follow; the last controller log is not sent")
+                           "thread stacks follow; the last controller log is not sent", "warning")
             import faulthandler
 
             faulthandler.dump_traceback(all_threads=True)

@@ -46,10 +46,16 @@ def _args(p):
 
 
 def add_parser(subparsers):
-    f = subparsers.add_parser("fault", help="inject message-path faults into a running system (faults/set)")
+    f = subparsers.add_parser("fault", help="inject message-path faults into a running system (faults/set)",
+                              description="Publish a message-path fault (link drop, loss, delay, isolation) or "
+                                          "clear them all, on faults/set of a running system; every controller "
+                                          "applies it to the shares it receives.")
     _fault_args(f)
     f.set_defaults(_func=run_fault, _name="fault")
-    p = subparsers.add_parser("drill", help="run a fault drill of the whole system and judge it")
+    p = subparsers.add_parser("drill", help="run a fault drill of the whole system and judge it",
+                              description="Run a fault drill (a built-in one or a drill TOML file, "
+                                          "docs/drills.md) on the whole multi-process system, judge it on the "
+                                          "plant's ground truth and write report.json and report.md.")
     _args(p)
     p.set_defaults(_func=run)
     return p
@@ -64,11 +70,11 @@ def _fault_args(p):
     p.add_argument("--dst", type=int, default=-1, help="listening DG (0-based; -1 every DG)")
     p.add_argument("--src", type=int, default=-1, help="sending DG (-1 every DG)")
     p.add_argument("--p", type=float, default=0.0, help="loss probability")
-    p.add_argument("--delay-ticks", type=int, default=0)
-    p.add_argument("--jitter-ticks", type=int, default=0)
+    p.add_argument("--delay-ticks", type=int, default=0, help="delay of each share [ticks] (kind delay)")
+    p.add_argument("--jitter-ticks", type=int, default=0, help="extra random delay, uniform in 0..J [ticks]")
     p.add_argument("--from-tick", type=int, default=0, help="first plant tick (0: at once)")
     p.add_argument("--until-tick", type=int, default=-1, help="end tick (-1: open ended)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the loss and jitter draws")
     p.add_argument("--n", type=int, default=64, help="number of DGs of the grid (bounds check)")
     p.add_argument("--revision", type=int, default=None, help="FaultSet revision (default: wall clock ms)")
 

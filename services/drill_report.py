@@ -59,7 +59,7 @@ def write_report(rep: dict, d: Drill, out: Path) -> None:
         try:
             _figure(ser, rep, out / "drill_voltages.png", d.period)
         except Exception as e:  # noqa: BLE001
-            log(ROLE, f"figure failed: {e}")
+            log(ROLE, f"figure failed: {e}", "warning")
 
 
 def _t(v) -> str:

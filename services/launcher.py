@@ -32,6 +32,8 @@ import numpy as np
 
 import msgspec
 
+from codesign.cli_support import progress_wanted
+
 from . import protocol as P
 from .options import (ControllerOptions, ManagerOptions, MonitorOptions, PlantOptions,
                       OptionsError, RecorderOptions, ScenarioOptions, UpOptions, ZenohOptions,
@@ -204,7 +206,7 @@ class Supervisor:
                 c.proc.wait(max(0.0, t_end - time.monotonic()))
             except subprocess.TimeoutExpired:
                 log(ROLE, f"{c.name} (pid {c.pid}) did not stop in {grace} s: SIGKILL"
-                          + (" (its thread stacks first: SIGUSR1, in its log)" if c.dumps_stacks else ""))
+                          + (" (its thread stacks first: SIGUSR1, in its log)" if c.dumps_stacks else ""), "warning")
                 if c.dumps_stacks:
                     try:
                         os.kill(c.pid, signal.SIGUSR1)
@@ -372,9 +374,9 @@ def run_up(opts: UpOptions, hook=None) -> int:
                 for c in bad:
                     if c.name not in reported:
                         reported.add(c.name)
-                        log(ROLE, f"{c.name} exited with code {c.poll()}; the run goes on")
+                        log(ROLE, f"{c.name} exited with code {c.poll()}; the run goes on", "warning")
                 if opts.wall_timeout and now - t_start > opts.wall_timeout:
-                    log(ROLE, f"wall-clock timeout {opts.wall_timeout} s")
+                    log(ROLE, f"wall-clock timeout {opts.wall_timeout} s", "warning")
                     rc = 1
                     break
                 stop.wait(0.02)
@@ -389,7 +391,7 @@ def run_up(opts: UpOptions, hook=None) -> int:
             lsub.undeclare()
             ssub.undeclare()
     except RuntimeError as e:
-        log(ROLE, f"error: {e}")
+        log(ROLE, f"error: {e}", "error")
         rc = 1
     finally:
         sup.stop_all(grace=5.0)
@@ -397,7 +399,7 @@ def run_up(opts: UpOptions, hook=None) -> int:
             signal.signal(sgn, h)
     failed = sup.failed()
     for c in failed:
-        log(ROLE, f"{c.name} failed with exit code {c.poll()}:\n{c.tail()}")
+        log(ROLE, f"{c.name} failed with exit code {c.poll()}:\n{c.tail()}", "error")
     if failed:
         rc = 1
     wall = time.perf_counter() - wall0
@@ -435,7 +437,7 @@ def run_up(opts: UpOptions, hook=None) -> int:
             print(f"dcmg up {sc.name} ({opts.mode}): {res.t.size} ticks, wall {wall:.1f} s; wrote "
                   f"{out / 'trace.parquet'}, {out / 'metrics.json'}, figures")
         except Exception as e:  # noqa: BLE001
-            log(ROLE, f"could not build the trace: {type(e).__name__}: {e}")
+            log(ROLE, f"could not build the trace: {type(e).__name__}: {e}", "error")
             rc = rc or 1
     (out / "run.json").write_text(json.dumps(run, indent=2, default=_jd))
     return rc
@@ -544,7 +546,7 @@ class Progress:
     def __init__(self, label: str, duration: float, period: float, stream=None):
         self.label, self.T, self.h = label, float(duration), float(period)
         self.stream = sys.stderr if stream is None else stream
-        self.on = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.on = progress_wanted(self.stream)
         self._next = 0.0
         self.shown = 0
 

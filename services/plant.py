@@ -396,7 +396,7 @@ def fetch_design(p: "Plant"):
                 if reply.ok is not None:
                     return loads_design(reply.ok.payload.to_bytes(), f"reply on {p.keys.design}")
         except GridError as e:
-            log(p.name, f"bad design: {e}")
+            log(p.name, f"bad design: {e}", "error")
             p.counters["malformed.design"] += 1
         time.sleep(0.1)
     if p.stop.is_set():

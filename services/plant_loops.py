@@ -65,7 +65,7 @@ class Lockstep:
                     if not missing or now - self.t_block > p.timeout:
                         if missing:
                             p.counters["ack_timeouts"] += 1
-                            log(p.name, f"tick {self.pend_tick}: config not acknowledged by all")
+                            log(p.name, f"tick {self.pend_tick}: config not acknowledged by all", "warning")
                         self.publish(self.pend_tick)
                 elif self.state == "cmds":
                     k = p.tick
@@ -77,7 +77,7 @@ class Lockstep:
                         p.counters["command_timeouts"] += len(missing)
                         p.timeouts += len(missing)
                         log(p.name, f"tick {k}: no command from {missing} within "
-                                    f"{p.timeout} s; holding their mean command (HOLD_TAU)")
+                                    f"{p.timeout} s; holding their mean command (HOLD_TAU)", "warning")
                         for j in missing:
                             p.hold(j)
                         self.complete()

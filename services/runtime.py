@@ -93,6 +93,50 @@ def logger() -> logging.Logger:
     return lg
 
 
+def add_log_flags(p) -> None:
+    """-v/--verbose (debug) and -q/--quiet (warnings and errors only, no progress line) on a
+    (sub)command's parser; they set $DCMG_LOG, so the processes a command starts inherit them."""
+    g = p.add_argument_group("logging")
+    x = g.add_mutually_exclusive_group()
+    x.add_argument("-v", "--verbose", action="store_true", default=None,
+                   help=f"debug messages too (sets {LOG_ENV}=debug for this command and its processes)")
+    x.add_argument("-q", "--quiet", action="store_true", default=None,
+                   help=f"warnings and errors only, no progress line (sets {LOG_ENV}=warning)")
+
+
+def show_defaults(p) -> None:
+    """Append "(default: X)" to the help of every option of `p` that has a default its help
+    does not name yet (store-true flags and options without a default are left alone)."""
+    import argparse
+
+    for a in p._actions:
+        if not a.option_strings or a.help in (None, argparse.SUPPRESS) or any(a.default is x for x in (None, False, argparse.SUPPRESS)):
+            continue
+        if isinstance(a, (argparse._StoreTrueAction, argparse._StoreFalseAction)) or "default" in a.help.lower():
+            continue
+        a.help = f"{a.help} (default: {a.default})" if a.help else f"(default: {a.default})"
+
+
+def apply_log_flags(ns):
+    """Apply -v/-q of a parsed command line (add_log_flags); without either, $DCMG_LOG (or info)
+    stays.  Returns a function that restores the previous level (for in-process callers of
+    `cli.main`, e.g. tests and notebooks)."""
+    level = "debug" if getattr(ns, "verbose", None) else "warning" if getattr(ns, "quiet", None) else None
+    before, lvl = os.environ.get(LOG_ENV), logger().level
+
+    def restore() -> None:
+        if before is None:
+            os.environ.pop(LOG_ENV, None)
+        else:
+            os.environ[LOG_ENV] = before
+        logger().setLevel(lvl)
+
+    if level is not None:
+        os.environ[LOG_ENV] = level
+        logger().setLevel(_LEVELS[level])
+    return restore
+
+
 def log(role: str, msg: str, level: str = "info") -> None:
     """A log line of `role` at `level` (debug, info, warning, error; DCMG_LOG filters)."""
     logger().log(_LEVELS.get(level, logging.INFO), msg, extra={"role": role})
@@ -172,7 +216,7 @@ class Service:
         t.start()
         t.join(timeout)
         if t.is_alive():
-            log(self.name, f"zenoh session close did not return in {timeout} s; exiting without it")
+            log(self.name, f"zenoh session close did not return in {timeout} s; exiting without it", "warning")
             faulthandler.dump_traceback(all_threads=True)
 
     def wait_mesh(self, timeout: float = 30.0) -> None:
@@ -233,7 +277,7 @@ class Service:
                 counters["handler_errors"] += 1
                 counters[f"rejected.{cat}"] += 1
                 if counters["handler_errors"] <= 5:
-                    log(self.name, f"{cat}: {type(e).__name__}: {e}")
+                    log(self.name, f"{cat}: {type(e).__name__}: {e}", "warning")
                     if os.environ.get("DCMG_DEBUG"):
                         traceback.print_exc()
 
@@ -302,13 +346,13 @@ class Service:
                         self.loop_once()
                     except Exception as e:  # noqa: BLE001
                         self.counters["loop_errors"] += 1
-                        log(self.name, f"loop: {type(e).__name__}: {e}")
+                        log(self.name, f"loop: {type(e).__name__}: {e}", "error")
                     nxt = now + self.status_period
                 self.stop.wait(min(0.05, max(0.0, nxt - time.monotonic())))
             self.stop.set()  # (a signal's flag: every thread sees the stop from here)
             rc = self.exit_code()
         except Exception as e:  # noqa: BLE001
-            log(self.name, f"failed: {type(e).__name__}: {e}")
+            log(self.name, f"failed: {type(e).__name__}: {e}", "error")
             traceback.print_exc()
             rc = 1
         finally:
@@ -319,7 +363,7 @@ class Service:
             try:
                 self.finish()
             except Exception as e:  # noqa: BLE001
-                log(self.name, f"finish failed: {e}")
+                log(self.name, f"finish failed: {e}", "warning")
                 rc = rc or 1
             self.close()
         return rc
@@ -354,13 +398,18 @@ def service_cli(name: str, help: str, doc: str, args, run):
     def add_parser(subparsers):
         p = subparsers.add_parser(name, help=help, description=description)
         build(p)
+        add_log_flags(p)
         p.set_defaults(_func=lambda ns: call(p, ns))
         return p
 
     def main(argv=None) -> int:
         p = argparse.ArgumentParser(prog=f"dcmg {name}", description=description)
         build(p)
-        return call(p, p.parse_args(argv))
+        add_log_flags(p)
+        show_defaults(p)
+        ns = p.parse_args(argv)
+        apply_log_flags(ns)
+        return call(p, ns)
 
     return add_parser, main
 

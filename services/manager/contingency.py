@@ -69,7 +69,7 @@ class Contingencies:
                 Path(self.out).mkdir(parents=True, exist_ok=True)
                 self.rd.save_table(Path(self.out) / TABLE_FILE)
             except OSError as e:
-                log(self.name, f"could not save the contingency table: {e}")
+                log(self.name, f"could not save the contingency table: {e}", "warning")
         return r
 
     def ask(self, req: CertRequest) -> None:
@@ -120,7 +120,7 @@ class Contingencies:
             try:
                 r = self.fill(pause=pause, solve=self.solver.solve)
             except Exception as e:  # noqa: BLE001 - the table is an optimisation; report and go on
-                log(self.name, f"contingency precomputation failed: {type(e).__name__}: {e}")
+                log(self.name, f"contingency precomputation failed: {type(e).__name__}: {e}", "warning")
                 continue
             if r["solved"] or r["failed"]:
                 log(self.name, "contingency table: {solved} more certified re-designs in {s:.1f} s "

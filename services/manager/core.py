@@ -174,7 +174,7 @@ class ManagerCore:
                     est = self.change.estimate
                     self.book.save(self.out, self.change.ref, self.lost.lost, est.band if est is not None else None)
                 except OSError as e:
-                    log(self.name, f"could not save the state: {e}")
+                    log(self.name, f"could not save the state: {e}", "warning")
 
 
     # ------------------------------------------------------------ events

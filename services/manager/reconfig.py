@@ -163,6 +163,6 @@ class Reconfigurer:
             run[list(absent)] = False  # no controller: no lead to follow
             return reference_lead(c.grid, op, I_now, c.opts.lead_tau, running=run)
         except (GridError, ValueError) as e:
-            log(c.name, f"no reference lead: {e}")
+            log(c.name, f"no reference lead: {e}", "warning")
             return None
 

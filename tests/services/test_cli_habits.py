@@ -134,3 +134,91 @@ def test_service_log_lines_have_role_pid_and_level(monkeypatch, capsys):
     logging.getLogger("dcmg").setLevel(logging.INFO)
     runtime.log("plant", "ticking")
     assert capsys.readouterr().err == f"[plant {os.getpid()}] ticking\n"
+
+
+def test_v_and_q_on_every_command_set_the_level_for_it_and_its_processes(monkeypatch, capsys):
+    """Issue 16 item 2: -v (debug) and -q (warnings and errors, no progress line) on every
+    subcommand; they set $DCMG_LOG, which the processes a command starts inherit."""
+    import logging
+
+    from services import runtime
+    from services.launcher import Progress
+
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    for name, sp in sub.choices.items():
+        flags = {s for a in sp._actions for s in a.option_strings}
+        assert {"-v", "--verbose", "-q", "--quiet"} <= flags, name
+    with pytest.raises(SystemExit):
+        parser.parse_args(["up", "-v", "-q"])  # one or the other
+    assert capsys.readouterr().err.count("not allowed with argument") == 1
+
+    monkeypatch.setattr(logging.getLogger("dcmg"), "handlers", [])
+    monkeypatch.setenv("DCMG_LOG", "info")  # restored at the end of the test
+    level = logging.getLogger("dcmg").level
+    try:
+        _v_and_q(parser, runtime, Progress, capsys, monkeypatch)
+    finally:
+        logging.getLogger("dcmg").setLevel(level)
+
+
+def _v_and_q(parser, runtime, Progress, capsys, monkeypatch):
+    import io
+    import os
+    import subprocess
+    import sys
+
+    restore = runtime.apply_log_flags(parser.parse_args(["monitor", "-q"]))
+    restore()
+    assert os.environ["DCMG_LOG"] == "info"
+    runtime.apply_log_flags(parser.parse_args(["monitor", "-q"]))
+    assert os.environ["DCMG_LOG"] == "warning"
+    runtime.log("monitor", "an info line")
+    assert capsys.readouterr().err == ""
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    tty = Tty()
+    p = Progress("dcmg up", 10.0, 1e-3, tty)
+    p.show(2500, 1.0)
+    assert tty.getvalue() == "" and not p.on  # -q: no progress line even on a terminal
+
+    runtime.apply_log_flags(parser.parse_args(["plant", "-v"]))
+    assert os.environ["DCMG_LOG"] == "debug"
+    runtime.log("plant", "a debug line", "debug")
+    assert capsys.readouterr().err == f"[plant {os.getpid()}] a debug line\n"
+    # a child process started now logs at debug too (the launcher copies os.environ)
+    code = "from services import runtime; runtime.log('controller/0', 'child debug', 'debug')"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=dict(os.environ))
+    assert r.stderr.endswith("child debug\n"), r.stderr
+    monkeypatch.setenv("DCMG_LOG", "info")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=dict(os.environ))
+    assert r.stderr == "", r.stderr
+    # a service module run on its own takes the flags too
+    r = subprocess.run([sys.executable, "-m", "services.plant", "-q", "--help"], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0 and "-q, --quiet" in r.stdout
+
+
+def test_every_help_names_its_defaults_and_hides_internal_flags():
+    """Issue 16 item 3: every option with a default shows it in --help; the launcher's
+    internal mesh flags are not shown."""
+    import argparse
+
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    for name, sp in sub.choices.items():
+        text = sp.format_help()
+        assert "--mesh" not in text, name
+        for a in sp._actions:
+            if not a.option_strings or a.help is argparse.SUPPRESS:
+                continue
+            if isinstance(a, (argparse._HelpAction, argparse._StoreTrueAction, argparse._StoreFalseAction,
+                              argparse._VersionAction)):
+                continue
+            assert a.help, f"dcmg {name} {a.option_strings[0]}: no help"
+            if a.default is not None:
+                assert "default" in a.help.lower(), f"dcmg {name} {a.option_strings[0]}: default {a.default!r} not shown"
+        assert sp.description and not sp.description.rstrip().endswith((",", ":", " the", " a")), name
