@@ -204,6 +204,35 @@ def _progress_printer(label: str):
     return cb
 
 
+# ---------------------------------------------------------------- dcmg streams
+@subcommand(
+    "streams", "decode a recorded run's streams into one table per stream",
+    arg("file", help="raw/streams.parquet of a run (dcmg up / drill --out DIR: DIR/raw/streams.parquet); "
+        "a recorder killed before it combined its parts: the same path, its streams.parts are read"),
+    arg("--out", default=None, help="write each stream as OUT/<stream>.parquet with decoded columns "
+        "(pandas.read_parquet); without it only the list is printed"),
+    arg("--only", default=None, help="comma list of streams, e.g. telemetry,config (default: every stream)"),
+)
+def streams_cmd(ns) -> int:
+    """Print every stream of a recorded run with its rows and columns; write them decoded."""
+    from .stream_frames import frames, names
+
+    kinds = None if ns.only is None else [k.strip() for k in ns.only.split(",") if k.strip()]
+    fr = frames(ns.file, kinds)
+    if kinds is not None and (missing := sorted(set(kinds) - set(fr))):
+        have = names(ns.file)
+        raise CliError(f"--only: no stream {', '.join(missing)} in {ns.file} (it has: {', '.join(have) or 'none'})")
+    for name, df in fr.items():
+        print(f"{name:<10} {len(df):7d} rows  {df.shape[1]:3d} columns")
+    if ns.out is not None:
+        out = Path(ns.out)
+        out.mkdir(parents=True, exist_ok=True)
+        for name, df in fr.items():
+            df.to_parquet(out / f"{name}.parquet", index=False)
+        print(f"wrote {len(fr)} files to {out}")
+    return 0
+
+
 # ---------------------------------------------------------------- dcmg simulate
 @subcommand(
     "simulate", "simulate a scenario offline; writes trace.parquet, metrics.json and figures",

@@ -583,6 +583,12 @@ class UpResult(msgspec.Struct, kw_only=True):
     def metrics(self) -> dict:
         return json.loads((Path(self.out) / "metrics.json").read_text())
 
+    def streams(self, kinds=None) -> dict:
+        """The recorded streams, decoded: {stream: DataFrame} (services.stream_frames)."""
+        from .stream_frames import frames
+
+        return frames(Path(self.out) / "raw" / "streams.parquet", kinds)
+
     def manager(self):
         """manager.json as its typed record (services.records.ManagerReport)."""
         from .records import load_report
