@@ -438,6 +438,11 @@ def recloses(grid, rows, plant_stats: dict | None) -> tuple[list[dict], list[dic
     return out, crit
 
 
+# the streams the judge reads (the per-tick meas, cmd, share and the controllers' logs are not
+# decoded: a long drill's judge then holds the truth rows, not every message)
+JUDGED_STREAMS = ("truth", "config", "status", "ack", "telemetry")
+
+
 def plant_rows(st: dict) -> list:
     """The plant's per-tick ground truth (`truth`: TruthRow, noiseless states, sorted by
     tick, the closing row left out).  The judge never judges on the readings the control
@@ -479,7 +484,7 @@ def analyse(d: Drill, sc, run_dir: Path, injector_log=(), sensor_noise: dict | N
         rep["passed"] = False
         return rep
     tr = pd.read_parquet(trace)
-    st = load_streams(streams)
+    st = load_streams(streams, JUDGED_STREAMS)
     tel, stream = plant_rows(st), "truth"
     n_exp = int(round(d.duration / h)) + 1
     if not tel:

@@ -456,54 +456,98 @@ def _jd(o):
 def build_result(streams_path, scenario, run: dict | None = None):
     """A dcmg_model SimResult from a recorder's streams: per plant tick, the ground truth
     (the plant's TruthRows on `truth`: noiseless V, I_t, I_l, the events), v (integrator),
-    u and delta (when the controllers send it) from the commands the plant applied."""
+    u and delta (when the controllers send it) from the commands the plant applied.  The
+    streams are read a row group at a time and each truth batch becomes arrays at once, so
+    memory is the trace's arrays, whatever the length of the run."""
     from dcmg_model.model import StateIndex
     from dcmg_model.network import arrays as grid_arrays
     from dcmg_model.simulate import SimResult
 
-    from .recorder import load_streams
+    from .recorder import iter_stream
 
     grid = scenario.grid
     N, L = grid.N, grid.L
-    st = load_streams(streams_path)
-    rows = st.get("truth", [])
-    tel = {m.tick: m for m in rows if not m.final}
-    if not tel:
+    tick_b, t_b, V_b, It_b, Il_b = [], [], [], [], []  # per truth batch: its non-final rows
+    ck_b, u_b, xi_b, d_b = [], [], [], []  # per batch: every row's applied commands (NaN where absent)
+    marks: dict[int, tuple] = {}  # tick -> (t, events, tripped, closed) of rows with events, and the first
+    first = None
+    S = 0
+    nan = np.full(N, np.nan)
+    for _, b in iter_stream(streams_path, ["truth"]):
+        rows = b.rows
+        if not rows:
+            continue
+        live = [m for m in rows if not m.final]
+        if live:
+            tick_b.append(np.array([m.tick for m in live], np.int64))
+            t_b.append(np.array([m.t for m in live]))
+            V_b.append(np.array([m.V for m in live], float).reshape(len(live), N))
+            It_b.append(np.array([m.I_t for m in live], float).reshape(len(live), N))
+            Il_b.append(np.array([m.I_l for m in live], float).reshape(len(live), L))
+        ck_b.append(np.array([m.cmd_tick for m in rows], np.int64))
+        u_b.append(np.array([m.u if len(m.u) == N else nan for m in rows], float))
+        xi_b.append(np.array([m.xi if len(m.u) == N and len(m.xi) == N else nan for m in rows], float))
+        d_b.append(np.array([m.delta if len(m.u) == N and len(m.delta) == N else nan for m in rows], float))
+        S = S or (N if any(len(m.delta) == N for m in rows) else 0)
+        for m in live:
+            if m.events or first is None or m.tick < first:
+                marks[m.tick] = (m.t, list(m.events), list(m.tripped), list(m.closed))
+                if first is None or m.tick < first:
+                    first = m.tick
+    if not tick_b:
         raise RuntimeError(f"{streams_path}: no truth rows recorded (the plant's `truth` stream)")
-    S = N if any(len(m.delta) == N for m in rows) else 0  # the secondary states, when reported
     idx = StateIndex(N, L, S) if S else StateIndex(N, L)
-    ticks = np.array(sorted(tel))
-    pos = {k: n for n, k in enumerate(ticks)}
+    all_ticks = np.concatenate(tick_b)
+    # one row per tick, the last received where a tick came twice (as a dict by tick would)
+    rev = all_ticks[::-1]
+    ticks, pos_rev = np.unique(rev, return_index=True)
+    take = all_ticks.size - 1 - pos_rev
     T = ticks.size
     x = np.full((T, idx.n), np.nan)
     u = np.full((T, N), np.nan)
-    t = np.array([tel[k].t for k in ticks])
-    for n, k in enumerate(ticks):
-        m = tel[k]
-        x[n, idx.V] = m.V
-        x[n, idx.I_t] = m.I_t
-        x[n, idx.I_l] = m.I_l
+    t = np.concatenate(t_b)[take]
+    x[:, idx.V] = np.concatenate(V_b)[take]
+    x[:, idx.I_t] = np.concatenate(It_b)[take]
+    x[:, idx.I_l] = np.concatenate(Il_b)[take]
     # u, v, delta: the commands the plant applied (carried by the next truth row) ...
-    for m in rows:
-        n = pos.get(m.cmd_tick)
-        if n is not None and len(m.u) == N:
-            u[n] = m.u
-            x[n, idx.v] = m.xi
-            if S and len(m.delta) == N:
-                x[n, idx.delta] = m.delta
-    # ... or, where that is missing, the command stream
-    for c in st.get("cmd", []):
-        n = pos.get(c.tick)
-        if n is not None and 0 <= c.dg < N and np.isnan(u[n, c.dg]):
-            x[n, 2 * N + c.dg] = c.xi
-            u[n, c.dg] = c.u
-            if S and getattr(c, "delta", None) is not None:
-                x[n, idx.delta.start + c.dg] = c.delta
+    ck = np.concatenate(ck_b)
+    n_of = np.searchsorted(ticks, ck)
+    ok = (ck >= 0) & (n_of < T)
+    ok[ok] &= ticks[n_of[ok]] == ck[ok]
+    U, XI, D = np.concatenate(u_b), np.concatenate(xi_b), np.concatenate(d_b)
+    ok &= ~np.isnan(U).any(axis=1)
+    u[n_of[ok]] = U[ok]  # in arrival order: a later row of the same tick wins
+    x[n_of[ok], idx.v] = XI[ok]
+    if S:
+        dd = ok & ~np.isnan(D).any(axis=1)
+        x[n_of[dd], idx.delta] = D[dd]
+    # ... or, where that is missing, the command stream (or the controllers' logs of it)
+    if np.isnan(u).any():
+        pos = {int(k): n for n, k in enumerate(ticks)}
+
+        def fill(c) -> None:
+            n = pos.get(c.tick)
+            if n is not None and 0 <= c.dg < N and np.isnan(u[n, c.dg]):
+                x[n, 2 * N + c.dg] = c.xi
+                u[n, c.dg] = c.u
+                if S and getattr(c, "delta", None) is not None:
+                    x[n, idx.delta.start + c.dg] = c.delta
+
+        seen = False
+        for _, c in iter_stream(streams_path, ["cmd"]):
+            seen = True
+            fill(c)
+        if not seen:
+            for _, lg in iter_stream(streams_path, ["log"]):
+                for c in lg.commands:
+                    fill(c)
+    tel = {k: marks[k] for k in sorted(marks)}
     V_dc = grid_arrays(grid).V_dc
     u = np.minimum(np.maximum(u, 0.0), V_dc)
     # events and stages; V_r of a stage: the one in force at its end (after any re-design)
-    cfgs = sorted({(c.epoch, c.dg): c for c in st.get("config", [])}.values(),
+    cfgs = sorted({(c.epoch, c.dg): c for _, c in iter_stream(streams_path, ["config"])}.values(),
                   key=lambda c: (c.activation_tick, c.epoch))
+
     def V_r_at(tick):
         V_r = np.full(N, grid.V_ref)
         for c in cfgs:
@@ -511,19 +555,18 @@ def build_result(streams_path, scenario, run: dict | None = None):
                 V_r[c.dg] = c.law.V_r
         return V_r
     h = (t[1] - t[0]) if T > 1 else 1e-3
-    events, bounds = [], [(0, "initial", tel[ticks[0]])]
-    for k in ticks:
-        m = tel[k]
-        for d in m.events:
-            events.append({"t": m.t, "kind": "event", "description": d})
-        if m.events and k > ticks[0]:
-            bounds.append((k, "; ".join(m.events), m))
+    events, bounds = [], [(0, "initial", tel[first])]
+    for k, m in tel.items():  # (t, events, tripped, closed), in tick order
+        for d in m[1]:
+            events.append({"t": m[0], "kind": "event", "description": d})
+        if m[1] and k > first:
+            bounds.append((k, "; ".join(m[1]), m))
     stages = []
     for b, (k, label, m) in enumerate(bounds):
         k1 = bounds[b + 1][0] if b + 1 < len(bounds) else int(ticks[-1]) + 1
         stages.append({"t0": float(k * h), "t1": float(min(k1 * h, t[-1])) if b + 1 < len(bounds) else float(t[-1]),
-                       "V_r": V_r_at(k1 - 1).tolist(), "active": [not x for x in m.tripped],
-                       "closed": list(m.closed), "label": label})
+                       "V_r": V_r_at(k1 - 1).tolist(), "active": [not x for x in m[2]],
+                       "closed": list(m[3]), "label": label})
     meta = {"scenario": scenario.name, "controller": "hierarchical (services)",
             "mode": f"services-{(run or {}).get('mode', '')}", "control_period": float(h),
             "wall_time_s": (run or {}).get("wall_s"), "duration_s": float(t[-1]),

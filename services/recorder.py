@@ -37,6 +37,7 @@ sent one by one; ``telemetry`` holds the readings samples when they were recorde
 from __future__ import annotations
 
 import collections
+from collections.abc import Iterator
 import json
 import sys
 import threading
@@ -145,23 +146,37 @@ def write_part(rows, path: Path) -> None:
     tmp.replace(path)
 
 
-def read_parts(out: Path) -> list[tuple[int, str, bytes]]:
-    """Every sample of the part files in `out`/streams.parts, in order."""
+def part_files(out: Path) -> list[Path]:
+    """The part files in `out`/streams.parts, in order."""
+    return sorted((Path(out) / PARTS).glob("part-*.parquet"))
+
+
+def read_part(path: Path) -> list[tuple[int, str, bytes]]:
     import pyarrow.parquet as pq
 
+    t = pq.read_table(str(path))
+    return list(zip(t.column("recv_ns").to_pylist(), t.column("key").to_pylist(), t.column("payload").to_pylist()))
+
+
+def read_parts(out: Path) -> list[tuple[int, str, bytes]]:
+    """Every sample of the part files in `out`/streams.parts, in order."""
     rows = []
-    for p in sorted((Path(out) / PARTS).glob("part-*.parquet")):
-        t = pq.read_table(str(p))
-        rows += list(zip(t.column("recv_ns").to_pylist(), t.column("key").to_pylist(),
-                         t.column("payload").to_pylist()))
+    for p in part_files(out):
+        rows += read_part(p)
     return rows
 
 
 def combine_parts(out: Path) -> dict:
-    """streams.parquet and recorder.json from the part files (then removed); the summary."""
+    """streams.parquet and recorder.json from the part files (then removed), one part at a
+    time (memory: one part, whatever the length of the run); the summary."""
     out = Path(out)
-    summary = write_streams(read_parts(out), out)
-    for p in (out / PARTS).glob("part-*.parquet"):
+    w = StreamsWriter(out)
+    try:
+        for p in part_files(out):
+            w.add(read_part(p))
+    finally:
+        summary = w.close()
+    for p in part_files(out):
         p.unlink()
     try:
         (out / PARTS).rmdir()
@@ -171,79 +186,123 @@ def combine_parts(out: Path) -> dict:
 
 
 def write_streams(rows, out: Path) -> dict:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
+    """streams.parquet and recorder.json of `rows` (recv_ns, key, payload); the summary."""
+    w = StreamsWriter(Path(out))
+    w.add(rows)
+    return w.close()
 
-    out.mkdir(parents=True, exist_ok=True)
-    cats, dgs, ticks = [], [], []
-    counts: dict[str, int] = {}
-    malformed: dict[str, int] = {}
-    tick_set: set[int] = set()
-    batch_ticks: list[int] = []  # ticks of the TruthBatch rows, in arrival order
-    batch_seqs: list[int] = []
-    final_rows = 0
-    logs: dict[int, dict] = {}  # dg -> seqs, commands, shares of its ControllerLogs
-    for _, key, data in rows:
-        c = category(key)
-        cats.append(c)
-        counts[c] = counts.get(c, 0) + 1
+
+class StreamsWriter:
+    """streams.parquet written in row groups as samples are added (`add`), with the
+    recorder.json summary kept up to date incrementally (`close` writes it): counts per
+    category, malformed samples, distinct ticks, and the completeness of the batched streams."""
+
+    def __init__(self, out: Path):
+        out.mkdir(parents=True, exist_ok=True)
+        self.out = out
+        self.writer = None
+        self.samples = 0
+        self.counts: dict[str, int] = {}
+        self.malformed: dict[str, int] = {}
+        self.tick_set: set[int] = set()
+        self.batch_ticks: list[int] = []  # ticks of the TruthBatch rows, in arrival order
+        self.batch_seqs: list[int] = []
+        self.final_rows = 0
+        self.logs: dict[int, dict] = {}  # dg -> seqs, commands, shares of its ControllerLogs
+
+    def add(self, rows) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        if not rows:
+            return
+        cats, dgs, ticks = [], [], []
+        for _, key, data in rows:
+            c = category(key)
+            cats.append(c)
+            tick, dg = self._note(c, data)
+            dgs.append(int(dg))
+            ticks.append(int(tick))
+        table = pa.table({"recv_ns": pa.array([r[0] for r in rows], pa.int64()),
+                          "key": pa.array([r[1] for r in rows], pa.string()),
+                          "category": pa.array(cats, pa.string()),
+                          "dg": pa.array(dgs, pa.int32()), "tick": pa.array(ticks, pa.int64()),
+                          "payload": pa.array([r[2] for r in rows], pa.binary())})
+        if self.writer is None:
+            self.writer = pq.ParquetWriter(str(self.out / "streams.parquet"), table.schema, compression="zstd")
+        self.writer.write_table(table)
+        self.samples += len(rows)
+
+    def _note(self, c: str, data: bytes) -> tuple[int, int]:
+        """Count one sample; its (tick, dg) for the table's columns (-1 where it has none)."""
+        self.counts[c] = self.counts.get(c, 0) + 1
         typ = KINDS.get(c)
         tick, dg = -1, -1
-        if typ is not None:
-            try:
-                m = P.decode(data, typ)
-                tick = getattr(m, "tick", -1) if not isinstance(getattr(m, "tick", -1), type(None)) else -1
-                dg = getattr(m, "dg", -1)
-                if c == "telemetry" and not m.final:
-                    tick_set.add(m.tick)
-                elif c == "truth":
-                    if m.seq >= 0:  # seq -1: the plant's warm-up sample (no rows)
-                        batch_seqs.append(m.seq)
-                    tick = m.rows[0].tick if m.rows else -1
-                    for r in m.rows:
-                        if r.final:
-                            final_rows += 1
-                        else:
-                            batch_ticks.append(r.tick)
-                elif c == "log":
-                    lg = logs.setdefault(m.dg, {"seqs": [], "commands": 0, "shares": 0, "final": 0,
-                                                "cmd_ticks": set()})
-                    if m.seq >= 0:  # seq -1: the controller's warm-up sample (empty)
-                        lg["seqs"].append(m.seq)
-                    lg["commands"] += len(m.commands)
-                    lg["shares"] += len(m.shares)
-                    lg["final"] += int(m.final)
-                    lg["cmd_ticks"].update(x.tick for x in m.commands)
-                    tick = m.commands[0].tick if m.commands else -1
-            except P.ProtocolError:
-                malformed[c] = malformed.get(c, 0) + 1
-        dgs.append(int(dg))
-        ticks.append(int(tick))
-    table = pa.table({"recv_ns": pa.array([r[0] for r in rows], pa.int64()),
-                      "key": pa.array([r[1] for r in rows], pa.string()),
-                      "category": pa.array(cats, pa.string()),
-                      "dg": pa.array(dgs, pa.int32()), "tick": pa.array(ticks, pa.int64()),
-                      "payload": pa.array([r[2] for r in rows], pa.binary())})
-    pq.write_table(table, str(out / "streams.parquet"), compression="zstd")
-    tick_set.update(batch_ticks)
-    summary = {"samples": len(rows), "counts": counts, "malformed": malformed,
-               "ticks": len(tick_set),  # distinct plant ticks recorded (truth rows, telemetry samples)
-               "max_tick": max(tick_set) if tick_set else -1}
-    if batch_seqs:
-        # completeness of the batched streams: every batch (no gap in seq), every tick once
-        bt = sorted(batch_ticks)
-        summary["truth"] = {
-            "batches": len(batch_seqs), "rows": len(batch_ticks), "final_rows": final_rows,
-            "missing_batches": _gaps(batch_seqs),
-            "duplicate_ticks": len(bt) - len(set(bt)),
-            "contiguous": bool(bt) and bt[0] == 0 and bt[-1] - bt[0] + 1 == len(set(bt))}
-    if logs:
-        summary["logs"] = {str(d): {"logs": len(lg["seqs"]), "missing_logs": _gaps(lg["seqs"]),
-                                    "final": lg["final"], "commands": lg["commands"],
-                                    "shares": lg["shares"], "command_ticks": len(lg["cmd_ticks"])}
-                           for d, lg in sorted(logs.items())}
-    (out / "recorder.json").write_text(json.dumps(summary, indent=2))
-    return summary
+        if typ is None:
+            return tick, dg
+        try:
+            m = P.decode(data, typ)
+        except P.ProtocolError:
+            self.malformed[c] = self.malformed.get(c, 0) + 1
+            return tick, dg
+        tick = getattr(m, "tick", -1)
+        tick = -1 if tick is None else tick
+        dg = getattr(m, "dg", -1)
+        if c == "telemetry" and not m.final:
+            self.tick_set.add(m.tick)
+        elif c == "truth":
+            if m.seq >= 0:  # seq -1: the plant's warm-up sample (no rows)
+                self.batch_seqs.append(m.seq)
+            tick = m.rows[0].tick if m.rows else -1
+            for r in m.rows:
+                if r.final:
+                    self.final_rows += 1
+                else:
+                    self.batch_ticks.append(r.tick)
+        elif c == "log":
+            lg = self.logs.setdefault(m.dg, {"seqs": [], "commands": 0, "shares": 0, "final": 0,
+                                             "cmd_ticks": set()})
+            if m.seq >= 0:  # seq -1: the controller's warm-up sample (empty)
+                lg["seqs"].append(m.seq)
+            lg["commands"] += len(m.commands)
+            lg["shares"] += len(m.shares)
+            lg["final"] += int(m.final)
+            lg["cmd_ticks"].update(x.tick for x in m.commands)
+            tick = m.commands[0].tick if m.commands else -1
+        return tick, dg
+
+    def close(self) -> dict:
+        """Close streams.parquet (an empty one when nothing was added) and write recorder.json."""
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        if self.writer is None:
+            pq.write_table(pa.table({"recv_ns": pa.array([], pa.int64()), "key": pa.array([], pa.string()),
+                                     "category": pa.array([], pa.string()), "dg": pa.array([], pa.int32()),
+                                     "tick": pa.array([], pa.int64()), "payload": pa.array([], pa.binary())}),
+                           str(self.out / "streams.parquet"), compression="zstd")
+        else:
+            self.writer.close()
+            self.writer = None
+        tick_set = self.tick_set | set(self.batch_ticks)
+        summary = {"samples": self.samples, "counts": self.counts, "malformed": self.malformed,
+                   "ticks": len(tick_set),  # distinct plant ticks recorded (truth rows, telemetry samples)
+                   "max_tick": max(tick_set) if tick_set else -1}
+        if self.batch_seqs:
+            # completeness of the batched streams: every batch (no gap in seq), every tick once
+            bt = sorted(self.batch_ticks)
+            summary["truth"] = {
+                "batches": len(self.batch_seqs), "rows": len(self.batch_ticks), "final_rows": self.final_rows,
+                "missing_batches": _gaps(self.batch_seqs),
+                "duplicate_ticks": len(bt) - len(set(bt)),
+                "contiguous": bool(bt) and bt[0] == 0 and bt[-1] - bt[0] + 1 == len(set(bt))}
+        if self.logs:
+            summary["logs"] = {str(d): {"logs": len(lg["seqs"]), "missing_logs": _gaps(lg["seqs"]),
+                                        "final": lg["final"], "commands": lg["commands"],
+                                        "shares": lg["shares"], "command_ticks": len(lg["cmd_ticks"])}
+                               for d, lg in sorted(self.logs.items())}
+        (self.out / "recorder.json").write_text(json.dumps(summary, indent=2))
+        return summary
 
 
 def _gaps(seqs) -> int:
@@ -253,8 +312,41 @@ def _gaps(seqs) -> int:
     return (max(s) + 1 - len(s)) if s else 0
 
 
-def load_streams(path) -> dict[str, list]:
-    """{category: [decoded messages in arrival order]} of a streams.parquet (malformed skipped).
+def iter_stream(path, cats) -> Iterator[tuple[str, object]]:
+    """(category, decoded message) of the samples of `cats` in a streams file (or the parts
+    of a killed recorder), in arrival order, read a row group at a time: memory of one group,
+    whatever the length of the run.  Malformed samples are skipped (recorder.json counts them)."""
+    import pyarrow.parquet as pq
+
+    cats = set(cats)
+    path = Path(path)
+    if path.exists():
+        f = pq.ParquetFile(str(path))
+        for b in f.iter_batches(columns=["category", "payload"], batch_size=4096):
+            for c, data in zip(b.column(0).to_pylist(), b.column(1).to_pylist()):
+                if c in cats:
+                    try:
+                        yield c, P.decode(data, KINDS[c])
+                    except P.ProtocolError:
+                        pass
+        return
+    files = part_files(path.parent)
+    if not files and not (path.parent / PARTS).exists():
+        raise FileNotFoundError(f"{path}: no such file (and no {PARTS} beside it)")
+    for fp in files:
+        for _, key, data in read_part(fp):
+            c = category(key)
+            if c in cats:
+                try:
+                    yield c, P.decode(data, KINDS[c])
+                except P.ProtocolError:
+                    pass
+
+
+def load_streams(path, kinds=None) -> dict[str, list]:
+    """{category: [decoded messages in arrival order]} of a streams.parquet (malformed skipped);
+    `kinds`: decode only these categories (the others are not even read: a long run's
+    per-tick streams cost nothing then).
 
     Batches are expanded: ``truth`` holds the TruthRows of the TruthBatch samples (one per
     plant tick and the closing row: the ground truth, what the trace and the drill judge
@@ -265,6 +357,11 @@ def load_streams(path) -> dict[str, list]:
     import pyarrow.parquet as pq
 
     path = Path(path)
+    if kinds is not None:
+        out: dict[str, list] = {}
+        for c, m in iter_stream(path, set(kinds)):
+            out.setdefault(c, []).append(m)
+        return _expand(out)
     if path.exists():
         t = pq.read_table(str(path), columns=["category", "payload"])
         pairs = zip(t.column("category").to_pylist(), t.column("payload").to_pylist())
@@ -282,6 +379,11 @@ def load_streams(path) -> dict[str, list]:
             out.setdefault(c, []).append(P.decode(data, typ))
         except P.ProtocolError:
             pass
+    return _expand(out)
+
+
+def _expand(out: dict[str, list]) -> dict[str, list]:
+    """The batches expanded (load_streams)."""
     if out.get("truth"):
         out["truth"] = [r for b in out["truth"] for r in b.rows]
     if out.get("log"):
