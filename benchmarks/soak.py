@@ -178,7 +178,10 @@ def main(argv=None) -> int:
     wall = time.monotonic() - t0
     print(log[-2000:])
     runj = json.loads((run_dir / "run" / "run.json").read_text())
-    plant = runj["plant"]
+    plant = runj.get("plant") or {}  # missing when the run was aborted (wall-clock limit)
+    if not plant:
+        print("the plant's statistics are missing (run aborted?): see", run_dir / "run" / "logs")
+        plant = {"ticks": 0, "deadline_misses": None, "commands_expected": 0, "latency_us": {}, "step_overruns": None}
     rec = json.loads((run_dir / "run" / "raw" / "recorder.json").read_text())
     rep = json.loads((run_dir / "report.json").read_text())
     man = runj.get("manager", {})
@@ -190,7 +193,8 @@ def main(argv=None) -> int:
         "load_before": load0, "load_after": os.getloadavg(), "drill_rc": proc.returncode,
         "ticks": plant["ticks"], "deadline_misses": plant["deadline_misses"],
         "commands_expected": plant["commands_expected"],
-        "deadline_miss_rate": plant["deadline_misses"] / max(1, plant["commands_expected"]),
+        "deadline_miss_rate": (plant["deadline_misses"] / max(1, plant["commands_expected"])
+                               if plant["deadline_misses"] is not None else None),
         "latency_us": plant["latency_us"], "step_overruns": plant["step_overruns"],
         "recorded_ticks": rec["ticks"], "truth": rec.get("truth"),
         "every_tick_recorded": bool(rec.get("truth", {}).get("contiguous")) and rec["ticks"] >= plant["ticks"],
@@ -201,14 +205,14 @@ def main(argv=None) -> int:
         "rss_peak_after_run_mb": rss_stop,  # the launcher's trace and the judge, the recorder's combine
         "rss_mb": rss,
     }
-    acc = {"deadline misses <= 0.1 %": res["deadline_miss_rate"] <= 1e-3,
+    acc = {"deadline misses <= 0.1 %": res["deadline_miss_rate"] is not None and res["deadline_miss_rate"] <= 1e-3,
            "RSS growth < 10 % after the first minute (every process)":
                all(g["growth"] is not None and g["growth"] < 0.10 for r, g in grow.items() if r != "launcher"),
            "every tick recorded": res["every_tick_recorded"]}
     res["acceptance"] = acc
     out.write_text(json.dumps(res, indent=1))
     print(f"soak {ns.minutes:g} min, SCHED_FIFO {ns.rt_priority}: {plant['ticks']} ticks, deadline misses "
-          f"{plant['deadline_misses']} of {plant['commands_expected']} ({100 * res['deadline_miss_rate']:.4f} %), "
+          f"{plant['deadline_misses']} of {plant['commands_expected']} ({100 * (res['deadline_miss_rate'] or 0):.4f} %), "
           f"p99 latency {plant['latency_us'].get('p99', float('nan')):.0f} us, re-designs {res['redesigns']}, "
           f"recorded ticks {rec['ticks']}, drill {'PASS' if res['drill_passed'] else 'FAIL'}")
     for r, g in grow.items():

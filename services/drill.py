@@ -26,6 +26,8 @@ import sys
 import time
 from pathlib import Path
 
+import msgspec
+
 from . import faults as F
 from . import protocol as P
 from .drill_files import (Criteria, DeferredEvent, Drill, LinkFault, ProcessFault, builtin_names,
@@ -142,6 +144,40 @@ def run_all(opts: DrillOptions) -> int:
     return worst
 
 
+def chaos_grid(name: str | None):
+    """(grid, grid file or None) of --grid: None the paper grid, a file, or a built-in grid name."""
+    from importlib import resources
+
+    from dcmg_model import scenarios
+    from dcmg_model.io import load_grid
+
+    if name is None:
+        return scenarios.get("paper").grid, None
+    p = Path(name)
+    if not p.is_file():
+        cand = resources.files("services") / "drills" / "grids" / f"{name}.toml"
+        if not cand.is_file():
+            known = sorted(q.name[:-5] for q in (resources.files("services") / "drills" / "grids").iterdir()
+                           if q.name.endswith(".toml"))
+            raise ValueError(f"--grid {name!r}: not a file nor a built-in grid ({', '.join(known)})")
+        p = Path(str(cand))
+    return load_grid(p), str(p.resolve())
+
+
+def chaos_file(opts: DrillOptions) -> Path:
+    """--chaos SEED: draw the schedule, write it as <out>/chaos-<seed>.toml; its path."""
+    from .chaos import schedule, to_toml
+
+    grid, grid_file = chaos_grid(opts.grid)
+    d = schedule(grid, opts.chaos, opts.faults, grid_file=grid_file)
+    base = Path(opts.out or f"out/drill/chaos-{grid.name}-{opts.chaos}")
+    base.mkdir(parents=True, exist_ok=True)
+    path = base / f"chaos-{opts.chaos}.toml"
+    path.write_text(to_toml(d))
+    load_drill(str(path))  # what is written is a valid drill file
+    return path
+
+
 def run(ns) -> int:
     """`dcmg drill` with parsed arguments (a DrillOptions, or the Namespace of its parser)."""
     try:
@@ -159,6 +195,21 @@ def run(ns) -> int:
                   file=sys.stderr)
             return 2
         return run_all(opts)
+    if opts.chaos is not None:
+        if opts.drill is not None:
+            print(f"dcmg drill: error: --chaos draws its own drill; it takes no drill ({opts.drill!r})",
+                  file=sys.stderr)
+            return 2
+        try:
+            path = chaos_file(opts)
+        except (ValueError, OSError) as e:
+            print(f"dcmg drill: error: {e}", file=sys.stderr)
+            return 2
+        print(f"dcmg drill --chaos {opts.chaos}: wrote {path} (replay: dcmg drill {path})", flush=True)
+        opts = msgspec.structs.replace(opts, drill=str(path), out=str(path.parent))
+    elif opts.grid is not None:
+        print("dcmg drill: error: --grid applies to --chaos only (a drill file names its own grid)", file=sys.stderr)
+        return 2
     if opts.drill is None:
         print("dcmg drill: error: give a drill name or file (--list shows the built-in ones; --all runs them)",
               file=sys.stderr)

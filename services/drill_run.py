@@ -168,12 +168,21 @@ def sensor_noise(on: bool) -> tuple[dict, dict]:
     return {"sensor_noise": val}, {"requested": bool(on), "applied": bool(on), "option": val}
 
 
+def wall_limit(d: Drill) -> float:
+    """The default wall-clock limit of a drill's run [s]: 90 s plus three times its plant
+    time (a loaded machine runs lockstep below real time; a 30-minute realtime soak then
+    gets 5490 s, a 4-second drill 102 s)."""
+    return 90.0 + 3.0 * float(d.duration)
+
+
 def up_options(d: Drill, sc_path: Path, out: Path, listen: str | None = None, timeout: float = 2.0,
-               wall_timeout: float | None = 90.0, rt_priority: int = 0) -> UpOptions:
+               wall_timeout: float | None = None, rt_priority: int = 0) -> UpOptions:
     """The `dcmg up` options of drill `d` (its scenario file `sc_path`, the run in out/run;
     the recorder keeps the essential streams; a free loopback port unless `listen`; the
-    drill's sensor noise)."""
+    drill's sensor noise; the wall-clock limit `wall_timeout`, default wall_limit(d))."""
     _check_rt_priority(d, rt_priority)
+    if wall_timeout is None:
+        wall_timeout = wall_limit(d)
     if not listen:
         from .zsession import free_port
 
@@ -186,7 +195,7 @@ def up_options(d: Drill, sc_path: Path, out: Path, listen: str | None = None, ti
 
 
 def run_drill(d: Drill, out: Path, listen: str | None = None, timeout: float = 2.0,
-              wall_timeout: float | None = 90.0, rt_priority: int = 0) -> dict:
+              wall_timeout: float | None = None, rt_priority: int = 0) -> dict:
     """Run drill `d` as real processes (`dcmg up` with the Injector), judge it and write
     its report in `out`; returns the report."""
     from . import launcher

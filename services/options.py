@@ -271,6 +271,12 @@ class DrillOptions(Options, kw_only=True):
     list: opt(bool, "list the built-in drills and exit") = False
     all: opt(bool, "run every built-in drill (each in <out>/<name>, default out/drill) and print "
                    "a summary; exits 1 when one fails") = False
+    chaos: opt(int | None, "draw a random fault schedule with this seed (services/chaos.py), write it as "
+                           "<out>/chaos-<seed>.toml (replayable: dcmg drill FILE) and run it", ge=0,
+               metavar="SEED") = None
+    faults: opt(int, "--chaos: number of faults", ge=1) = 4
+    grid: opt(str | None, "--chaos: the grid, a grid TOML file or a built-in grid of services/drills/grids "
+                          "(paper5, islands8; default: the paper grid)") = None
 
 
 # ---------------------------------------------------------------- the mapping
