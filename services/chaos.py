@@ -16,9 +16,9 @@ kind                what                                                        
 ==================  ===========================================================  =====
 ``link-drop``       one consensus link between physical neighbours dropped        3
                     for good (at most one per drill: lost links are not restored)
-``link-loss``       10 % loss on every link for 2 s                               3
-``link-delay``      2 ticks + up to 2 of jitter on every link for 2 s             3
-``link-isolate``    every link to and from one DG dropped for 2 s (at most one)   3
+``link-loss``       10 % loss on every link for 2 s                               4
+``link-delay``      2 ticks + up to 2 of jitter on every link for 2 s             4
+``link-isolate``    every link to and from one DG dropped for 2 s (at most one)   4
 ``controller-kill`` one controller SIGKILLed, started again 3 s later             9
 ``double-kill``     two controllers killed at the same tick, both started again   9
                     at the same tick 3 s later (needs N >= 3)
@@ -28,7 +28,11 @@ kind                what                                                        
                     check)
 ``load-step``       half of one DG's constant-current load switched on, or off     3
                     again, through a 100 ms soft start
-``dg-trip``         one DG's breaker trips, recloses (the DG joins) 3 s later      6
+``dg-trip``         one DG's breaker trips, recloses (the DG joins) 3 s later;     6
+                    the 200 ms after the trip are left out of the band during
+                    (``ignore_during``): the trip interrupts the DG's current at
+                    once, a breaker step that no controller holds within 5 %
+                    (docs/drills.md, "The voltage band"); the band after is judged
 ``dg-leave``        one DG leaves gracefully, joins again 3 s later               6
 ==================  ===========================================================  =====
 
@@ -52,12 +56,13 @@ KINDS = ("link-drop", "link-loss", "link-delay", "link-isolate", "controller-kil
          "manager-kill", "line-outage", "load-step", "dg-trip", "dg-leave")
 # a restarted process needs 2-6 s of wall time to be back (imports, session, config), the
 # lockstep plant runs on meanwhile at about 1000 ticks/s: its slot leaves it 6 s after the restart
-SLOT = {"link-drop": 3.0, "link-loss": 3.0, "link-delay": 3.0, "link-isolate": 3.0, "controller-kill": 9.0,
+SLOT = {"link-drop": 3.0, "link-loss": 4.0, "link-delay": 4.0, "link-isolate": 4.0, "controller-kill": 9.0,
         "double-kill": 9.0, "manager-kill": 7.0, "line-outage": 6.0, "load-step": 3.0, "dg-trip": 6.0,
         "dg-leave": 6.0}
 AWAY_S = 3.0  # [s] a killed controller is away this long
 BACK_S = 3.0  # [s] a line / DG is back this long after it went
 START_S = 0.5
+TRIP_IGNORE_S = 0.2  # [s] after a DG trip, left out of band_during (a breaker step: docs/drills.md)
 
 
 def schedule(grid, seed: int, faults: int = 4, scenario: str = "paper", grid_file: str | None = None,
@@ -137,6 +142,7 @@ def _add(d: Drill, kind: str, t: float, rng: random.Random, grid, nbrs, load_on,
     elif kind == "dg-trip":
         i = rng.randrange(N)
         d.events += [DGTripEvent(t=t, dg=name(i)), DGTripEvent(t=t + BACK_S, dg=name(i), reclose=True)]
+        d.criteria.ignore_during.append([t, round(t + TRIP_IGNORE_S, 6)])
     elif kind == "dg-leave":
         i = rng.randrange(N)
         d.events += [DGLeaveEvent(t=t, dg=name(i)), DGTripEvent(t=t + BACK_S, dg=name(i), reclose=True)]

@@ -57,6 +57,10 @@ def test_schedules_are_seeded_spaced_and_valid(grid_name, tmp_path):
         p.write_text(to_toml(d))
         back = load_drill(str(p))
         assert back.faults == d.faults and back.events == d.events and back.duration == d.duration
+        assert back.criteria == d.criteria
+        # a trip's breaker step is left out of the band during (200 ms), nothing else is
+        trips = [e.t for e in d.events if isinstance(e, DGTripEvent) and not e.reclose]
+        assert d.criteria.ignore_during == [[t, round(t + 0.2, 6)] for t in trips]
     assert seen == set(KINDS), set(KINDS) - seen  # 40 seeds draw every fault type
 
 
