@@ -78,9 +78,14 @@ class ConfigIntake:
             raise P.ProtocolError(f"config law P_n = {msg.law.P_n} differs from the grid's {self.P_n}")
 
     def offer(self, msg: P.Config) -> bool:
-        """Take a checked config as pending unless a duplicate, stale or not authentic."""
-        known = {c.epoch for c in self.pending} | ({self.config.epoch} if self.config else set())
-        if msg.epoch in known or (self.config is not None and msg.epoch < self.config.epoch):
+        """Take a checked config as pending unless a duplicate, stale or not authentic.
+        Configs are ordered by (term, epoch): a config of a newer term (a standby manager
+        that took over) drops the pending ones of older terms, so that no switch to a config
+        of a manager that lost the lease happens."""
+        order = (msg.term, msg.epoch)
+        known = {(c.term, c.epoch) for c in self.pending} | ({(self.config.term, self.config.epoch)}
+                                                             if self.config else set())
+        if order in known or (self.config is not None and order < (self.config.term, self.config.epoch)):
             self.counters["config_duplicates"] += 1
             return False
         ok, why = self.guard.accept(msg)
@@ -88,6 +93,10 @@ class ConfigIntake:
             self.counters["config_rejected"] += 1
             log(self.name, f"config epoch {msg.epoch} from {msg.manager!r} rejected: {why}")
             return False
+        old = [c for c in self.pending if c.term < msg.term]
+        if old:
+            self.pending = [c for c in self.pending if c.term >= msg.term]
+            self.counters["config_dropped_old_term"] += len(old)
         self.pending.append(msg)
         self.pending.sort(key=lambda c: (c.activation_tick, c.epoch))
         return True

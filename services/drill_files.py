@@ -78,6 +78,7 @@ class Drill(msgspec.Struct, forbid_unknown_fields=True):
     margin: int | None = None  # activation margin [ticks]
     redesign_initial: bool = True  # the manager re-chooses the operating point for the t = 0 loads
     sensor_noise: bool = True  # the plant's sensor model on every published measurement (dcmg up --sensor-noise)
+    managers: int = 1  # managers to run (dcmg up --managers): 2 = a standby (services/manager/lease.py)
     faults: list[Union[LinkFault, ProcessFault]] = []
     events: list[Event] = []
     deferred: list[DeferredEvent] = []
@@ -118,6 +119,8 @@ def load_drill(name_or_file: str) -> Drill:
 def check_drill(d: Drill, where: str = "drill") -> None:
     if d.mode not in ("lockstep", "realtime"):
         raise ValueError(f"{where}: mode = {d.mode!r}, expected lockstep or realtime")
+    if not 1 <= d.managers <= 4:
+        raise ValueError(f"{where}: managers = {d.managers}: expected 1..4")
     if not d.duration > 0 or not d.period > 0:
         raise ValueError(f"{where}: duration = {d.duration}, period = {d.period} must be positive")
     for f in d.faults:
@@ -126,8 +129,12 @@ def check_drill(d: Drill, where: str = "drill") -> None:
         if isinstance(f, LinkFault):
             if f.until is not None and f.until < f.t:
                 raise ValueError(f"{where}: fault {f.kind} until = {f.until} < t = {f.t}")
-        elif not (f.process == "manager" or f.process.startswith("controller/")):
-            raise ValueError(f"{where}: process = {f.process!r}: expected 'manager' or 'controller/<i>'")
+        elif not (f.process == "manager" or f.process.startswith(("controller/", "manager/"))):
+            raise ValueError(f"{where}: process = {f.process!r}: expected 'manager', 'manager/<m>' (a standby) "
+                             "or 'controller/<i>'")
+        elif f.process.startswith("manager/") and not (f.process[8:].isdigit() and 1 <= int(f.process[8:]) < d.managers):
+            raise ValueError(f"{where}: process = {f.process!r}: the drill runs managers 0..{d.managers - 1} "
+                             f"(managers = {d.managers}; 'manager' is manager 0)")
         elif f.restart_at is not None and not (f.restart and f.t < f.restart_at < d.duration):
             raise ValueError(f"{where}: {f.process} restart_at = {f.restart_at}: needs restart = true "
                              f"and t = {f.t} < restart_at < duration = {d.duration}")

@@ -116,7 +116,7 @@ class Injector:
             self.log.append(ent)
 
     def _restart(self, sup, f, ent, t0):
-        extra = ["--resume"] if f.process == "manager" else []
+        extra = ["--resume"] if f.process == "manager" or f.process.startswith("manager/") else []
         ent["_t"] = t0
         with self.lock:
             self.waiting[f.process] = ent
@@ -190,7 +190,7 @@ def up_options(d: Drill, sc_path: Path, out: Path, listen: str | None = None, ti
     return UpOptions(scenario=ScenarioOptions(name=str(sc_path)), mode=d.mode, period=d.period,
                      duration=d.duration, out=str(out / "run"), record="essential", timeout=timeout,
                      listen=listen, design=d.design, margin=d.margin, redesign_initial=d.redesign_initial,
-                     wall_timeout=wall_timeout or None, rt_priority=int(rt_priority),
+                     wall_timeout=wall_timeout or None, rt_priority=int(rt_priority), managers=d.managers,
                      **sensor_noise(d.sensor_noise)[0])
 
 

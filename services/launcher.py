@@ -272,7 +272,14 @@ def run_up(opts: UpOptions, hook=None) -> int:
         return stop.is_set() or bool(got_signal)
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    sup = Supervisor(out / "logs")
+    env = None
+    if opts.managers > 1 and "DCMG_MANAGER_ID" not in os.environ:
+        # the controllers take configs from every manager of the pair (the newest term wins:
+        # services/security.py ConfigGuard; a deployment sets DCMG_MANAGER_ID itself)
+        from .security import manager_identity
+
+        env = {**os.environ, "DCMG_MANAGER_ID": ",".join(manager_identity(m) for m in range(opts.managers))}
+    sup = Supervisor(out / "logs", env)
     alive: set[str] = set()
     plant_status = {}
     wall0 = time.perf_counter()
@@ -300,7 +307,8 @@ def run_up(opts: UpOptions, hook=None) -> int:
             pub_ctl = s.declare_publisher(keys.ctl, **P.qos("ctl"))  # start / stop (protocol.QOS)
             mode = opts.mode
             stats_path = out / "plant_stats.json"
-            names = ["recorder", "manager", *(f"controller/{i}" for i in range(N)), "plant"]
+            managers = ["manager", *(f"manager/{m}" for m in range(1, opts.managers))]  # standbys: lease.py
+            names = ["recorder", *managers, *(f"controller/{i}" for i in range(N)), "plant"]
             if opts.monitor:
                 names.append("monitor")
             from .zsession import free_port
@@ -322,9 +330,12 @@ def run_up(opts: UpOptions, hook=None) -> int:
             sup.spawn_service("recorder", "recorder", RecorderOptions(
                 **base("recorder"), out=str(out / "raw"), streams=record))
             margin = {} if opts.margin is None else {"margin": opts.margin}
-            sup.spawn_service("manager", "manager", ManagerOptions(
-                **base("manager"), design=str(out / "design.json"), period=opts.period, out=str(out),
-                redesign=opts.redesign, redesign_initial=opts.redesign_initial, **margin))
+            for m, name in enumerate(managers):  # manager 0 in out/, a standby m in out/manager-m/
+                m_out = out if m == 0 else out / f"manager-{m}"
+                m_out.mkdir(parents=True, exist_ok=True)
+                sup.spawn_service(name, "manager", ManagerOptions(
+                    **base(name), design=str(out / "design.json"), period=opts.period, out=str(m_out),
+                    redesign=opts.redesign, redesign_initial=opts.redesign_initial, manager_id=m, **margin))
             for i in range(N):
                 sup.spawn_service(f"controller/{i}", "controller", ControllerOptions(
                     **base(f"controller/{i}"), dg=i, mode=mode, rt_priority=opts.rt_priority))
@@ -334,7 +345,7 @@ def run_up(opts: UpOptions, hook=None) -> int:
                 sensor_noise=opts.sensor_noise, sensor_seed=opts.sensor_seed, design=str(out / "design.json")))
             if opts.monitor:
                 sup.spawn_service("monitor", "monitor", MonitorOptions(**base("monitor")))
-            expected = {"recorder", "manager", "plant", *(f"controller/{i}" for i in range(N))}
+            expected = {"recorder", *managers, "plant", *(f"controller/{i}" for i in range(N))}
             t0 = time.monotonic()
             while not stopping() and not expected <= alive:
                 if sup.failed():
@@ -369,8 +380,11 @@ def run_up(opts: UpOptions, hook=None) -> int:
                 if plant.poll() is not None:
                     break
                 bad = sup.failed()
-                if any(not c.name.startswith("controller/") for c in bad):
-                    break  # a controller may die (the manager re-designs); the others may not
+                # a controller may die (the manager re-designs), a manager that has a standby (it
+                # takes over); the others may not
+                may = ("controller/", "manager") if len(managers) > 1 else ("controller/",)
+                if any(not c.name.startswith(may) for c in bad):
+                    break
                 for c in bad:
                     if c.name not in reported:
                         reported.add(c.name)
@@ -410,6 +424,7 @@ def run_up(opts: UpOptions, hook=None) -> int:
     stats_path = out / "plant_stats.json"
     if stats_path.exists():
         run["plant"] = json.loads(stats_path.read_text())
+    _newest_manager_record(out, opts.managers)
     if (out / "manager.json").exists():
         run["manager"] = json.loads((out / "manager.json").read_text())
     streams = out / "raw" / "streams.parquet"
@@ -451,6 +466,39 @@ def _jd(o):
     if isinstance(o, set):
         return sorted(o)
     raise TypeError(type(o).__name__)
+
+
+def _newest_manager_record(out: Path, managers: int) -> None:
+    """With standby managers: out/manager.json becomes the record of the manager whose epoch is
+    the newest (the one active at the end, whose record holds the adopted history of the
+    others: services/manager/lease.py); each manager's own stays in out/manager-<m>/.  A killed
+    manager wrote no manager.json: its manager_state.json stands for it."""
+    if managers <= 1:
+        return
+    from .records import load_report, load_state
+
+    best = None
+    for m in range(managers):
+        d = out if m == 0 else out / f"manager-{m}"
+        for name, load in (("manager.json", load_report), ("manager_state.json", load_state)):
+            p = d / name
+            if not p.exists():
+                continue
+            try:
+                doc = load(p)
+            except (ValueError, OSError):
+                continue
+            if best is None or doc.epoch > best[0]:
+                best = (doc.epoch, p, name)
+            break
+    if best is None or best[1] == out / best[2]:
+        return
+    if (out / "manager.json").exists():
+        (out / "manager.json").replace(out / "manager-0.json")  # manager 0's own record, kept
+    if best[2] == "manager.json":
+        (out / "manager.json").write_bytes(best[1].read_bytes())
+    else:  # only a state (that manager was killed): the judge reads manager_state.json
+        (out / "manager_state.json").write_bytes(best[1].read_bytes())
 
 
 def build_result(streams_path, scenario, run: dict | None = None):

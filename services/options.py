@@ -204,6 +204,13 @@ class ManagerOptions(ServiceOptions, kw_only=True):
     sync_hold_s: opt(float, "[s] plant time the check must hold before the permit", gt=0) = 0.1
     sync_timeout_s: opt(float, "[s] plant time after the request within which the check must hold, "
                                "else the close is refused", gt=0) = 5.0
+    manager_id: opt(int, "this manager's id: with a standby (dcmg up --managers 2) the lowest live id "
+                         "is active, the others follow its state and take over when it goes "
+                         "(services/manager/lease.py); identity 'manager' for 0, 'manager-<id>' else",
+                    ge=0, le=15) = 0
+    standby_grace_s: opt(float, "[s] a restarted manager (--resume) that starts while another manager "
+                                "is alive follows it this long (adopting its state) before it may take "
+                                "the lease", ge=0) = 1.0
 
 
 class RecorderOptions(ServiceOptions, kw_only=True):
@@ -250,6 +257,8 @@ class UpOptions(Options, kw_only=True):
     redesign_initial: opt(bool, "the manager re-chooses the operating point for the initial "
                                 "loads") = False
     margin: opt(int | None, "activation margin [ticks] (default: the manager's)", ge=0) = None
+    managers: opt(int, "managers to start: 2 runs a standby that follows the active one and takes "
+                       "over when it goes (services/manager/lease.py)", ge=1, le=4) = 1
     timeout: opt(float, "plant: lockstep command timeout [s]", gt=0) = PLANT_TIMEOUT
     start_timeout: opt(float, "[s] to wait for every process", gt=0) = 60.0
     wall_timeout: opt(float | None, "[s] abort the run after this", gt=0) = None

@@ -290,15 +290,23 @@ class ConfigAcks:
     controller named by that epoch has acknowledged it."""
 
     def __init__(self):
-        self.epochs: dict[int, dict] = {}  # epoch -> {"tick": a, "dgs": set, "acked": set}
+        self.epochs: dict[int, dict] = {}  # epoch -> {"tick": a, "dgs": set, "acked": set, "term": t}
+        self.term = 0  # the newest manager term seen (Config.term): older terms' configs are refused
+        # by the controllers (services/security.py), so the plant does not wait for their acks
 
     def _epoch(self, epoch: int, tick: int) -> dict:
-        return self.epochs.setdefault(epoch, {"tick": tick, "dgs": set(), "acked": set()})
+        return self.epochs.setdefault(epoch, {"tick": tick, "dgs": set(), "acked": set(), "term": self.term})
 
     def config(self, msg: P.Config) -> None:
-        """A config of DG msg.dg (only its envelope is read: epoch, activation tick, DG)."""
+        """A config of DG msg.dg (only its envelope is read: term, epoch, activation tick, DG)."""
+        if msg.term < self.term:
+            return  # a manager that lost the lease: no controller takes it
+        if msg.term > self.term:
+            self.term = msg.term
+            self.epochs = {e: c for e, c in self.epochs.items() if c["term"] >= msg.term}
         c = self._epoch(msg.epoch, msg.activation_tick)
         c["tick"] = msg.activation_tick
+        c["term"] = msg.term
         c["dgs"].add(msg.dg)
 
     def ack(self, msg: P.ConfigAck) -> None:

@@ -57,7 +57,8 @@ from dcmg_model.schema import Event
 # same mean of the commands it sees in the telemetry (services/manager/core.py)
 HOLD_TAU = 0.05  # [s]
 
-SCHEMA_VERSION = 4  # 4: the observation boundary (Telemetry without Y/I/P/events, TruthRow on `truth`);
+SCHEMA_VERSION = 5  # 5: Config.term and ManagerLease (the standby manager, docs/protocol.md "Managers");
+# 4: the observation boundary (Telemetry without Y/I/P/events, TruthRow on `truth`);
 # also 4: LocalLaw.sec (the secondary links, Config.law), Config.delta0, Command.delta (issue 11 item 3);
 # 3: Config carries the LocalLaw (2026-12-17); 2: Config.lead_*, Telemetry.leaving, dg_leave
 ROOT = "dcmg"
@@ -137,6 +138,9 @@ class Config(msgspec.Struct, tag="config", **_S):
     # the islands changed (a split or a merge, docs/theory.md "Islands"): at the activation tick
     # delta_i restarts at 0 (every DG of the epoch at the same tick: each island's sum of delta is 0)
     delta_reset: bool = False
+    # the term of the issuing manager (services/manager/lease.py): a controller takes configs of the
+    # newest term it has seen only, ordered by (term, epoch); unique per manager (term % TERM_SLOTS = id)
+    term: int = 0
 
     def check(self, N: int) -> "Config":
         """ProtocolError naming the field when the config is not a valid law of DG `dg`."""
@@ -213,6 +217,21 @@ class Permit(msgspec.Struct, tag="permit", **_S):
     dV: float  # [V]
     reason: str = ""
     manager: str = "manager"
+
+
+class ManagerLease(msgspec.Struct, tag="lease", **_S):
+    """Manager -> the other managers on `manager/state`: the active manager's term and epoch,
+    and its state (`state`: the JSON of services.records.ManagerState, what a restarted manager
+    resumes from) for a standby to follow; published at every epoch and once a second.  A
+    standby publishes it with active = False and no state (its liveliness says it is there)."""
+
+    v: int
+    manager: str  # identity (Config.manager)
+    mid: int  # manager id (the lowest live id holds the lease)
+    term: int
+    epoch: int
+    active: bool
+    state: bytes = b""  # records.ManagerState as JSON (active only)
 
 
 class TruthRow(msgspec.Struct, tag="truth", **_S):
@@ -356,6 +375,7 @@ QOS = {
     "ctl": ("INTERACTIVE_HIGH", "BLOCK", "BLOCK", False, "Control"),
     "faults": ("INTERACTIVE_HIGH", "BLOCK", "BLOCK", False, "FaultSet"),
     "status": ("DATA", "BLOCK", "BLOCK", False, "Status"),
+    "manager": ("INTERACTIVE_LOW", "BLOCK", "BLOCK", False, "ManagerLease"),
     "truth": ("BACKGROUND", "BLOCK", "BLOCK", False, "TruthBatch"),
     "log": ("BACKGROUND", "BLOCK", "BLOCK", False, "ControllerLog"),
 }
@@ -442,6 +462,11 @@ class Keys:
     @property
     def ctl(self) -> str:
         return f"{self.base}/ctl"
+
+    @property
+    def manager_state(self) -> str:
+        """The managers' lease and state (ManagerLease): manager -> manager."""
+        return f"{self.base}/manager/state"
 
     @property
     def design(self) -> str:

@@ -62,9 +62,18 @@ SIG_FIELD = "sig"
 
 
 def expected_manager(env: dict | None = None) -> str:
-    """The manager's identity: $DCMG_MANAGER_ID, else "manager" (the certificate CN in docker/)."""
+    """The managers' identities: $DCMG_MANAGER_ID (a comma list with a standby manager:
+    "manager,manager-1"), else "manager" (the certificate CN in docker/)."""
     env = os.environ if env is None else env
     return env.get("DCMG_MANAGER_ID") or DEFAULT_MANAGER
+
+
+def manager_identity(mid: int = 0) -> str:
+    """The identity of manager `mid` (its configs' `manager` field, its certificate CN):
+    "manager" for the first, "manager-<mid>" for a standby."""
+    if isinstance(mid, bool) or not isinstance(mid, int) or mid < 0:
+        raise ValueError(f"manager id = {mid!r}: expected an integer >= 0")
+    return DEFAULT_MANAGER if mid == 0 else f"{DEFAULT_MANAGER}-{mid}"
 
 
 def controller_identity(i: int) -> str:
@@ -160,10 +169,14 @@ class ConfigGuard:
 
     ``ConfigGuard(expected_manager="manager", key=K_i, dg=i).accept(msg) -> (ok, reason)``
 
-    * ``manager`` must equal `expected_manager` (absent or different -> rejected);
-    * ``epoch`` must be an integer greater than the last accepted epoch (>= `min_epoch`
-      for the first one); a repeat of the accepted epoch is rejected as a duplicate (same
-      content) or as conflicting (different content);
+    * ``manager`` must be `expected_manager` (one of them, a comma list with a standby:
+      "manager,manager-1"; absent or different -> rejected);
+    * ``term`` (the issuing manager's term, services/manager/lease.py) must not be older than
+      the newest term accepted (a config of a term that lost the lease is refused: "term");
+    * within a term, ``epoch`` must be an integer greater than the last accepted epoch (>=
+      `min_epoch` for the first one); a repeat of the accepted epoch is rejected as a
+      duplicate (same content) or as conflicting (different content); a newer term's first
+      config is taken whatever its epoch;
     * with `key`, ``sig`` must be HMAC-SHA256(key, signing_bytes(msg)) (compare_digest);
       without a key, a config that carries a tag is accepted only if `require_signature`
       is False (default when no key: identity and epoch only);
@@ -173,7 +186,7 @@ class ConfigGuard:
     (identity, stale, duplicate, conflict, signature, dg, malformed) for status reports.
     """
 
-    KINDS = ("identity", "stale", "duplicate", "conflict", "signature", "dg", "malformed")
+    KINDS = ("identity", "stale", "duplicate", "conflict", "signature", "dg", "malformed", "term")
 
     def __init__(self, expected_manager: str = DEFAULT_MANAGER, key: bytes | None = None, *,
                  dg: int | None = None, min_epoch: int = 0, require_signature: bool | None = None,
@@ -183,6 +196,7 @@ class ConfigGuard:
         if key is not None and len(key) < 16:
             raise ValueError(f"config key: {len(key)} bytes, need at least 16")
         self.expected_manager = expected_manager
+        self.managers = frozenset(m.strip() for m in expected_manager.split(",") if m.strip())
         self.key = key
         self.dg = dg
         self.min_epoch = int(min_epoch)
@@ -191,6 +205,7 @@ class ConfigGuard:
             raise ValueError("require_signature=True needs a key")
         self.field = field
         self.epoch: int | None = None  # last accepted
+        self.term: int | None = None  # of the last accepted
         self._digest: bytes | None = None
         self.accepted = 0
         self.rejected = {k: 0 for k in self.KINDS}
@@ -206,19 +221,22 @@ class ConfigGuard:
         except TypeError as e:
             return self._no("malformed", str(e))
         return self.check(_get(msg, "epoch"), _get(msg, "manager"), _get(msg, self.field),
-                          body=body, dg=_get(msg, "dg"))
+                          body=body, dg=_get(msg, "dg"), term=_get(msg, "term"))
 
     def check(self, epoch: Any, manager: Any, sig: bytes | None = None, *,
-              body: bytes | None = None, dg: Any = None) -> Verdict:
+              body: bytes | None = None, dg: Any = None, term: Any = None) -> Verdict:
         """The same check from the values (`body`: the bytes the tag covers)."""
         if manager is None or manager == "":
             return self._no("identity", "config carries no manager identity "
                                         f"(expected manager = {self.expected_manager!r})")
-        if manager != self.expected_manager:
+        if manager not in self.managers:
             return self._no("identity", f"config from manager = {manager!r}, expected "
                                         f"{self.expected_manager!r}")
         if isinstance(epoch, bool) or not isinstance(epoch, int):
             return self._no("malformed", f"config epoch = {epoch!r}: not an integer")
+        term = 0 if term is None else term
+        if isinstance(term, bool) or not isinstance(term, int) or term < 0:
+            return self._no("malformed", f"config term = {term!r}: not an integer >= 0")
         if self.dg is not None and dg != self.dg:
             return self._no("dg", f"config for dg = {dg!r}, this controller is dg {self.dg}")
         if self.key is not None or (sig and self.require_signature):
@@ -234,8 +252,11 @@ class ConfigGuard:
         elif self.require_signature:
             return self._no("signature", f"config epoch {epoch} is unsigned, a signature is required")
         digest = hashlib.sha256(body).digest() if body is not None else None
-        if self.epoch is None:
-            if epoch < self.min_epoch:
+        if self.term is not None and term < self.term:
+            return self._no("term", f"config epoch {epoch} of term {term} from {manager!r}: older than "
+                                    f"the term in force {self.term} (that manager lost the lease)")
+        if self.epoch is None or term > self.term:
+            if self.epoch is None and epoch < self.min_epoch:
                 return self._no("stale", f"config epoch {epoch} < minimum {self.min_epoch}")
         elif epoch == self.epoch:
             if digest is not None and digest == self._digest:
@@ -244,10 +265,10 @@ class ConfigGuard:
                                         "already accepted at this epoch")
         elif epoch < self.epoch:
             return self._no("stale", f"stale config epoch {epoch} <= last accepted {self.epoch}")
-        self.epoch = epoch
+        self.epoch, self.term = epoch, term
         self._digest = digest
         self.accepted += 1
-        return Verdict(True, f"accepted config epoch {epoch} from {manager!r}")
+        return Verdict(True, f"accepted config epoch {epoch} (term {term}) from {manager!r}")
 
 
 # ================================================================ Zenoh access control

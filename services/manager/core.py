@@ -63,6 +63,7 @@ class ManagerCore:
         self.send = lambda configs: None  # publishes configs (the service's Zenoh publishers)
         self.say = lambda text: None  # publishes a status text
         self.send_permit = lambda permit: None  # publishes a synchronism check's Permit
+        self.on_state = lambda: None  # after every saved state (the service publishes its lease)
         if not (opts.lead_tau >= 0 and math.isfinite(opts.lead_tau)):
             raise ValueError(f"lead_tau = {opts.lead_tau!r} s: expected a finite number >= 0 (0: no lead)")
         self.opts, self.grid, self.N = opts, scenario.grid, scenario.grid.N  # the grid only, never the events
@@ -154,7 +155,14 @@ class ManagerCore:
         return self.redesigner.key(st, lost, absent, est)
 
     def _resume(self, path):
-        doc = R.load_state(path)
+        self.adopt(R.load_state(path))
+        self.counters["resumed"] += 1
+        log(self.name, f"resumed from {path}: epoch {self.epoch}, lost links {sorted(self.lost.lost)}")
+
+    def adopt(self, doc: R.ManagerState) -> None:
+        """Take over a manager's state (a saved file, or the active manager's lease message
+        followed by a standby): the design and epoch in force, its configs, the lost links,
+        the view of the plant the design was made for, the records."""
         self.lost.lost = {tuple(l) for l in doc.lost_links}
         ref = self.change.ref.copy()
         self.book.resume(doc, ref)
@@ -164,8 +172,12 @@ class ManagerCore:
             # are still the design's nominal ones, so the first estimate re-designs, as at a start
             self._initial_pending = bool(self.opts.redesign_initial)
         self.lost.note_links(self.book.peers(), doc.activation_tick)
-        self.counters["resumed"] += 1
-        log(self.name, f"resumed from {path}: epoch {self.epoch}, lost links {sorted(self.lost.lost)}")
+
+    def state_doc(self) -> R.ManagerState:
+        """The state a restarted or standby manager takes over (records.ManagerState)."""
+        with self.lock:
+            est = self.change.estimate
+            return self.book.state(self.change.ref, self.lost.lost, est.band if est is not None else None)
 
     def _save_state(self):
         if self.out:
@@ -175,6 +187,7 @@ class ManagerCore:
                     self.book.save(self.out, self.change.ref, self.lost.lost, est.band if est is not None else None)
                 except OSError as e:
                     log(self.name, f"could not save the state: {e}", "warning")
+        self.on_state()
 
 
     # ------------------------------------------------------------ events

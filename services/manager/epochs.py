@@ -61,6 +61,8 @@ class EpochBook:
         self.clock: dict[int, dict] = {}  # epoch -> monotonic stamps: t_trigger, t_done, t_answers
         self.n_triggers = 0
         self.islands = None  # per DG its island in the epoch in force (islands_changed)
+        self.identity = security.manager_identity(0)  # Config.manager (the core sets this manager's)
+        self.term = 0  # Config.term: the lease term of this manager (services/manager/lease.py)
 
     # ------------------------------------------------------------ configs
     def make_configs(self, d: Design, epoch: int, activation: int, reason: str, v0=None, absent=(),
@@ -72,8 +74,8 @@ class EpochBook:
             law = d.local_law(i, self.h, lead=lead_of(lead, i, activation), drop=absent)
             out[i] = sign_config(P.Config(P.SCHEMA_VERSION, epoch, i, law, int(activation), self.stale_ticks,
                                           None if v0 is None else float(v0[i]), f"{d.formulation}:{epoch}",
-                                          reason, manager=security.expected_manager(),
-                                          delta_reset=bool(delta_reset)))
+                                          reason, manager=self.identity,
+                                          delta_reset=bool(delta_reset), term=int(self.term)))
         return out
 
     def islands_changed(self, closed) -> bool:

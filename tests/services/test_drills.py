@@ -639,7 +639,7 @@ def test_builtin_drill(tmp_path, name):
         for x in rep["detection"]:
             assert x.get("detect_to_certified_active_s") is not None, x
             assert x["detect_to_certified_active_s"] <= d.criteria.redesign_s, x
-    if any(isinstance(f, D.ProcessFault) and f.process == "manager" for f in d.faults):
+    if any(isinstance(f, D.ProcessFault) and f.process == "manager" and f.restart for f in d.faults):
         # the restarted manager took over the epoch from its saved state (and re-designed for
         # the step sent after it was back)
         assert rep["manager"]["counters"].get("resumed") == 1, rep["manager"]
@@ -656,6 +656,8 @@ def test_builtin_drill(tmp_path, name):
         assert "left" in reasons and "joined" in reasons, reasons
     if name == "islanding":
         _islanding_figures(d, rep, tmp_path / name)
+    if d.managers > 1:
+        _failover_figures(d, rep, tmp_path / name)
     if name == "blackout-island":
         assert any(" de-energised:" in e["what"] for e in rep["islands"]), rep["islands"]
         assert any("dead-bus" in (r["how"] or "") for r in rep["recloses"]), rep["recloses"]
@@ -693,3 +695,25 @@ def _islanding_figures(d, rep, out):
     (ep,) = [h for h in man["history"] if "opened" in h["reason"]]
     assert off.n_islands == 2
     assert np.max(np.abs(np.array(ep["V_r"]) - off.V_r) / off.V_r) <= 1e-4, (ep["V_r"], off.V_r.tolist())
+
+
+def _failover_figures(d, rep, out):
+    """manager-failover (issue 17): the standby took the lease with a newer term, its
+    re-design after the takeover and the one without the lost link are certified, every
+    config the controllers took after the takeover is of the new term, nothing was lost."""
+    from services import protocol as P
+    from services.recorder import load_streams
+
+    reasons = [r["reason"] for r in rep["reconfigs"]]
+    took = [r for r in rep["reconfigs"] if "took over" in r["reason"]]
+    assert took and all(r["certified"] for r in took), reasons
+    assert any(r["lost_links"] and r["certified"] for r in rep["reconfigs"]), reasons
+    st = load_streams(out / "run" / "raw" / "streams.parquet", ["config", "ack"])
+    cfgs = st["config"]
+    t_new = max(c.term for c in cfgs)
+    assert t_new > 0 and {c.manager for c in cfgs if c.term == t_new} == {"manager-1"}
+    first_new = min(c.epoch for c in cfgs if c.term == t_new)
+    # every epoch a controller switched to from the takeover on is of the new term
+    active = {(a.dg, a.epoch) for a in st["ack"] if a.active and a.epoch >= first_new}
+    by = {(c.dg, c.epoch): c.term for c in cfgs}
+    assert active and all(by[k] == t_new for k in active), sorted(active)

@@ -32,7 +32,7 @@ CHANGED = {
         scenario=SCEN, zenoh=ZEN, design="d.json", period=5e-4, margin=7, threshold=0.1,
         lead_tau=0.0, load_settle_ticks=0, stale_ticks=4, redesign_initial=True, redesign=False,
         out="/tmp/m", precompute_s=0.5, contingencies="none", background="links, dgs",
-        resume=True, sync_dv=0.01, sync_hold_s=0.2, sync_timeout_s=2.0),
+        resume=True, sync_dv=0.01, sync_hold_s=0.2, sync_timeout_s=2.0, manager_id=3, standby_grace_s=2.0),
     O.RecorderOptions: O.RecorderOptions(scenario=SCEN, zenoh=ZEN, out="/tmp/r",
                                          streams="trace,log"),
     O.MonitorOptions: O.MonitorOptions(scenario=SCEN, zenoh=ZEN, every=0.25, once=True, wait=0.0),
@@ -43,10 +43,10 @@ CHANGED = {
         scenario=SCEN, design="d.json", mode="realtime", duration=2.0, period=2e-3, out="/tmp/u",
         listen="tcp/127.0.0.1:1", connect="tcp/127.0.0.1:2", monitor=True, record="essential",
         redesign=False, redesign_initial=True, margin=0, timeout=1.0, start_timeout=5.0,
-        wall_timeout=9.0, rt_priority=1, sensor_noise="off", sensor_seed=5),
+        wall_timeout=9.0, rt_priority=1, sensor_noise="off", sensor_seed=5, managers=2),
     O.DrillOptions: O.DrillOptions(drill="link-drop", out="/tmp/d", mode="realtime", period=2e-3,
                                    listen="tcp/127.0.0.1:3", timeout=1.0, rt_priority=2, list=True,
-                                   sensor_noise="off", all=True),
+                                   sensor_noise="off", all=True, chaos=3, faults=2, grid="islands8"),
 }
 
 # the modules whose add_parser(subparsers) is the service's own command line

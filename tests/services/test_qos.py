@@ -8,7 +8,7 @@ import pytest
 from services import protocol as P
 
 CONTROL_PATH = ("meas", "cmd", "share", "telemetry")
-RELIABLE = ("config", "ack", "permit", "events", "ctl", "faults", "status", "truth", "log")
+RELIABLE = ("config", "ack", "permit", "events", "ctl", "faults", "status", "truth", "log", "manager")
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])

@@ -323,7 +323,7 @@ def test_guard_accepts_the_manager_and_rejects_everyone_else(keys):
     master, k0, k1 = keys
     g = S.ConfigGuard("manager", key=k0, dg=0)
     first = S.sign(config_msg(epoch=3), k0)
-    assert g.accept(first) == (True, "accepted config epoch 3 from 'manager'")
+    assert g.accept(first) == (True, "accepted config epoch 3 (term 0) from 'manager'")
     cases = [
         (S.sign(config_msg(epoch=4, manager="controller-1"), k0), "identity"),  # well-formed, non-manager
         (config_msg(epoch=4, manager=""), "identity"),
