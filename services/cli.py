@@ -100,7 +100,8 @@ def _add_codesign_parsers(sub) -> None:
 # The Zenoh services (issue 4): each module's add_parser(subparsers) adds its subcommand
 # and sets _func to its run(ns).  Listed by module; a module that is absent is skipped.
 SERVICE_MODULES = ("services.plant", "services.controller", "services.manager", "services.recorder",
-                   "services.monitor", "services.launcher", "services.router", "services.drill")
+                   "services.monitor", "services.dashboard", "services.launcher", "services.router",
+                   "services.drill")
 
 
 def _add_service_parsers(sub) -> None:

@@ -1,7 +1,8 @@
 """`dcmg up`: start the whole system on one host, run a scenario, stop, write results.
 
 Processes (each its own OS process, `python -m services.<name>`): recorder,
-manager, one controller per DG, plant (and `--monitor`).  The launcher's own
+manager, one controller per DG, plant (and `--monitor`, `--dashboard HOST:PORT`: the live
+web page, a zenoh client of the router, outside the mesh).  The launcher's own
 Zenoh session is a router listening on `--listen` (default tcp/127.0.0.1:7447);
 the children connect to it explicitly (no multicast).  With `--connect` the
 launcher joins an existing router instead and the children connect there.
@@ -33,7 +34,7 @@ import numpy as np
 import msgspec
 
 from . import protocol as P
-from .options import (ControllerOptions, ManagerOptions, MonitorOptions, PlantOptions,
+from .options import (ControllerOptions, DashboardOptions, ManagerOptions, MonitorOptions, PlantOptions,
                       OptionsError, RecorderOptions, ScenarioOptions, UpOptions, ZenohOptions,
                       add_arguments, from_namespace, parser_for, to_argv, validate)
 from .runtime import log, set_pdeathsig, service_cli
@@ -241,6 +242,18 @@ def run_up(opts: UpOptions, hook=None) -> int:
     if opts.rt_priority and opts.mode != "realtime":
         raise GridError(f"--rt-priority {opts.rt_priority}: a SCHED_FIFO priority 1..99, for "
                         f"--mode realtime only (lockstep never sleeps: it would take the machine)")
+    if opts.dashboard is not None:
+        from .dashboard.server import parse_listen
+
+        import socket
+
+        host, port = parse_listen(opts.dashboard, "--dashboard")  # ValueError naming the value, before anything starts
+        with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as so:
+            so.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                so.bind((host, port))
+            except OSError as e:
+                raise GridError(f"--dashboard {opts.dashboard}: cannot listen there ({e})") from None
     if opts.duration is not None:
         sc.duration = float(opts.duration)
     out = Path(opts.out)
@@ -332,6 +345,9 @@ def run_up(opts: UpOptions, hook=None) -> int:
                 sensor_noise=opts.sensor_noise, sensor_seed=opts.sensor_seed, design=str(out / "design.json")))
             if opts.monitor:
                 sup.spawn_service("monitor", "monitor", MonitorOptions(**base("monitor")))
+            if opts.dashboard is not None:  # a client of the router (not a mesh peer: nobody waits for it)
+                sup.spawn_service("dashboard", "dashboard", DashboardOptions(
+                    scenario=scen, listen=opts.dashboard, connect=endpoint))
             expected = {"recorder", "manager", "plant", *(f"controller/{i}" for i in range(N))}
             t0 = time.monotonic()
             while not stopping() and not expected <= alive:
@@ -367,8 +383,8 @@ def run_up(opts: UpOptions, hook=None) -> int:
                 if plant.poll() is not None:
                     break
                 bad = sup.failed()
-                if any(not c.name.startswith("controller/") for c in bad):
-                    break  # a controller may die (the manager re-designs); the others may not
+                if any(not c.name.startswith("controller/") and c.name != "dashboard" for c in bad):
+                    break  # a controller may die (the manager re-designs), the page too; the others may not
                 for c in bad:
                     if c.name not in reported:
                         reported.add(c.name)

@@ -219,6 +219,20 @@ class MonitorOptions(ServiceOptions, kw_only=True):
     wait: opt(float, "with --once: wait this long first [s]", ge=0) = 2.0
 
 
+DASHBOARD_LISTEN = "127.0.0.1:8050"
+HOST_PORT_RE = r"^\s*(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.\-]+):[0-9]{1,5}\s*$"
+HOST_PORT_EXPECT = f"HOST:PORT, e.g. {DASHBOARD_LISTEN}"
+
+
+class DashboardOptions(Options, kw_only=True):
+    scenario: ScenarioOptions = group(ScenarioOptions)
+    listen: opt(str, "serve the page on HOST:PORT (a loopback address keeps it on this host)",
+                metavar="HOST:PORT", pattern=HOST_PORT_RE, expect=HOST_PORT_EXPECT) = DASHBOARD_LISTEN
+    connect: opt(str | None, f"the zenoh router to join as a client (default ${ENV_CONNECT} or "
+                             f"{DEFAULT_ENDPOINT})", metavar="ENDPOINT") = None
+    every: opt(float, "[s] period of the frames sent to the page", gt=0, le=5) = 0.1
+
+
 class RouterOptions(Options, kw_only=True):
     config: opt(str | None, "Zenoh 1.x JSON5 configuration (e.g. docker/zenoh/router.json5)",
                 metavar="FILE") = None
@@ -244,6 +258,9 @@ class UpOptions(Options, kw_only=True):
     connect: opt(str | None, "join an existing zenoh router instead of listening",
                  metavar="ENDPOINT") = None
     monitor: opt(bool, "also start `dcmg monitor`") = False
+    dashboard: opt(str | None, "also start `dcmg dashboard` (the live web page) serving on HOST:PORT, "
+                               f"e.g. {DASHBOARD_LISTEN} (default: no dashboard)",
+                   metavar="HOST:PORT", pattern=HOST_PORT_RE, expect=HOST_PORT_EXPECT) = None
     record: opt(str, "recorder streams: 'all' or 'essential' (truth, controller logs, configs, "
                      "acks, events, status, ctl, faults) or a comma list") = "all"
     redesign: opt(bool, "the manager keeps the initial design") = True

@@ -13,7 +13,7 @@ from services import options as O
 from .conftest import ENV
 
 ALL = [O.PlantOptions, O.ControllerOptions, O.ManagerOptions, O.RecorderOptions,
-       O.MonitorOptions, O.RouterOptions, O.UpOptions, O.DrillOptions]
+       O.MonitorOptions, O.DashboardOptions, O.RouterOptions, O.UpOptions, O.DrillOptions]
 
 ZEN = O.ZenohOptions(connect="tcp/127.0.0.1:7999", listen="tcp/127.0.0.1:7998",
                      mesh="tcp/127.0.0.1:7997,tcp/127.0.0.1:7996", mesh_size=5)
@@ -36,12 +36,15 @@ CHANGED = {
     O.RecorderOptions: O.RecorderOptions(scenario=SCEN, zenoh=ZEN, out="/tmp/r",
                                          streams="trace,log"),
     O.MonitorOptions: O.MonitorOptions(scenario=SCEN, zenoh=ZEN, every=0.25, once=True, wait=0.0),
+    O.DashboardOptions: O.DashboardOptions(scenario=SCEN, listen="[::1]:8051", connect="tcp/127.0.0.1:7999",
+                                           every=0.5),
     O.RouterOptions: O.RouterOptions(config="r.json5", listen=("tcp/0.0.0.0:1", "tcp/0.0.0.0:2"),
                                      connect=("tls/a:3",), probe=True, liveliness="dcmg/**",
                                      timeout=1.0),
     O.UpOptions: O.UpOptions(
         scenario=SCEN, design="d.json", mode="realtime", duration=2.0, period=2e-3, out="/tmp/u",
-        listen="tcp/127.0.0.1:1", connect="tcp/127.0.0.1:2", monitor=True, record="essential",
+        listen="tcp/127.0.0.1:1", connect="tcp/127.0.0.1:2", monitor=True, dashboard="127.0.0.1:8051",
+        record="essential",
         redesign=False, redesign_initial=True, margin=0, timeout=1.0, start_timeout=5.0,
         wall_timeout=9.0, rt_priority=1, sensor_noise="off", sensor_seed=5),
     O.DrillOptions: O.DrillOptions(drill="link-drop", out="/tmp/d", mode="realtime", period=2e-3,
@@ -51,7 +54,8 @@ CHANGED = {
 
 # the modules whose add_parser(subparsers) is the service's own command line
 MODULES = {O.PlantOptions: "plant", O.ControllerOptions: "controller", O.ManagerOptions: "manager",
-           O.RecorderOptions: "recorder", O.MonitorOptions: "monitor", O.RouterOptions: "router",
+           O.RecorderOptions: "recorder", O.MonitorOptions: "monitor", O.DashboardOptions: "dashboard",
+           O.RouterOptions: "router",
            O.UpOptions: "launcher", O.DrillOptions: "drill"}
 
 
@@ -108,6 +112,9 @@ def test_the_services_own_parser_accepts_to_argv(cls):
     (O.PlantOptions, ["--mesh-size", "-1"], "--mesh-size", "-1"),
     (O.ManagerOptions, ["--contingencies", "links,foo"], "--contingencies", "links,foo"),
     (O.MonitorOptions, ["--every", "x"], "--every", "x"),
+    (O.DashboardOptions, ["--listen", "localhost"], "--listen", "localhost"),
+    (O.DashboardOptions, ["--listen", "127.0.0.1:http"], "--listen", "127.0.0.1:http"),
+    (O.UpOptions, ["--dashboard", "8050"], "--dashboard", "8050"),
 ])
 def test_bad_value_names_flag_and_value(capsys, cls, argv, flag, value):
     with pytest.raises(SystemExit) as e:
