@@ -40,6 +40,11 @@ case "$cmd" in
         ;;
     test)
         ensure_env
+        # tests/services/test_dashboard.py drives Debian's Chromium (never a browser download)
+        if [ ! -x /usr/bin/chromium ] && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+            echo "dev.sh: installing chromium (apt-get) for the dashboard's browser test" >&2
+            apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
+        fi
         export MPLBACKEND=Agg
         exec "$VENV/bin/python" -m pytest "$@"
         ;;

@@ -398,3 +398,21 @@ def test_frames_never_hold_the_zenoh_callbacks():
         d.broadcast()  # the queue of `c` fills (nobody reads it) and `c` is dropped
     th.join(10)
     assert d.view.pt_seq == 2000 and c.dropped
+
+
+def test_every_asset_is_package_data_and_served():
+    """A non-editable install has the page: every file of static/ is matched by the
+    package-data of pyproject.toml and is one the server serves (S.STATIC)."""
+    import fnmatch
+    import tomllib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    py = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert "services.dashboard" in py["packages"]
+    globs = py["package-data"]["services.dashboard"]
+    files = sorted(p.name for p in (root / "services" / "dashboard" / "static").iterdir())
+    assert files == sorted(S.STATIC)
+    for name in files:
+        assert any(fnmatch.fnmatch(f"static/{name}", g) for g in globs), (name, globs)
+        assert S.static_bytes(name)

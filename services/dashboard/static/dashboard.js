@@ -23,7 +23,7 @@
     if (parent) parent.appendChild(e);
     return e;
   }
-  const px = (d) => 9 + 82 * d.x, py = (d) => 7 + 50 * d.y;
+  const px = (d) => 9 + 82 * d.x, py = (d) => 6 + 42 * d.y;  // the SVGs' viewBox: 100 x 54
 
   // ------------------------------------------------------------------ set-up from /api/grid
   function build() {
@@ -250,7 +250,7 @@
     const c = canvas.getContext("2d");
     c.setTransform(dpr, 0, 0, dpr, 0, 0);
     c.clearRect(0, 0, W, H);
-    const L = 54, R = 10, T = 8, B = 22, w = W - L - R, h = H - T - B;
+    const L = 54, R = 22, T = 8, B = 22, w = W - L - R, h = H - T - B;
     const t = buf.t, n = t.length;
     const t1 = n ? Math.max(t[n - 1], win) : win, t0 = t1 - win;
     const i0 = lower(t, t0), i1 = n;
@@ -267,7 +267,7 @@
     const tx = ticks(t0, t1, 8), dx = decimals(tx.step);
     c.textAlign = "center"; c.textBaseline = "top";
     for (const v of tx.v) { const x = Math.round(X(v)) + 0.5; c.beginPath(); c.moveTo(x, T); c.lineTo(x, T + h); c.stroke(); c.fillText(v.toFixed(dx), x, T + h + 5); }
-    c.textAlign = "left"; c.fillText("t [s]", L + w - 28, T + h + 5 - 0);
+    c.textAlign = "right"; c.fillText("t [s]", L - 17, T + h + 5);
     c.save();
     c.beginPath(); c.rect(L, T, w, h); c.clip();
     if (opt.under) opt.under(c, X, Y, L, w);
