@@ -241,6 +241,8 @@ class Handler(BaseHTTPRequestHandler):
         self.send_header("Cache-Control", "no-store")
         self.send_header("X-Accel-Buffering", "no")
         self.end_headers()
+        if self.command == "HEAD":
+            return
         c = d.hub.add()
         try:
             self.wfile.write(b"retry: 1000\n\n")

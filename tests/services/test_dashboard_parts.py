@@ -303,6 +303,9 @@ def test_the_page_its_assets_and_the_json(dash):
         assert b"https://" not in body and b"import " not in body.split(b"\n", 1)[0]
     assert json.loads(get(dash, "/api/grid")[2]) == json.loads(json.dumps(grid_doc(GRID)))
     assert json.loads(get(dash, "/api/state")[2])["type"] == "frame"
+    with urllib.request.urlopen(urllib.request.Request(url(dash, "/api/stream"), method="HEAD"), timeout=5) as r:
+        assert r.status == 200 and r.headers.get("Content-Type") == "text/event-stream" and r.read() == b""
+    assert not dash.hub.live()  # a HEAD is not a client
     for bad in ("/nope", "/static/../server.py", "/static/state.py", "/api/"):
         with pytest.raises(urllib.error.HTTPError) as e:
             get(dash, bad)
