@@ -66,6 +66,23 @@ def test_a_port_in_use_is_a_clear_error(capsys):
     assert f"cannot listen on 127.0.0.1:{port}" in err
 
 
+def test_up_refuses_a_dashboard_address_it_cannot_serve_before_starting_anything(tmp_path):
+    from dcmg_model.schema import GridError
+    from services.launcher import run_up
+    from services.options import UpOptions
+
+    with socket.socket() as so:
+        so.bind(("127.0.0.1", 0))
+        so.listen()
+        port = so.getsockname()[1]
+        out = tmp_path / "up"
+        with pytest.raises(GridError, match=f"--dashboard 127.0.0.1:{port}: cannot listen there"):
+            run_up(UpOptions(dashboard=f"127.0.0.1:{port}", out=str(out), listen="tcp/127.0.0.1:1"))
+    assert not out.exists()  # nothing started, nothing written
+    with pytest.raises(ValueError, match="--dashboard '127.0.0.1:70000'"):
+        run_up(UpOptions(dashboard="127.0.0.1:70000", out=str(out)))
+
+
 # ---------------------------------------------------------------- the grid document
 def test_grid_doc_is_the_structure_and_no_load():
     g = grid_doc(GRID)

@@ -412,14 +412,15 @@ def test_line_meter_from_the_grid_file():
 
 
 def test_control_side_code_never_names_the_truth():
-    """Structural: the control side's modules (controllers, manager, monitor) subscribe to,
-    decode or mention no truth message or key (the ACL is the run-time fence)."""
+    """Structural: the control side's modules (controllers, manager, monitor, dashboard)
+    subscribe to, decode or mention no truth message or key (the ACL is the run-time fence)."""
     import ast
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[2] / "services"
     files = [root / "controller.py", root / "controller_law.py", root / "monitor.py",
-             *sorted((root / "manager").glob("*.py"))]
+             *sorted((root / "manager").glob("*.py")), *sorted((root / "dashboard").glob("*.py"))]
+    assert (root / "dashboard" / "server.py") in files
     banned = {"TruthRow", "TruthBatch", "TruthBatchRaw", "truth", "truth_keys"}
     for f in files:
         if not f.exists():
