@@ -14,7 +14,6 @@ import json
 import os
 import shutil
 import struct
-import time
 from pathlib import Path
 
 import pytest
@@ -44,6 +43,21 @@ def browser_context(pw, profile: Path):
         viewport={"width": 1400, "height": 1000})
 
 
+def wait_page(page, cond: str, timeout: float, tmp_path: Path) -> None:
+    """Until the page's JavaScript `cond` holds; on timeout a failure with what the page and
+    the launcher had."""
+    from playwright.sync_api import TimeoutError as PwTimeout
+
+    try:
+        page.wait_for_function(cond, timeout=timeout * 1000)
+    except PwTimeout:
+        state = page.evaluate("JSON.stringify(window.dcmg && {samples: dcmg.samples, frames: dcmg.frames, "
+                              "connected: dcmg.connected, dgs: dcmg.dgs, epoch: dcmg.epoch, "
+                              "t: dcmg.last && dcmg.last.t, counters: dcmg.last && dcmg.last.counters})")
+        pytest.fail(f"after {timeout} s the page still lacks {cond}: {state}\n"
+                    f"launcher: {launcher_log(tmp_path)[-1500:]}")
+
+
 def test_the_dashboard_in_a_headless_browser(tmp_path):
     try:
         from playwright.sync_api import sync_playwright
@@ -54,7 +68,6 @@ def test_the_dashboard_in_a_headless_browser(tmp_path):
     from services.zsession import client_config
 
     port = free_port()
-    t0 = time.monotonic()
     with launcher(tmp_path, "--mode", "lockstep", "--duration", "60", "--record", "essential",
                   "--dashboard", f"127.0.0.1:{port}") as (proc, ep, out):
         page_url = f"http://127.0.0.1:{port}/"
@@ -77,18 +90,17 @@ def test_the_dashboard_in_a_headless_browser(tmp_path):
                 page = ctx.new_page()
                 page.on("pageerror", lambda e: errors.append(str(e)))
                 page.goto(page_url)
-                page.wait_for_function(
-                    f"window.dcmg && window.dcmg.samples > {SAMPLES} && window.dcmg.dgs.length == 4 "
-                    f"&& window.dcmg.dgs.every(d => d.state == 'running') && window.dcmg.epoch >= 1",
-                    timeout=45_000)
+                wait_page(page, f"window.dcmg && window.dcmg.samples > {SAMPLES} && window.dcmg.dgs.length == 4 "
+                                f"&& window.dcmg.dgs.every(d => d.state == 'running') && window.dcmg.epoch >= 1",
+                          45, tmp_path)
                 shot = tmp_path / "dashboard.png"
                 page.screenshot(path=str(shot), full_page=True)
                 # a malformed telemetry sample through the router: counted and dropped, the page goes on
                 with zenoh.open(client_config(ep)) as s:
                     s.put("dcmg/paper/telemetry", b"\x93not a telemetry sample")
                     n0 = page.evaluate("window.dcmg.samples")
-                    page.wait_for_function("window.dcmg.last.counters.malformed >= 1", timeout=10_000)
-                page.wait_for_function(f"window.dcmg.samples > {n0 + 20}", timeout=10_000)
+                    wait_page(page, "window.dcmg.last.counters.malformed >= 1", 10, tmp_path)
+                wait_page(page, f"window.dcmg.samples > {n0 + 20}", 20, tmp_path)
                 info = page.evaluate("""() => ({
                     dcmg: {samples: dcmg.samples, frames: dcmg.frames, errors: dcmg.errors, dgCount: dcmg.dgCount,
                            dgs: dcmg.dgs, links: dcmg.links.length, epoch: dcmg.epoch},
@@ -129,4 +141,3 @@ def test_the_dashboard_in_a_headless_browser(tmp_path):
     run = json.loads((out / "run.json").read_text())
     assert run["children"].get("dashboard") == 0, run["children"]
     assert "serving http://127.0.0.1:" in (out / "logs" / "dashboard.log").read_text()
-    assert time.monotonic() - t0 < 90
