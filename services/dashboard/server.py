@@ -397,7 +397,7 @@ class Dashboard(Service):
 
     def query_configs(self) -> None:
         """The configs in force when joining (the manager's queryable on config/*)."""
-        cb = self.decoder("config", P.Config, lambda m, s: self.view.on_config(m, self._key_dg(s)))
+        cb = self.decoder("config", P.Config, lambda m, s: self.view.on_config(m, self._key_dg(s), fresh=False))
         try:
             for reply in self.session.get(f"{self.keys.base}/config/*", timeout=3.0):
                 if reply.ok is not None:

@@ -166,19 +166,32 @@ class GridView:
             if old is None or old.text != m.text:
                 self.note("manager", f"manager: {m.text}")
 
-    def on_config(self, m, key_dg: int | None = None) -> None:
+    def on_config(self, m, key_dg: int | None = None, fresh: bool = True) -> None:
+        """A Config (published: `fresh`; a reply of the manager's queryable, which may come
+        after a newer epoch was published: not fresh, then it only fills a gap)."""
         if not 0 <= m.dg < self.N:
             raise ValueError(f"config for DG {m.dg} of {self.N}")
         if key_dg is not None and key_dg != m.dg:
             raise ValueError(f"config for DG {m.dg} on the key of DG {key_dg}")
         m.check(self.N)  # protocol.ProtocolError (a ValueError) naming a bad field
         per = self.configs[m.dg]
-        if m.epoch in per:
-            return  # a repeat (the queryable's answer, a re-send)
+        if per.get(m.epoch) == m or (not fresh and (m.epoch in per or (per and m.epoch < max(per)))):
+            return  # a repeat (the queryable's answer, a re-send), or an answer older than what came
+        if m.epoch in per or (per and m.epoch < max(per)):
+            # an epoch seen before with other content, or an older one: a new run (its manager
+            # counts from 1 again); what this DG had from that epoch on is of the old run
+            for e in [e for e in per if e >= m.epoch]:
+                del per[e]
         per[m.epoch] = m
         for e in sorted(per)[:-4]:  # keep the last few epochs per DG
             del per[e]
         e = self.epochs.get(m.epoch)
+        if e is not None and (e["activation_tick"], e["reason"], e["design_id"]) != (
+                m.activation_tick, m.reason, m.design_id):
+            for old in [x for x in self.epochs if x >= m.epoch]:  # the old run's re-design log
+                del self.epochs[old]
+                self.acks.pop(old, None)
+            e = None
         if e is None:
             e = self.epochs[m.epoch] = {"epoch": m.epoch, "reason": m.reason, "activation_tick": m.activation_tick,
                                         "design_id": m.design_id, "dgs": [], "wall": self.clock()}

@@ -184,6 +184,32 @@ def test_states_links_and_the_log_follow_the_messages():
     assert [d["state"] for d in f["dgs"]] == ["running", "running", "running", "absent"]
 
 
+def test_a_new_run_replaces_the_old_runs_epochs():
+    """A dashboard left running across two `dcmg up` runs: the second run's manager counts
+    epochs from 1 again; its configs replace the first run's (not taken for re-sends)."""
+    v = fed_view()
+    for i, js in PEERS.items():
+        v.on_config(config(i, 2, js, act=300, reason="load at DG2 changed"), key_dg=i)
+    v.on_telemetry(tel(400))
+    assert [r["epoch"] for r in v.frame()["redesigns"]] == [1, 2] and v.frame()["epoch"] == 2
+    for i, js in PEERS.items():  # run 2: epoch 1 again, another design
+        v.on_config(P.decode(P.encode(P.Config(V, 1, i, law(i, js), 0, 3, None, "d2", "initial")), P.Config),
+                    key_dg=i)
+    v.on_telemetry(tel(0))  # its plant starts at tick 0
+    f = v.frame()
+    assert [(r["epoch"], r["activation_tick"], r["acked"]) for r in f["redesigns"]] == [(1, 0, 0)]
+    assert f["epoch"] == 1 and [d["epoch"] for d in f["dgs"]] == [1] * 4
+    assert "telemetry tick went back from 400 to 0: a new run" in [e["text"] for e in f["log"]]
+    v.on_config(P.decode(P.encode(P.Config(V, 1, 0, law(0, [1]), 0, 3, None, "d2", "initial")), P.Config), key_dg=0)
+    assert len(v.frame()["redesigns"]) == 1  # a re-send of the same config changes nothing
+    # the queryable's late answer of an older epoch (the join of a running system) fills gaps only
+    for i, js in PEERS.items():
+        v.on_config(config(i, 2, js, act=300, reason="load at DG2 changed"), key_dg=i)
+    old = P.decode(P.encode(P.Config(V, 1, 0, law(0, [1]), 0, 3, None, "d1", "initial")), P.Config)
+    v.on_config(old, key_dg=0, fresh=False)
+    assert [r["epoch"] for r in v.frame()["redesigns"]] == [1, 2] and v.configs[0][1].design_id == "d2"
+
+
 def test_faults_permits_and_the_end_of_a_run():
     v = fed_view()
     v.on_faults(FaultSet(V, [Fault("drop", dst=2, src=1, from_tick=500, until_tick=1500),
