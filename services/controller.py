@@ -342,6 +342,8 @@ class Controller(Service):
         self.done_tick = -1
         self.last_cmd = self.last_share = None  # the encoded command and share of it
         self.stale_now: list[int] = []
+        self.fresh_now: list[int] = []  # watched peers (Config.watch) whose shares are fresh
+        self.watch: list[int] = []  # the watched peers of the config in force
         self.prepared = threading.Event()  # the first config's subscribers are declared
 
     config = property(lambda self: self.cfgs.config)  # (ConfigIntake's, for the tests)
@@ -414,7 +416,7 @@ class Controller(Service):
                 return
         # declare the new peers' subscribers on the I/O worker (never inside a zenoh
         # callback), before the activation tick; then acknowledge receipt
-        js = msg.law.peer_js()
+        js = sorted(set(msg.law.peer_js()) | set(msg.watch))  # the law's peers and the watched ones
 
         def prepare():
             self.links.declare(js)
@@ -462,11 +464,13 @@ class Controller(Service):
             switched = cfgs.activate_due(msg.tick)
             if switched is not None:
                 links.peers = switched.law.peer_js()
+                self.watch = [j for j in switched.watch if j != self.dg and j not in links.peers]
                 # keep the subscribers of the configs still pending too: their peers were
                 # declared when they were offered (prepare, maybe before this switch) and are
                 # never declared again; dropping them here left a later epoch without a
                 # subscriber for a peer it waits for (lockstep: every tick waited peer_timeout)
-                keep = set(links.peers).union(*(c.law.peer_js() for c in cfgs.pending))
+                keep = set(links.peers).union(self.watch, *(c.law.peer_js() for c in cfgs.pending),
+                                              *(c.watch for c in cfgs.pending))
                 self.defer(links.undeclare, keep)
                 self.defer(self._ack, switched, True, msg.tick)
                 self.defer(log, self.name, f"epoch {switched.epoch} active at tick {msg.tick}", "debug")
@@ -509,11 +513,13 @@ class Controller(Service):
         stale = [j for j in links.peers if share_tick[j] < k_stale or share_tick[j] < 0]
         if stale:
             self.counters["stale_terms"] += len(stale)
-        if stale != self.stale_now:
-            self.stale_now = stale
-            # report a change of the stale set at once (detection tick = k), not only at 2 Hz
+        fresh = [j for j in self.watch if share_tick[j] >= k_stale] if self.watch else []
+        if stale != self.stale_now or fresh != self.fresh_now:
+            self.stale_now, self.fresh_now = stale, fresh
+            # report a change of the stale (or fresh watched) set at once (detection tick = k),
+            # not only at 2 Hz
             self.defer(self.publish_status, self.status_msg(k, cfgs.epoch, stale_peers=list(stale),
-                                                            text="stale change"))
+                                                            fresh_peers=list(fresh), text="stale change"))
         if cfgs.prev is not None:
             cfgs.bumpless(m, links.shares, share_tick, stale)
         elif cfgs.starting:
@@ -564,6 +570,7 @@ class Controller(Service):
             return
         try:
             msg = self.status_msg(self.done_tick, self.cfgs.epoch, stale_peers=list(self.stale_now),
+                                  fresh_peers=list(self.fresh_now),
                                   values={"v": float(self.cfgs.v) if self.cfgs.law is not None else 0.0,
                                           "delta": float(self.cfgs.delta)},
                                   text=",".join(str(j) for j in sorted(self.links.subs)))

@@ -141,6 +141,10 @@ class Config(msgspec.Struct, tag="config", **_S):
     # the term of the issuing manager (services/manager/lease.py): a controller takes configs of the
     # newest term it has seen only, ordered by (term, epoch); unique per manager (term % TERM_SLOTS = id)
     term: int = 0
+    # the peers of the links into this DG the manager counts as lost: the controller keeps listening
+    # to their shares (not used by the law) and reports them in Status.fresh_peers while they are
+    # fresh again, so that the manager can restore the link (docs/drills.md "Restored links")
+    watch: list[int] = []
 
     def check(self, N: int) -> "Config":
         """ProtocolError naming the field when the config is not a valid law of DG `dg`."""
@@ -315,6 +319,7 @@ class Status(msgspec.Struct, tag="status", **_S):
     stale_peers: list[int] = []  # controller: peers whose share is stale now (lost links)
     values: dict[str, float] = {}
     text: str = ""
+    fresh_peers: list[int] = []  # controller: watched peers (Config.watch) whose shares are fresh again
 
 
 class Control(msgspec.Struct, tag="ctl", **_S):

@@ -36,7 +36,7 @@ from .. import records as R
 from ..options import ManagerOptions, kinds
 from ..runtime import log
 from .contingency import TABLE_FILE, CertDone, CertFailed, Contingencies
-from .detect import ChangeDetector, LostLinkDetector
+from .detect import RESTORE_AFTER_TICKS, ChangeDetector, LostLinkDetector
 from .epochs import STATE_FILE, EpochBook
 from .reconfig import Reconfigurer
 from .redesign import Redesigner, SolverProcess
@@ -102,6 +102,7 @@ class ManagerCore:
         self.sync = SyncCheck(self.grid, opts.period, opts.sync_dv, opts.sync_hold_s, opts.sync_timeout_s, name)
         self.dead: list[bool] = []  # the de-energised PCCs of the latest telemetry
         self.book = EpochBook(self.grid, design, opts.period, opts.stale_ticks)
+        self.book.lost_of = lambda: self.lost.lost  # the links each config watches (Config.watch)
         self.book.start(self.book.make_configs(design, 1, 0, "initial", v0=None))
         self.lost.note_links(self.book.peers(), 0)
         self.rejected: dict[str, int] = {}  # bad telemetry per reason (also counters['rejected.telemetry'])
@@ -325,8 +326,15 @@ class ManagerCore:
             return
         with self.lock:
             new = self.lost.report(msg.dg, msg.tick, msg.stale_peers, self.live)
+            back = self.lost.fresh(msg.dg, msg.tick, msg.fresh_peers, self.live) if msg.fresh_peers or \
+                self.lost.fresh_since else set()
         for l in sorted(new):
             self._lost(l, msg.tick, t)
+        if back:
+            log(self.name, f"links restored {sorted(back)} (their shares fresh again for "
+                           f"{RESTORE_AFTER_TICKS} ticks)")
+            self.counters["links_restored"] += len(back)
+            self._trigger(f"links restored {sorted(back)}", t, msg.tick)
 
     def on_alive(self, i: int, put: bool, t: float):
         with self.lock:

@@ -44,6 +44,7 @@ import numpy as np
 LOST_AFTER_TICKS = 10  # a link reported stale this many plant ticks in a row is lost
 LOST_AFTER_S = 0.05  # ... and reported at least this long ago [s wall] (a clearing report has arrived)
 LOST_GRACE_TICKS = 100  # ... and the link in force this many ticks before it went stale
+RESTORE_AFTER_TICKS = 200  # a lost link whose shares are fresh again this many plant ticks is restored
 LOAD_SETTLE_TICKS = 50  # a load change is designed for once the loads are steady this many ticks
 LOAD_SETTLE_MAX_TICKS = 500  # ... or this many ticks after they began to move (they never settle)
 LOAD_WINDOW_TICKS = 20  # the window of the measured load currents [ticks]
@@ -68,6 +69,7 @@ class LostLinkDetector:
         self.stale_reports: dict[Link, int] = {}  # link -> reports naming it in a row
         self.stale_wall: dict[Link, float] = {}  # link -> arrival of its first stale report
         self.link_since: dict[Link, int] = {}  # link -> first tick it is in force
+        self.fresh_since: dict[Link, int] = {}  # lost link -> first tick its listener reported it fresh
 
     def note_links(self, peers: dict[int, set[int]], activation: int, old: dict[int, set[int]] | None = None):
         """The links of a new epoch ({DG: peers it listens to}, active from `activation`): a
@@ -100,6 +102,28 @@ class LostLinkDetector:
         same = {l for l in now_stale if nrep[l] >= 2 and tick == since[l]
                 and t_now - self.stale_wall.get(l, t_now) >= LOST_AFTER_S}
         return self._confirm(tick, live, same)
+
+    def fresh(self, dg: int, tick: int, fresh_peers, live: set[int]) -> set[Link]:
+        """A controller's status: the watched peers (its lost links, Config.watch) whose shares
+        are fresh again.  Returns the lost links to restore: reported fresh in every report
+        since one at least RESTORE_AFTER_TICKS plant ticks before this one (a report without
+        the peer starts over), both ends live."""
+        now = {(dg, j) for j in fresh_peers if (dg, j) in self.lost}
+        for l in [l for l in self.fresh_since if l[0] == dg and l not in now]:
+            del self.fresh_since[l]
+        out = set()
+        for l in now:
+            k0 = self.fresh_since.setdefault(l, tick)
+            if tick - k0 >= RESTORE_AFTER_TICKS and l[0] in live and l[1] in live:
+                out.add(l)
+        for l in out:
+            self.lost.discard(l)
+            self.fresh_since.pop(l, None)
+            self.lost_since.pop(l, None)
+            self.stale_since.pop(l, None)
+            self.stale_reports.pop(l, None)
+            self.stale_wall.pop(l, None)
+        return out
 
     def tick(self, tick: int, live: set[int]) -> set[Link]:
         """A plant tick (telemetry): links stale long enough become lost."""

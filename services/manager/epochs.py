@@ -63,6 +63,7 @@ class EpochBook:
         self.islands = None  # per DG its island in the epoch in force (islands_changed)
         self.identity = security.manager_identity(0)  # Config.manager (the core sets this manager's)
         self.term = 0  # Config.term: the lease term of this manager (services/manager/lease.py)
+        self.lost_of = lambda: set()  # the lost links (i, j) now: DG i watches j (Config.watch)
 
     # ------------------------------------------------------------ configs
     def make_configs(self, d: Design, epoch: int, activation: int, reason: str, v0=None, absent=(),
@@ -70,12 +71,15 @@ class EpochBook:
         """DG i's Config: d.local_law(i) less the links to absent DGs, with its lead;
         delta_reset: the islands changed (every DG restarts its secondary state at 0)."""
         out = {}
+        lost = self.lost_of()
         for i in range(self.N):
             law = d.local_law(i, self.h, lead=lead_of(lead, i, activation), drop=absent)
+            watch = sorted({j for a, j in lost if a == i and j not in absent and j not in law.peer_js()})
             out[i] = sign_config(P.Config(P.SCHEMA_VERSION, epoch, i, law, int(activation), self.stale_ticks,
                                           None if v0 is None else float(v0[i]), f"{d.formulation}:{epoch}",
                                           reason, manager=self.identity,
-                                          delta_reset=bool(delta_reset), term=int(self.term)))
+                                          delta_reset=bool(delta_reset), term=int(self.term),
+                                          watch=watch))
         return out
 
     def islands_changed(self, closed) -> bool:

@@ -73,6 +73,14 @@ class Reconfigurer:
         if rd is not None and rd.enabled:
             key = rd.key(st, lost, absent, est)
             if rd.gains(key, solve=False) is None and key not in rd.failed:
+                if trig and all(x.reason.startswith("links restored") for x in trig) and not done:
+                    # a reaction only removes links: it cannot restore one. The epoch in force
+                    # stays until the certified design with the restored links comes back
+                    c.table.ask(CertRequest(key=key, trigger=tid, reason=reason, t_trig=t_trig,
+                                            tick_trig=tick_trig, also=carried))
+                    log(c.name, f"'{reason}': the certified re-design is made before any change "
+                                "(no reaction restores a link)")
+                    return
                 rec.phase = "reaction"
                 self._publish(rec, {tid: t_trig}, st, absent, lambda: _uncertified(reaction(c.grid, st, last, lost,
                                                                                             absent, rd.u_hold,

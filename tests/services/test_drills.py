@@ -658,6 +658,13 @@ def test_builtin_drill(tmp_path, name):
         _islanding_figures(d, rep, tmp_path / name)
     if d.managers > 1:
         _failover_figures(d, rep, tmp_path / name)
+    if name == "links-restored":
+        # the delayed link lost, then restored once its shares are fresh again, certified
+        recs = rep["reconfigs"]
+        lost = [r for r in recs if r["lost_links"] == [[1, 0]]]
+        back = [r for r in recs if "links restored" in r["reason"]]
+        assert lost and back and back[0]["certified"] and back[0]["lost_links"] == [], [r["reason"] for r in recs]
+        assert back[0]["epoch"] > lost[0]["epoch"]
     if name == "blackout-island":
         assert any(" de-energised:" in e["what"] for e in rep["islands"]), rep["islands"]
         assert any("dead-bus" in (r["how"] or "") for r in rep["recloses"]), rep["recloses"]

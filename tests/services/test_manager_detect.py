@@ -177,3 +177,26 @@ def test_the_first_telemetry_sets_the_breakers_without_a_trigger(paper):
     tripped = [False, False, False, True]
     assert _feed(det, plant, 50, tripped=tripped) == [] and det.ready
     assert _feed(det, plant, 1)[0][1] == "DG DG4 joined"
+
+
+def test_a_lost_link_whose_shares_are_fresh_again_is_restored():
+    """Restored links: the listener watches a lost link's shares (Config.watch) and reports
+    them fresh; fresh in every report over RESTORE_AFTER_TICKS restores the link, a report
+    without it starts over, a peer that is gone is not restored, nor a link not lost."""
+    from services.manager.detect import RESTORE_AFTER_TICKS
+
+    d, clk = _detector()
+    d.report(1, 500, [0], LIVE)
+    clk.t += 1.0
+    assert d.tick(520, LIVE) == {(1, 0)}
+    assert d.fresh(1, 2000, [0, 3], LIVE) == set()  # (1, 3) is not a lost link: ignored
+    assert d.fresh(1, 2000 + RESTORE_AFTER_TICKS - 1, [0], LIVE) == set()
+    assert d.fresh(1, 2150, [], LIVE) == set()  # not fresh any more: starts over
+    assert d.fresh(1, 2200, [0], LIVE) == set()
+    assert d.fresh(1, 2200 + RESTORE_AFTER_TICKS, [0], LIVE - {0}) == set()  # DG 0 gone
+    assert d.fresh(1, 2200 + RESTORE_AFTER_TICKS, [0], LIVE) == {(1, 0)}
+    assert d.lost == set() and not d.stale_since and not d.fresh_since
+    # lost again later: detected as any other
+    d.report(1, 3000, [0], LIVE)
+    clk.t += 1.0
+    assert d.tick(3020, LIVE) == {(1, 0)}
