@@ -7,7 +7,7 @@
 #
 # Environment:
 #   DCMG_CERT_IDENTITIES  space-separated client identities (CNs); default:
-#                         "manager plant recorder monitor controller-0 controller-1 controller-2 controller-3"
+#                         "manager plant recorder monitor launcher controller-0 controller-1 controller-2 controller-3"
 #   DCMG_ROUTERS          space-separated router names; each gets <name>.pem with
 #                         SAN DNS:<name>, DNS:localhost, IP:127.0.0.1; default "router"
 #   DCMG_ROUTER_SANS      extra SANs for every router cert, e.g. "DNS:grid-a.example,IP:10.0.0.5"
@@ -27,7 +27,7 @@ command -v openssl >/dev/null || { echo "make-certs.sh: openssl not found" >&2; 
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 out="${1:-$here/certs}"
 days="${DCMG_CERT_DAYS:-30}"
-ids="${DCMG_CERT_IDENTITIES:-manager plant recorder monitor controller-0 controller-1 controller-2 controller-3}"
+ids="${DCMG_CERT_IDENTITIES:-manager plant recorder monitor launcher controller-0 controller-1 controller-2 controller-3}"
 routers="${DCMG_ROUTERS:-router}"
 extra_sans="${DCMG_ROUTER_SANS:-}"
 key_dgs="${DCMG_CONFIG_KEY_DGS:-0 1 2 3}"

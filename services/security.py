@@ -286,7 +286,7 @@ def grants(grid: str, n_dg: int) -> dict[str, dict[str, list[str]]]:
     star = "*"
     alive_all = K.alive("**")
     common = {  # every service: read the design, watch liveliness, obey ctl, see faults
-        "query": [K.design],
+        "query": [K.design, K.faults("state")],  # faults/state: the fault set in force (a drill)
         "declare_liveliness_subscriber": [alive_all],
         "liveliness_query": [alive_all],
         "declare_subscriber": [K.ctl, K.faults()],
@@ -323,8 +323,10 @@ def grants(grid: str, n_dg: int) -> dict[str, dict[str, list[str]]]:
                                K.share(star), K.config(star), K.ack(star), K.permit],
         "liveliness_token": [K.alive("monitor")],
     })
-    g["launcher"] = role({
+    g["launcher"] = role({  # `dcmg up --connect` / `dcmg drill --connect` (docs/deploy.md)
         "put": [K.ctl, K.events, K.faults(), K.status("launcher")],
+        "declare_queryable": [K.faults("state")],  # the drill answers a (re)started controller
+        "reply": [K.faults("state")],
         "declare_subscriber": [K.status("**"), K.ack(star), K.telemetry],
         "liveliness_token": [K.alive("launcher")],
     })
@@ -459,24 +461,27 @@ _HEADER = ("{what}\n"
 
 def deploy_files(grid: str = DEPLOY["grid"], n_dg: int = DEPLOY["n_dg"], *, name: str = "router",
                  routers: Iterable[str] | None = None, mesh: list[str] | None = None,
-                 connect: list[str] | None = None) -> dict[str, str]:
+                 connect: list[str] | None = None, certs_dir: str | None = None) -> dict[str, str]:
     """name -> text of docker/zenoh/router.json5 and client.json5.
 
     `name`: the CN of this router's certificate; `routers`: CNs of the routers trusted as
     mesh neighbours (default [name]); `mesh`: endpoints of the other routers to connect to;
-    `connect`: the clients' router endpoint(s) (default tls/router:7447)."""
+    `connect`: the clients' router endpoint(s) (default tls/router:7447); `certs_dir`: where
+    the files are (default /run/dcmg/tls, the containers' mount point; a host without
+    containers: the directory with ca.pem, client.pem/.key or router.pem/.key)."""
     d = DEPLOY
-    router = router_config(grid, n_dg, certs_dir=d["certs_dir"], listen=d["listen"], connect=mesh,
+    certs = certs_dir or d["certs_dir"]
+    router = router_config(grid, n_dg, certs_dir=certs, listen=d["listen"], connect=mesh,
                            name=name, routers=list(routers) if routers else [name])
-    client = client_config(certs_dir=d["certs_dir"], connect=connect or d["connect"])
+    client = client_config(certs_dir=certs, connect=connect or d["connect"])
     return {
         "router.json5": dumps_json5(router, _HEADER.format(
             what=f"dcmg router for grid {grid!r} ({n_dg} DGs): mutual TLS, default-deny ACL.",
-            certs=d["certs_dir"])),
+            certs=certs)),
         "client.json5": dumps_json5(client, _HEADER.format(
             what="every dcmg service: Zenoh client of the router over mutual TLS; the container "
                  "mounts its own\ncertificate as client.pem/client.key (its CN is its identity "
-                 "in the ACL).", certs=d["certs_dir"])),
+                 "in the ACL).", certs=certs)),
     }
 
 
@@ -497,6 +502,9 @@ def _main(argv: list[str] | None = None) -> int:
                    help="connect this router to another router (repeat)")
     w.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help="the clients' router endpoint (default tls/router:7447)")
+    w.add_argument("--certs-dir", default=None, metavar="DIR",
+                   help=f"directory of the certificates named in the files (default {DEPLOY['certs_dir']}, "
+                        "the containers' mount point)")
     a = sub.add_parser("acl", help="print the access_control section as JSON")
     a.add_argument("--grid", default=DEPLOY["grid"])
     a.add_argument("--n", type=int, default=DEPLOY["n_dg"])
@@ -510,7 +518,7 @@ def _main(argv: list[str] | None = None) -> int:
             out = Path(ns.outdir)
             out.mkdir(parents=True, exist_ok=True)
             files = deploy_files(ns.grid, ns.n, name=ns.name, routers=ns.router, mesh=ns.mesh,
-                                 connect=ns.connect)
+                                 connect=ns.connect, certs_dir=ns.certs_dir)
             for name, text in files.items():
                 (out / name).write_text(text)
                 print(f"wrote {out / name}")

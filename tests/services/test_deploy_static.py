@@ -402,3 +402,33 @@ def test_deploy_doc_one_host_steps_match_compose(services):
     for name, svc in services.items():
         line = "dcmg " + " ".join(svc["command"])
         assert line in sec, f"docs/deploy.md does not show `{line}` for {name}"
+
+
+def test_make_certs_default_identities_are_the_acl_identities():
+    """docker/make-certs.sh without DCMG_CERT_IDENTITIES makes a certificate for every
+    identity of the router ACL (services/security.grants): a deployment can run every
+    role, the drill's `launcher` (faults/set, docs/deploy.md) included; and no certificate
+    for a CN the ACL does not know."""
+    text = (DOCKER / "make-certs.sh").read_text()
+    m = re.search(r'^ids="\$\{DCMG_CERT_IDENTITIES:-([^}]*)\}"', text, re.M)
+    assert m, "make-certs.sh: ids=\"${DCMG_CERT_IDENTITIES:-...}\" not found"
+    default = m.group(1).split()
+    acl = list(S.grants(S.DEPLOY["grid"], S.DEPLOY["n_dg"]))
+    assert sorted(default) == sorted(acl), (default, acl)
+    assert f'"{m.group(1)}"' in text.split("set -euo")[0], "the header's documented default differs"
+
+
+def test_write_configs_certs_dir_changes_only_the_paths(tmp_path):
+    """`write-configs --certs-dir DIR --connect EP` (a host without containers,
+    tests/services/netns.py): the deployed files with the certificate paths and the clients'
+    endpoint replaced, nothing else."""
+    rc = S._main(["write-configs", str(tmp_path), "--certs-dir", "/srv/tls/", "--connect", "tls/10.0.0.1:7447"])
+    assert rc == 0
+    for name in ("client.json5", "router.json5"):
+        mine = S.loads_json5((tmp_path / name).read_text())
+        deployed = S.loads_json5((DOCKER / "zenoh" / name).read_text())
+        tls = mine["transport"]["link"]["tls"]
+        assert all(v.startswith("/srv/tls/") and "//" not in v for k, v in tls.items() if k != "enable_mtls"), tls
+        back = json.loads(json.dumps(mine).replace("/srv/tls/", "/run/dcmg/tls/")
+                          .replace("tls/10.0.0.1:7447", "tls/router:7447"))
+        assert back == deployed, name

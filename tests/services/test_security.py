@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[2]
 MAKE_CERTS = ROOT / "docker" / "make-certs.sh"
 GRID, N = "paper", 4
 K = P.Keys(GRID)
-IDENTITIES = "manager plant recorder controller-0 controller-1 intruder"
+IDENTITIES = "manager plant recorder launcher controller-0 controller-1 intruder"
 
 needs_openssl = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not installed")
 pytestmark = [needs_openssl, pytest.mark.timeout(120)]
@@ -162,6 +162,9 @@ MATRIX = [
     ("controller-0", K.cmd(0), True),
     ("intruder", K.config(0), False),  # a CA-signed cert whose CN is in no policy
     ("intruder", K.status("intruder"), False),
+    ("controller-1", K.faults("set"), False),  # only the drill's launcher injects faults
+    ("launcher", K.config(0), False),
+    ("launcher", K.faults("set"), True),
 ]
 
 
@@ -169,7 +172,7 @@ def test_acl_only_allowed_publishers_reach_subscribers(certs, acl_router):
     ep = acl_router.endpoint
     sessions = {}
     try:
-        for ident in ("recorder", "controller-0", "controller-1", "plant", "manager", "intruder"):
+        for ident in ("recorder", "controller-0", "controller-1", "plant", "manager", "intruder", "launcher"):
             sessions[ident] = client(certs, ident, ep)
         everything, configs0 = Sink(), Sink()
         sessions["recorder"].declare_subscriber(K.all, everything)  # the recorder sees all
@@ -203,6 +206,24 @@ def _sender(payload: bytes, key: str) -> str:
     if "/config/" in key:
         return P.decode(payload, P.Config).manager
     return payload.decode()
+
+
+def test_acl_fault_state_is_answered_by_the_launcher_only(certs, acl_router):
+    """faults/state (the fault set in force, docs/deploy.md): a (re)started controller's
+    query reaches the drill's launcher, never a controller that declares the same queryable."""
+    ep = acl_router.endpoint
+    sessions = {i: client(certs, i, ep) for i in ("launcher", "controller-1", "controller-0")}
+    try:
+        for who in ("launcher", "controller-1"):
+            sessions[who].declare_queryable(K.faults("state"),
+                                            lambda q, who=who: q.reply(K.faults("state"), who.encode()))
+        time.sleep(0.5)
+        got = sorted(r.ok.payload.to_bytes() for r in sessions["controller-0"].get(K.faults("state"), timeout=2.0)
+                     if r.ok is not None)
+        assert got == [b"launcher"], got
+    finally:
+        for s in sessions.values():
+            s.close()
 
 
 def test_acl_subscriptions_are_limited(certs, acl_router):
