@@ -120,7 +120,8 @@ def run_all(opts: DrillOptions) -> int:
         t0 = time.monotonic()
         try:
             d = with_overrides(load_drill(name), opts)
-            rep = run_drill(d, base / name, listen=opts.listen, timeout=opts.timeout, rt_priority=opts.rt_priority)
+            rep = run_drill(d, base / name, listen=opts.listen, timeout=opts.timeout, rt_priority=opts.rt_priority,
+                            connect=opts.connect, wrap=opts.wrap)
         except (ValueError, OSError) as e:
             rows.append((name, "ERROR", str(e), time.monotonic() - t0))
             worst = 2
@@ -160,7 +161,8 @@ def run(ns) -> int:
     try:
         d = with_overrides(load_drill(opts.drill), opts)
         out = Path(opts.out or f"out/drill/{d.name}")
-        rep = run_drill(d, out, listen=opts.listen, timeout=opts.timeout, rt_priority=opts.rt_priority)
+        rep = run_drill(d, out, listen=opts.listen, timeout=opts.timeout, rt_priority=opts.rt_priority,
+                        connect=opts.connect, wrap=opts.wrap)
     except (ValueError, OSError) as e:
         print(f"dcmg drill: error: {e}", file=sys.stderr)
         return 2

@@ -169,10 +169,12 @@ def sensor_noise(on: bool) -> tuple[dict, dict]:
 
 
 def up_options(d: Drill, sc_path: Path, out: Path, listen: str | None = None, timeout: float = 2.0,
-               wall_timeout: float | None = 90.0, rt_priority: int = 0) -> UpOptions:
+               wall_timeout: float | None = 90.0, rt_priority: int = 0, connect: str | None = None,
+               wrap=()) -> UpOptions:
     """The `dcmg up` options of drill `d` (its scenario file `sc_path`, the run in out/run;
     the recorder keeps the essential streams; a free loopback port unless `listen`; the
-    drill's sensor noise)."""
+    drill's sensor noise; `connect`, `wrap`: a deployment's router and the command prefix
+    of each child, launcher.run_up)."""
     _check_rt_priority(d, rt_priority)
     if not listen:
         from .zsession import free_port
@@ -182,19 +184,21 @@ def up_options(d: Drill, sc_path: Path, out: Path, listen: str | None = None, ti
                      duration=d.duration, out=str(out / "run"), record="essential", timeout=timeout,
                      listen=listen, design=d.design, margin=d.margin, redesign_initial=d.redesign_initial,
                      wall_timeout=wall_timeout or None, rt_priority=int(rt_priority),
-                     **sensor_noise(d.sensor_noise)[0])
+                     connect=connect or None, wrap=tuple(wrap or ()), **sensor_noise(d.sensor_noise)[0])
 
 
 def run_drill(d: Drill, out: Path, listen: str | None = None, timeout: float = 2.0,
-              wall_timeout: float | None = 90.0, rt_priority: int = 0) -> dict:
+              wall_timeout: float | None = 90.0, rt_priority: int = 0, connect: str | None = None,
+              wrap=()) -> dict:
     """Run drill `d` as real processes (`dcmg up` with the Injector), judge it and write
-    its report in `out`; returns the report."""
+    its report in `out`; returns the report.  `connect` and `wrap`: the run across a
+    deployment's router, each child under its command prefix (docs/deploy.md)."""
     from . import launcher
 
     _check_rt_priority(d, rt_priority)  # before anything is written
     out.mkdir(parents=True, exist_ok=True)
     sc, sc_path = scenario_for(d, out)
-    opts = up_options(d, sc_path, out, listen, timeout, wall_timeout, rt_priority)
+    opts = up_options(d, sc_path, out, listen, timeout, wall_timeout, rt_priority, connect, wrap)
     inj = Injector(d, sc.grid.N)
     t0 = time.monotonic()
     rc = launcher.run_up(opts, hook=inj)

@@ -6,6 +6,16 @@ Zenoh session is a router listening on `--listen` (default tcp/127.0.0.1:7447);
 the children connect to it explicitly (no multicast).  With `--connect` the
 launcher joins an existing router instead and the children connect there.
 
+A deployment (docs/deploy.md, "Several hosts on one machine"): with `--connect` and
+$DCMG_ZENOH_CONFIG (a client configuration: mutual TLS, the launcher's own identity
+`launcher`), the launcher and every child are Zenoh *clients* of that router (no direct
+links between the children, so the router's ACL sees every message), and `--wrap
+ROLE=COMMAND` runs child ROLE under a command prefix, e.g. in its own network namespace
+with its own credentials: ``--wrap "controller/2=ip netns exec host-b env
+DCMG_ZENOH_CONFIG=/etc/b/client.json5 DCMG_CONFIG_KEY_FILE=/etc/b/config.key"``.  The
+prefix must exec the child (ip netns exec, env, nice, taskset, chrt do), so that the
+launcher's signals reach it; a restarted child (drills) gets the same prefix.
+
 Sequence: spawn; wait for every liveliness token (alive/<role>[/<i>]); send
 `start`; wait for the plant to finish the scenario; stop the others (SIGTERM, then
 SIGKILL after a grace period); build the trace from the recorder's streams (the plant's
@@ -37,7 +47,7 @@ from .options import (ControllerOptions, ManagerOptions, MonitorOptions, PlantOp
                       OptionsError, RecorderOptions, ScenarioOptions, UpOptions, ZenohOptions,
                       add_arguments, from_namespace, parser_for, to_argv, validate)
 from .runtime import log, set_pdeathsig, service_cli
-from .zsession import open_session, router_config
+from .zsession import ENV_CONFIG, open_session, router_config
 
 ROLE = "launcher"
 
@@ -99,8 +109,9 @@ class Child:
 class Supervisor:
     """Starts children, stops them all (SIGTERM, grace, SIGKILL), reports failures."""
 
-    def __init__(self, log_dir: Path, env: dict | None = None):
+    def __init__(self, log_dir: Path, env: dict | None = None, wrap: dict[str, list[str]] | None = None):
         self.children: list[Child] = []
+        self.wrap = dict(wrap or {})  # child name -> command prefix (--wrap)
         self.retired: list[Child] = []  # killed on purpose (drills), no longer supervised
         self.restarts: list[dict] = []
         self.log_dir = log_dir
@@ -112,13 +123,13 @@ class Supervisor:
         self.env.setdefault("ZENOH_RUNTIME", SMALL_RUNTIME)
 
     def spawn(self, name: str, argv: list[str]) -> Child:
-        c = Child(name, argv, self.log_dir / f"{name.replace('/', '-')}.log", self.env)
+        c = Child(name, [*self.wrap.get(name, ()), *argv], self.log_dir / f"{name.replace('/', '-')}.log", self.env)
         self.children.append(c)
         return c
 
     def spawn_service(self, name: str, module: str, opts) -> Child:
         """Start ``python -m services.<module>`` with the command line of its options Struct."""
-        c = Child(name, child_argv(module, to_argv(validate(opts))),
+        c = Child(name, [*self.wrap.get(name, ()), *child_argv(module, to_argv(validate(opts)))],
                   self.log_dir / f"{name.replace('/', '-')}.log", self.env, opts, module)
         self.children.append(c)
         return c
@@ -172,9 +183,9 @@ class Supervisor:
             if extra:
                 cls = type(opts)
                 opts = from_namespace(cls, parser_for(cls).parse_args([*to_argv(opts), *extra]))
-            argv = child_argv(old.module, to_argv(opts))
+            argv = [*self.wrap.get(name, ()), *child_argv(old.module, to_argv(opts))]
         else:
-            argv = list(old.argv)
+            argv = list(old.argv)  # (its --wrap prefix included)
             if "--mesh" in argv:
                 argv[argv.index("--mesh") + 1] = ",".join(eps)
             argv += [a for a in extra if a not in argv]
@@ -221,6 +232,29 @@ def child_argv(module: str, args: list[str]) -> list[str]:
     return [sys.executable, "-m", f"services.{module}", *args]
 
 
+def parse_wrap(items, names) -> dict[str, list[str]]:
+    """--wrap ROLE=COMMAND items -> {child name: command prefix (shell words)}; a ValueError
+    names an item without '=', an empty command, a role that is not a child of this run
+    (`names`) or a role given twice."""
+    import shlex
+
+    out: dict[str, list[str]] = {}
+    for item in items or ():
+        role, sep, cmd = item.partition("=")
+        role = role.strip()
+        if not sep or not role:
+            raise ValueError(f"--wrap {item!r}: expected ROLE=COMMAND, e.g. 'plant=ip netns exec h1'")
+        if role not in names:
+            raise ValueError(f"--wrap {item!r}: no child {role!r} in this run (children: {', '.join(names)})")
+        if role in out:
+            raise ValueError(f"--wrap: child {role!r} given twice")
+        words = shlex.split(cmd)
+        if not words:
+            raise ValueError(f"--wrap {item!r}: empty command")
+        out[role] = words
+    return out
+
+
 def run_up(opts: UpOptions, hook=None) -> int:
     """`dcmg up` with its options (an argparse Namespace of the same flags is accepted).
     hook (drills): an object with .started(session, sup, keys) called once the run has
@@ -243,6 +277,15 @@ def run_up(opts: UpOptions, hook=None) -> int:
                         f"--mode realtime only (lockstep never sleeps: it would take the machine)")
     if opts.duration is not None:
         sc.duration = float(opts.duration)
+    N = sc.grid.N
+    names = ["recorder", "manager", *(f"controller/{i}" for i in range(N)), "plant"]
+    if opts.monitor:
+        names.append("monitor")
+    wrap = parse_wrap(opts.wrap, names)
+    clients = bool(opts.connect and os.environ.get(ENV_CONFIG))  # a deployment's router: all clients
+    if os.environ.get(ENV_CONFIG) and not opts.connect:
+        raise ValueError(f"${ENV_CONFIG} is set (a deployment's client configuration): give --connect "
+                         "ENDPOINT, the router the launcher and every child are clients of")
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     design = initial_design(sc, opts.design)
@@ -270,7 +313,7 @@ def run_up(opts: UpOptions, hook=None) -> int:
         return stop.is_set() or bool(got_signal)
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    sup = Supervisor(out / "logs")
+    sup = Supervisor(out / "logs", wrap=wrap)
     alive: set[str] = set()
     plant_status = {}
     wall0 = time.perf_counter()
@@ -298,9 +341,6 @@ def run_up(opts: UpOptions, hook=None) -> int:
             pub_ctl = s.declare_publisher(keys.ctl, **P.qos("ctl"))  # start / stop (protocol.QOS)
             mode = opts.mode
             stats_path = out / "plant_stats.json"
-            names = ["recorder", "manager", *(f"controller/{i}" for i in range(N)), "plant"]
-            if opts.monitor:
-                names.append("monitor")
             from .zsession import free_port
 
             ports: set[int] = set()
@@ -313,6 +353,8 @@ def run_up(opts: UpOptions, hook=None) -> int:
                 to the children before it in `names` (each pair linked once, by the later one:
                 no simultaneous-open race) and waits for links to all the others."""
                 before = names[:names.index(name)]
+                if clients:  # every child a client of the deployment's router (its own config file)
+                    return {"scenario": scen, "zenoh": ZenohOptions(connect=endpoint)}
                 return {"scenario": scen, "zenoh": ZenohOptions(
                     connect=endpoint, listen=eps[name], mesh=",".join(eps[n] for n in before),
                     mesh_size=len(names) - 1)}

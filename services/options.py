@@ -79,6 +79,10 @@ PLANT_TIMEOUT = 2.0  # [s] the plant's lockstep command timeout
 RT_PRIORITY_HELP = ("realtime mode: run under SCHED_FIFO priority P (1..99; 0 = normal "
                     "scheduling); dcmg up / drill: the plant and the controllers")
 RtPriority = opt(int, RT_PRIORITY_HELP, metavar="P", ge=0, le=99)
+WRAP_HELP = ("run child ROLE (recorder, manager, plant, monitor, controller/<i>) under COMMAND, "
+             "shell words that exec the child's own command line, e.g. 'ip netns exec host-b env "
+             "DCMG_ZENOH_CONFIG=/etc/b/client.json5' (repeatable; docs/deploy.md, \"Several hosts on one "
+             "machine\")")
 CONTINGENCY_KINDS = ("splits", "links", "dgs", "lines", "loads")
 _KINDS_EXPECT = "a comma list of splits, links, dgs, lines, loads; or none"
 _KINDS_RE = r"^\s*((none|splits|links|dgs|lines|loads)\s*(,\s*(none|splits|links|dgs|lines|loads)\s*)*)?$"
@@ -241,8 +245,10 @@ class UpOptions(Options, kw_only=True):
     period: opt(float, "control period [s]", gt=0) = PERIOD
     out: opt(str, "output directory") = "out/up"
     listen: opt(str, "the launcher's zenoh router endpoint", metavar="ENDPOINT") = DEFAULT_ENDPOINT
-    connect: opt(str | None, "join an existing zenoh router instead of listening",
-                 metavar="ENDPOINT") = None
+    connect: opt(str | None, "join an existing zenoh router instead of listening (with "
+                             "$DCMG_ZENOH_CONFIG: a deployment's router; every child is then its "
+                             "client, see docs/deploy.md)", metavar="ENDPOINT") = None
+    wrap: opt(tuple[str, ...], WRAP_HELP, metavar="ROLE=COMMAND") = ()
     monitor: opt(bool, "also start `dcmg monitor`") = False
     record: opt(str, "recorder streams: 'all' or 'essential' (truth, controller logs, configs, "
                      "acks, events, status, ctl, faults) or a comma list") = "all"
@@ -264,6 +270,10 @@ class DrillOptions(Options, kw_only=True):
     mode: opt(Mode | None, "override the drill's mode") = None
     period: opt(float | None, "override the drill's control period [s]", gt=0) = None
     listen: opt(str | None, "the launcher's endpoint (default: a free loopback port)") = None
+    connect: opt(str | None, "join an existing zenoh router instead of listening (with "
+                             "$DCMG_ZENOH_CONFIG: a deployment's router, see docs/deploy.md)",
+                 metavar="ENDPOINT") = None
+    wrap: opt(tuple[str, ...], WRAP_HELP, metavar="ROLE=COMMAND") = ()
     timeout: opt(float, "plant: lockstep command timeout [s]", gt=0) = PLANT_TIMEOUT
     rt_priority: RtPriority = 0
     sensor_noise: opt(OnOff | None, "override the drill's sensor noise (the plant's instruments, "

@@ -166,7 +166,11 @@ def client_config(connect: str | None = None):
 
 def router_config(listen: str = DEFAULT_ENDPOINT, connect: str | None = None):
     """The launcher's session: a router listening on `listen` (or connecting to an
-    existing router with `connect`, then listening nowhere)."""
+    existing router with `connect`, then listening nowhere; with $DCMG_ZENOH_CONFIG, a
+    deployment's router: that file's session, e.g. a client over mutual TLS, see
+    docs/deploy.md)."""
+    if connect and os.environ.get(ENV_CONFIG):
+        return file_config(os.environ[ENV_CONFIG], connect)
     if connect:
         return make_config(mode="peer", listen=["tcp/127.0.0.1:0"], connect=[connect])
     return make_config(mode="router", listen=[listen])

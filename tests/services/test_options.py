@@ -43,10 +43,12 @@ CHANGED = {
         scenario=SCEN, design="d.json", mode="realtime", duration=2.0, period=2e-3, out="/tmp/u",
         listen="tcp/127.0.0.1:1", connect="tcp/127.0.0.1:2", monitor=True, record="essential",
         redesign=False, redesign_initial=True, margin=0, timeout=1.0, start_timeout=5.0,
-        wall_timeout=9.0, rt_priority=1, sensor_noise="off", sensor_seed=5),
+        wall_timeout=9.0, rt_priority=1, sensor_noise="off", sensor_seed=5,
+        wrap=("plant=ip netns exec h1", "controller/0=env A='x y' nice")),
     O.DrillOptions: O.DrillOptions(drill="link-drop", out="/tmp/d", mode="realtime", period=2e-3,
                                    listen="tcp/127.0.0.1:3", timeout=1.0, rt_priority=2, list=True,
-                                   sensor_noise="off", all=True),
+                                   sensor_noise="off", all=True, connect="tls/10.0.0.1:7447",
+                                   wrap=("manager=ip netns exec h2",)),
 }
 
 # the modules whose add_parser(subparsers) is the service's own command line
