@@ -252,6 +252,9 @@
         "router": {
           "condition": "service_healthy"
         },
+        "recorder": {
+          "condition": "service_healthy"
+        },
         "manager": {
           "condition": "service_started"
         },
