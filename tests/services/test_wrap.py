@@ -44,10 +44,11 @@ def test_a_wrapped_child_and_its_restart_run_under_the_prefix(tmp_path):
         c = sup.spawn_service("router", "router", opts)
         assert c.argv[:2] == ["env", "DCMG_WRAPPED=yes"] and c.argv[2] == sys.executable, c.argv
         t_end = time.monotonic() + 10
-        while "services.router" not in _cmdline(c.pid) and c.poll() is None and time.monotonic() < t_end:
+        while not _cmdline(c.pid).startswith(f"{sys.executable} -m services.router") and c.poll() is None \
+                and time.monotonic() < t_end:  # until `env` has exec'd the service
             time.sleep(0.01)
         env = Path(f"/proc/{c.pid}/environ").read_bytes().split(b"\0") if c.poll() is None else None
-        assert env is None or b"DCMG_WRAPPED=yes" in env
+        assert env is not None and b"DCMG_WRAPPED=yes" in env
         c.proc.wait(30)
         r = sup.restart("router")
         assert r.argv == c.argv, (r.argv, c.argv)  # the same prefix and command line
