@@ -432,3 +432,27 @@ def test_write_configs_certs_dir_changes_only_the_paths(tmp_path):
         back = json.loads(json.dumps(mine).replace("/srv/tls/", "/run/dcmg/tls/")
                           .replace("tls/10.0.0.1:7447", "tls/router:7447"))
         assert back == deployed, name
+
+
+def test_deploy_doc_netns_recipe():
+    """docs/deploy.md's namespaces recipe: valid bash, the deployment's own tools
+    (make-certs.sh with the router's address as SAN, write-configs --certs-dir, the
+    compose commands) and the drill attached with --connect and --wrap."""
+    doc = DEPLOY_MD.read_text()
+    m = re.search(r"^## Several hosts on one machine: network namespaces\n(.*?)(?=^## )", doc, re.S | re.M)
+    assert m, "docs/deploy.md needs a section '## Several hosts on one machine: network namespaces'"
+    blocks = re.findall(r"```bash\n(.*?)```", m.group(1), re.S)
+    assert len(blocks) >= 2, "the recipe: the services, then the drill"
+    for b in blocks:
+        r = subprocess.run(["bash", "-n"], input=b, text=True, capture_output=True)
+        assert r.returncode == 0, r.stderr
+    text = "\n".join(blocks)
+    for s in ('DCMG_ROUTER_SANS="IP:10.231.0.1" docker/make-certs.sh', "write-configs", "--certs-dir",
+              "services.router --config", "services.drill link-drop", "--connect tls/10.231.0.1:7447",
+              "--wrap", "DCMG_IDENTITY=launcher", "ip netns del"):
+        assert s in text, f"the namespaces recipe lacks {s!r}"
+    services = load_compose()["services"]
+    for name in ("manager", "plant", "recorder"):  # compose's commands, the endpoint aside
+        cmd = " ".join(services[name]["command"][1:]).replace("tls/router:7447", "tls/10.231.0.1:7447")
+        cmd = cmd.replace("--out /data", "--out $W/out")
+        assert f"services.{name} {cmd}" in re.sub(r"\s*\\\n\s*", " ", text), (name, cmd)

@@ -62,6 +62,16 @@ def _require(ok: bool, why: str) -> None:
     pytest.skip(why)
 
 
+def test_without_namespaces_ci_fails_and_elsewhere_skips(monkeypatch):
+    monkeypatch.setenv("CI", "true")
+    with pytest.raises(pytest.fail.Exception, match="CI=true"):
+        _require(False, "`ip netns add` is not permitted here")
+    monkeypatch.delenv("CI")
+    with pytest.raises(pytest.skip.Exception):
+        _require(False, "`ip netns add` is not permitted here")
+    _require(True, "")
+
+
 @pytest.fixture(scope="module")
 def dep(tmp_path_factory):
     _require(shutil.which("openssl") is not None, "openssl not installed")
