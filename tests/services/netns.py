@@ -300,6 +300,7 @@ class Deployment:
         self.certs = make_certs(self.workdir / "certs", f"IP:{self.router_ip}")
         self.compose = load_compose({"DCMG_ROUTER": self.endpoint})
         self.services: dict[str, Service] = {}
+        self.healthy: set[str] = set()  # services whose health check passed (up)
         self.out = self.workdir / "out"  # the recorder's /data (compose: ../out/compose)
         self.out.mkdir(parents=True, exist_ok=True)
         self.base_env = {k: v for k, v in os.environ.items()
@@ -423,19 +424,22 @@ class Deployment:
             done += ready
         return done
 
-    def up(self, timeout: float = 120.0) -> dict[str, subprocess.Popen]:
-        """`docker compose up` emulated: each service started once its dependencies are
-        started (service_started) or pass the health check (service_healthy)."""
-        procs: dict[str, subprocess.Popen] = {}
-        healthy: set[str] = set()
+    def up(self, timeout: float = 120.0, only=None, procs: dict | None = None) -> dict[str, subprocess.Popen]:
+        """`docker compose up [only...]` emulated: each service started once its dependencies
+        are started (service_started) or pass the health check (service_healthy); `procs`:
+        the services already up (a second call starts the rest)."""
+        procs = {} if procs is None else procs
         t_end = time.monotonic() + timeout
         for name in self.order():
+            if name in procs or (only is not None and name not in only):
+                continue
             for dep, cond in self.compose["services"][name].get("depends_on", {}).items():
-                if cond.get("condition") == "service_healthy" and dep not in healthy:
+                if dep not in procs:
+                    raise ValueError(f"{name} depends on {dep}, which is not up")
+                if cond.get("condition") == "service_healthy" and dep not in self.healthy:
                     self.wait_healthy(dep, max(1.0, t_end - time.monotonic()), procs.get(dep))
-                    healthy.add(dep)
+                    self.healthy.add(dep)
             procs[name] = self.start(name)
-        self.procs = procs
         return procs
 
     def down(self, procs: dict[str, subprocess.Popen], grace: float = 20.0) -> dict[str, int]:
@@ -445,6 +449,7 @@ class Deployment:
         for name in reversed(self.order()):
             if name in procs:
                 rcs[name] = self.lab.stop(procs[name], grace)
+        self.healthy.clear()
         return rcs
 
 

@@ -163,8 +163,10 @@ def _probe_from_rogue(dep, cfg: Path) -> subprocess.CompletedProcess:
 
 def test_paper_realtime_across_namespaces_and_rogues_denied(dep, tmp_path):
     t0 = time.monotonic()
-    procs = dep.up(timeout=150)
-    t_up = time.monotonic() - t0
+    # everything but the plant (whose start begins the realtime run): the rogues meet the
+    # live controllers, and their own start-up does not load the machine during the run
+    others = [n for n in dep.compose["services"] if n != "plant"]
+    procs = dep.up(timeout=150, only=others)
     try:
         # one network namespace per service, none of them ours
         spaces = {n: _netns_of(p, dep.python) for n, p in procs.items()}
@@ -199,8 +201,15 @@ def test_paper_realtime_across_namespaces_and_rogues_denied(dep, tmp_path):
         assert rogue["config"] is not None, rogue  # it may ask its own DG's config ...
         assert rogue["config"]["guard_would_accept"] is True, rogue  # ... and its forgery verifies at DG 1
 
+        dep.up(timeout=150, procs=procs)  # the plant (compose: once the recorder is healthy)
+        t_up = time.monotonic() - t0
+        assert set(procs) == set(dep.compose["services"])
         rc = procs["plant"].wait(150)
         plant_log = dep.tail("plant", 200)
+        if rc != 0 and "OverflowError" in plant_log:
+            pytest.fail(f"the realtime closed loop diverged and the plant stopped (exit {rc}): most "
+                        f"commands missed their 1 ms deadline - the machine is too loaded for 1 kHz "
+                        f"(load average {os.getloadavg()[0]:.1f}):\n{plant_log[-1500:]}")
         assert rc == 0, f"plant exited {rc}:\n{plant_log[-3000:]}"
     finally:
         rcs = dep.down(procs)
