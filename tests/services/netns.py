@@ -442,6 +442,23 @@ class Deployment:
             procs[name] = self.start(name)
         return procs
 
+    def wait_recorded(self, n_ticks: int, timeout: float = 20.0) -> list[int]:
+        """Until the recorder's flushed parts hold the plant's truth of ticks 0..n_ticks-1 (the
+        last batches may still be crossing the router when the plant exits), or `timeout`;
+        the ticks recorded so far.  What an operator checks before `docker compose down`."""
+        from services.drill_judge import plant_rows
+        from services.recorder import load_streams
+
+        t_end = time.monotonic() + timeout
+        while True:
+            try:
+                ticks = sorted({m.tick for m in plant_rows(load_streams(self.out / "streams.parquet"))})
+            except (FileNotFoundError, OSError, ValueError):
+                ticks = []
+            if ticks == list(range(n_ticks)) or time.monotonic() > t_end:
+                return ticks
+            time.sleep(0.5)
+
     def down(self, procs: dict[str, subprocess.Popen], grace: float = 20.0) -> dict[str, int]:
         """`docker compose down`: SIGTERM in reverse start order (dependents first, the router
         last); exit codes."""

@@ -211,6 +211,10 @@ def test_paper_realtime_across_namespaces_and_rogues_denied(dep, tmp_path):
                         f"commands missed their 1 ms deadline - the machine is too loaded for 1 kHz "
                         f"(load average {os.getloadavg()[0]:.1f}):\n{plant_log[-1500:]}")
         assert rc == 0, f"plant exited {rc}:\n{plant_log[-3000:]}"
+        n = int(round(10.0 / 1e-3)) + 1  # the paper scenario: 10 s at h = 1 ms, ticks 0..10000
+        t_rec = time.monotonic()
+        got = dep.wait_recorded(n, timeout=20.0)
+        print(f"\nrecorder: {len(got)} of {n} ticks {time.monotonic() - t_rec:.1f} s after the plant's exit")
     finally:
         rcs = dep.down(procs)
     stats = [ln for ln in plant_log.splitlines() if "realtime:" in ln]
@@ -221,8 +225,9 @@ def test_paper_realtime_across_namespaces_and_rogues_denied(dep, tmp_path):
 
     st = load_streams(dep.out / "streams.parquet")
     ticks = [m.tick for m in plant_rows(st)]
-    n = int(round(10.0 / 1e-3)) + 1  # the paper scenario: 10 s at h = 1 ms, ticks 0..10000
-    assert ticks == list(range(n)), (len(ticks), ticks[:3], ticks[-3:])
+    missing = sorted(set(range(n)) - set(ticks))
+    assert ticks == list(range(n)), (f"{len(missing)} ticks missing ({missing[:3]}..{missing[-3:]}); "
+                                     f"the recorder's summary: {(dep.out / 'recorder.json').read_text()[:600]}")
     # the ACL dropped the forgery: no config of its epoch anywhere, every config the manager's
     master = S.parse_key((dep.certs / "config-master.key").read_text())
     cfgs = st.get("config", [])
