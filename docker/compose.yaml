@@ -146,6 +146,7 @@ services:
       - ./certs/plant.key:/run/dcmg/tls/client.key:ro
     depends_on:                    # the plant starts ticking once every controller is alive
       router: {condition: service_healthy}
+      recorder: {condition: service_healthy}   # its first tick is recorded
       manager: {condition: service_started}
       controller-0: {condition: service_started}
       controller-1: {condition: service_started}

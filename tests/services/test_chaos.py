@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 
-from dcmg_model import scenarios
 from dcmg_model.schema import DGLeaveEvent, DGTripEvent, LineEvent, LoadEvent
 from services import drill as D
 from services.chaos import AWAY_S, KINDS, SLOT, schedule, to_toml

@@ -43,34 +43,12 @@ PROVIDERS = {"router": "services.router", "plant": "services.plant", "controller
              "manager": "services.manager", "recorder": "services.recorder"}
 
 
-_VAR = re.compile(r"\$\{([A-Z_][A-Z0-9_]*)(?::-([^}]*))?\}")
-
-
-def interpolate(obj, env: dict | None = None):
-    """Compose variable interpolation (${VAR} and ${VAR:-default}) with `env` (default: none
-    set, i.e. the defaults that docs/deploy.md's one-host steps use)."""
-    env = {} if env is None else env
-    if isinstance(obj, str):
-        def sub(m):
-            if m.group(1) in env and env[m.group(1)] != "":
-                return env[m.group(1)]
-            if m.group(2) is None:
-                raise AssertionError(f"compose: ${{{m.group(1)}}} has no default")
-            return m.group(2)
-        return _VAR.sub(sub, obj)
-    if isinstance(obj, list):
-        return [interpolate(x, env) for x in obj]
-    if isinstance(obj, dict):
-        return {k: interpolate(v, env) for k, v in obj.items()}
-    return obj
-
-
 def load_compose(path: Path = COMPOSE) -> dict:
-    """The compose document, anchors and merge keys resolved, extension fields (x-*) dropped,
-    interpolated."""
-    doc = yaml.safe_load(path.read_text())
-    assert isinstance(doc, dict), f"{path}: not a YAML mapping"
-    return interpolate({k: v for k, v in doc.items() if not str(k).startswith("x-")})
+    """The compose document with the defaults that docs/deploy.md's one-host steps use (no
+    variable set): tests/services/netns.py's reader (anchors, merge keys, x-* dropped)."""
+    from .netns import load_compose as load
+
+    return load({}, path)
 
 
 @pytest.fixture(scope="module")
@@ -448,3 +426,57 @@ def test_deploy_doc_one_host_steps_match_compose(services):
     for name, svc in services.items():
         line = "dcmg " + " ".join(svc["command"])
         assert line in sec, f"docs/deploy.md does not show `{line}` for {name}"
+
+
+def test_make_certs_default_identities_are_the_acl_identities():
+    """docker/make-certs.sh without DCMG_CERT_IDENTITIES makes a certificate for every
+    identity of the router ACL (services/security.grants): a deployment can run every
+    role, the drill's `launcher` (faults/set, docs/deploy.md) included; and no certificate
+    for a CN the ACL does not know."""
+    text = (DOCKER / "make-certs.sh").read_text()
+    m = re.search(r'^ids="\$\{DCMG_CERT_IDENTITIES:-([^}]*)\}"', text, re.M)
+    assert m, "make-certs.sh: ids=\"${DCMG_CERT_IDENTITIES:-...}\" not found"
+    default = m.group(1).split()
+    acl = list(S.grants(S.DEPLOY["grid"], S.DEPLOY["n_dg"]))
+    assert sorted(default) == sorted(acl), (default, acl)
+    assert f'"{m.group(1)}"' in text.split("set -euo")[0], "the header's documented default differs"
+
+
+def test_write_configs_certs_dir_changes_only_the_paths(tmp_path):
+    """`write-configs --certs-dir DIR --connect EP` (a host without containers,
+    tests/services/netns.py): the deployed files with the certificate paths and the clients'
+    endpoint replaced, nothing else."""
+    rc = S._main(["write-configs", str(tmp_path), "--certs-dir", "/srv/tls/", "--connect", "tls/10.0.0.1:7447"])
+    assert rc == 0
+    for name in ("client.json5", "router.json5"):
+        mine = S.loads_json5((tmp_path / name).read_text())
+        deployed = S.loads_json5((DOCKER / "zenoh" / name).read_text())
+        tls = mine["transport"]["link"]["tls"]
+        assert all(v.startswith("/srv/tls/") and "//" not in v for k, v in tls.items() if k != "enable_mtls"), tls
+        back = json.loads(json.dumps(mine).replace("/srv/tls/", "/run/dcmg/tls/")
+                          .replace("tls/10.0.0.1:7447", "tls/router:7447"))
+        assert back == deployed, name
+
+
+def test_deploy_doc_netns_recipe():
+    """docs/deploy.md's namespaces recipe: valid bash, the deployment's own tools
+    (make-certs.sh with the router's address as SAN, write-configs --certs-dir, the
+    compose commands) and the drill attached with --connect and --wrap."""
+    doc = DEPLOY_MD.read_text()
+    m = re.search(r"^## Several hosts on one machine: network namespaces\n(.*?)(?=^## )", doc, re.S | re.M)
+    assert m, "docs/deploy.md needs a section '## Several hosts on one machine: network namespaces'"
+    blocks = re.findall(r"```bash\n(.*?)```", m.group(1), re.S)
+    assert len(blocks) >= 2, "the recipe: the services, then the drill"
+    for b in blocks:
+        r = subprocess.run(["bash", "-n"], input=b, text=True, capture_output=True)
+        assert r.returncode == 0, r.stderr
+    text = "\n".join(blocks)
+    for s in ('DCMG_ROUTER_SANS="IP:10.231.0.1" docker/make-certs.sh', "write-configs", "--certs-dir",
+              "services.router --config", "services.drill link-drop", "--connect tls/10.231.0.1:7447",
+              "--wrap", "DCMG_IDENTITY=launcher", "ip netns del"):
+        assert s in text, f"the namespaces recipe lacks {s!r}"
+    services = load_compose()["services"]
+    for name in ("manager", "plant", "recorder"):  # compose's commands, the endpoint aside
+        cmd = " ".join(services[name]["command"][1:]).replace("tls/router:7447", "tls/10.231.0.1:7447")
+        cmd = cmd.replace("--out /data", "--out $W/out")
+        assert f"services.{name} {cmd}" in re.sub(r"\s*\\\n\s*", " ", text), (name, cmd)

@@ -708,7 +708,6 @@ def _failover_figures(d, rep, out):
     """manager-failover (issue 17): the standby took the lease with a newer term, its
     re-design after the takeover and the one without the lost link are certified, every
     config the controllers took after the takeover is of the new term, nothing was lost."""
-    from services import protocol as P
     from services.recorder import load_streams
 
     reasons = [r["reason"] for r in rep["reconfigs"]]

@@ -46,10 +46,12 @@ CHANGED = {
         listen="tcp/127.0.0.1:1", connect="tcp/127.0.0.1:2", monitor=True, dashboard="127.0.0.1:8051",
         record="essential",
         redesign=False, redesign_initial=True, margin=0, timeout=1.0, start_timeout=5.0,
-        wall_timeout=9.0, rt_priority=1, sensor_noise="off", sensor_seed=5, managers=2),
+        wall_timeout=9.0, rt_priority=1, sensor_noise="off", sensor_seed=5, managers=2,
+        wrap=("plant=ip netns exec h1", "controller/0=env A='x y' nice")),
     O.DrillOptions: O.DrillOptions(drill="link-drop", out="/tmp/d", mode="realtime", period=2e-3,
                                    listen="tcp/127.0.0.1:3", timeout=1.0, rt_priority=2, list=True,
-                                   sensor_noise="off", all=True, chaos=3, faults=2, grid="islands8"),
+                                   sensor_noise="off", all=True, connect="tls/10.0.0.1:7447",
+                                   wrap=("manager=ip netns exec h2",), chaos=3, faults=2, grid="islands8"),
 }
 
 # the modules whose add_parser(subparsers) is the service's own command line
