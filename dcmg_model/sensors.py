@@ -284,7 +284,9 @@ class SensorModel(msgspec.Struct, forbid_unknown_fields=True, dict=True):
                 continue
             iv = inv[i]
             if iv:
-                q = round((x - lo[i]) * iv)
+                y = (x - lo[i]) * iv
+                # an infinite value (a diverged plant) saturates like any value out of range
+                q = -1 if y < -1.0 else top + 1 if y > top + 1.0 else round(y)
                 if q < 0:
                     q = 0
                     self._sat(name)

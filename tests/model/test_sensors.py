@@ -209,3 +209,14 @@ def test_one_tick_and_many_ticks_read_alike(grid):
     one = np.array([b.measure("I_t", int(k), x) for k, x in zip(ticks, X)])
     assert np.array_equal(many, one)
     assert a.saturated["I_t"] == b.saturated["I_t"] > 0
+
+
+def test_an_infinite_value_saturates_instead_of_crashing(grid):
+    """A diverged plant (a state at +-inf) reads at the ends of the scale and counts as
+    saturated; the per-tick path and the vector path agree (no OverflowError in the plant)."""
+    s = SensorModel.default(grid, seed=2)
+    inf = float("inf")
+    V, I_t, I_load, I_l = s.measure_all(7, [inf, -inf, 48.0, float("nan")], [0.0] * 4, [0.0] * 4, [0.0] * 4)
+    vec = s.measure("V", 7, np.array([inf, -inf, 48.0, np.nan]))
+    assert V[0] == vec[0] and V[1] == vec[1] and V[0] > 48.0 > V[1] and np.isnan(V[3]) and np.isnan(vec[3])
+    assert s.saturated["V"] >= 4
