@@ -321,11 +321,11 @@ def grants(grid: str, n_dg: int) -> dict[str, dict[str, list[str]]]:
         return out
 
     g: dict[str, dict[str, list[str]]] = {}
-    g["manager"] = role({
-        "put": [K.config(star), K.events, K.permit, K.status("manager")],
+    g["manager"] = role({  # (its lease on manager/state: a standby follows it, services/manager/lease.py)
+        "put": [K.config(star), K.events, K.permit, K.status("manager"), K.manager_state],
         "declare_queryable": [K.config(star), K.design],
         "reply": [K.config(star), K.design],
-        "declare_subscriber": [K.telemetry, K.ack(star), K.status("**")],
+        "declare_subscriber": [K.telemetry, K.ack(star), K.status("**"), K.manager_state],
         "liveliness_token": [K.alive("manager")],
     })
     g["plant"] = role({
