@@ -16,24 +16,24 @@ kind                what                                                        
 ==================  ===========================================================  =====
 ``link-drop``       one consensus link between physical neighbours dropped        3
                     for good (at most one per drill: lost links are not restored)
-``link-loss``       10 % loss on every link for 2 s                               4
-``link-delay``      2 ticks + up to 2 of jitter on every link for 2 s             4
-``link-isolate``    every link to and from one DG dropped for 2 s (at most one)   4
+``link-loss``       10 % loss on every link for 2 s                               5
+``link-delay``      2 ticks + up to 2 of jitter on every link for 2 s             5
+``link-isolate``    every link to and from one DG dropped for 2 s (at most one)   5
 ``controller-kill`` one controller SIGKILLed, started again 3 s later             9
 ``double-kill``     two controllers killed at the same tick, both started again   9
                     at the same tick 3 s later (needs N >= 3)
 ``manager-kill``    the manager SIGKILLed and started again at once (--resume)    7
-``line-outage``     a line opens (a split where it is a bridge), recloses 3 s     6
+``line-outage``     a line opens (a split where it is a bridge), recloses 4 s     8
                     later (a close between islands goes through the synchronism
                     check)
 ``load-step``       half of one DG's constant-current load switched on, or off     3
                     again, through a 100 ms soft start
-``dg-trip``         one DG's breaker trips, recloses (the DG joins) 3 s later;     6
+``dg-trip``         one DG's breaker trips, recloses (the DG joins) 3 s later;     7
                     the 200 ms after the trip are left out of the band during
                     (``ignore_during``): the trip interrupts the DG's current at
                     once, a breaker step that no controller holds within 5 %
                     (docs/drills.md, "The voltage band"); the band after is judged
-``dg-leave``        one DG leaves gracefully, joins again 3 s later               6
+``dg-leave``        one DG leaves gracefully, joins again 3 s later               7
 ==================  ===========================================================  =====
 
 Spacing rules: the slots do not overlap, and each holds its fault *and its recovery* (the
@@ -56,11 +56,14 @@ KINDS = ("link-drop", "link-loss", "link-delay", "link-isolate", "controller-kil
          "manager-kill", "line-outage", "load-step", "dg-trip", "dg-leave")
 # a restarted process needs 2-6 s of wall time to be back (imports, session, config), the
 # lockstep plant runs on meanwhile at about 1000 ticks/s: its slot leaves it 6 s after the restart
-SLOT = {"link-drop": 3.0, "link-loss": 4.0, "link-delay": 4.0, "link-isolate": 4.0, "controller-kill": 9.0,
-        "double-kill": 9.0, "manager-kill": 7.0, "line-outage": 6.0, "load-step": 3.0, "dg-trip": 6.0,
-        "dg-leave": 6.0}
+# (the 2 s link faults and the lines get more: their end and a reclose are handled by a re-design
+# each - a restored link, a line state the table may not hold yet: measured up to 2.5 s)
+SLOT = {"link-drop": 3.0, "link-loss": 5.0, "link-delay": 5.0, "link-isolate": 5.0, "controller-kill": 9.0,
+        "double-kill": 9.0, "manager-kill": 7.0, "line-outage": 8.0, "load-step": 3.0, "dg-trip": 7.0,
+        "dg-leave": 7.0}
 AWAY_S = 3.0  # [s] a killed controller is away this long
-BACK_S = 3.0  # [s] a line / DG is back this long after it went
+BACK_S = 3.0  # [s] a DG is back this long after it went
+LINE_BACK_S = 4.0  # [s] a line recloses this long after it opened
 START_S = 0.5
 TRIP_IGNORE_S = 0.2  # [s] after a DG trip, left out of band_during (a breaker step: docs/drills.md)
 
@@ -134,7 +137,7 @@ def _add(d: Drill, kind: str, t: float, rng: random.Random, grid, nbrs, load_on,
         d.faults.append(ProcessFault(t=t, process="manager", restart=True))
     elif kind == "line-outage":
         ln = grid.lines[rng.randrange(grid.L)].name
-        d.events += [LineEvent(t=t, line=ln, closed=False), LineEvent(t=t + BACK_S, line=ln, closed=True)]
+        d.events += [LineEvent(t=t, line=ln, closed=False), LineEvent(t=t + LINE_BACK_S, line=ln, closed=True)]
     elif kind == "load-step":
         i = rng.randrange(N)
         load_on[i] = not load_on[i]
