@@ -58,11 +58,11 @@ class Contingencies:
         self.request: CertRequest | None = None  # taken by the thread
         self.thread: threading.Thread | None = None
 
-    def fill(self, budget_s=None, pause=None, solve=None, kinds=None, key=None) -> dict:
-        """Fill the table for the configuration in force, or `key` (see Redesigner.precompute);
-        saved."""
+    def fill(self, budget_s=None, pause=None, solve=None, kinds=None, key=None, must=()) -> dict:
+        """Fill the table for the configuration in force, or `key` (see Redesigner.precompute;
+        `must`: kinds finished past the budget); saved."""
         r = self.rd.precompute(self.config_key() if key is None else key, budget_s=budget_s, pause=pause,
-                               solve=solve, kinds=self.kinds if kinds is None else kinds)
+                               solve=solve, kinds=self.kinds if kinds is None else kinds, must=must)
         self.counters["contingencies_solved"] += r["solved"]
         if self.out and r["solved"]:
             try:

@@ -130,7 +130,8 @@ class ManagerCore:
                 k0 = self.config_key()
                 if rd.anticipated and "loads" in kinds(opts.contingencies):
                     k0 = (*k0[:3], rd.anticipated[0])
-                r = self.table.fill(budget_s=opts.precompute_s, kinds=kinds(opts.contingencies), key=k0)
+                r = self.table.fill(budget_s=opts.precompute_s, kinds=kinds(opts.contingencies), key=k0,
+                                    must=("splits",))  # islands get their design at once
                 self.precomputed = r
                 log(self.name, "contingency table at start: {solved} certified re-designs in {s:.1f} s, "
                                "{failed} without one, {left} left for the background".format(**r))

@@ -171,6 +171,10 @@ class TableFile(msgspec.Struct):
 CERTIFIED = "certified re-design (codesign.pipeline.redesign_without)"
 
 
+MUST_CAP_FACTOR = 2.0  # precompute: the must-kinds past the budget, up to this x the budget (the
+# launcher waits 60 s for every process: 2 x the default 20 s budget leaves the rest of the start)
+
+
 class Redesigner:
     """Certified re-designs for the configuration the plant is in, kept in a table.
 
@@ -372,20 +376,27 @@ class Redesigner:
         return out
 
     def precompute(self, key: Key, budget_s: float | None = None, pause=None, solve=None,
-                   kinds=("links", "dgs", "lines")) -> dict:
+                   kinds=("links", "dgs", "lines"), must=()) -> dict:
         """Fill the table for `key` and its single contingencies; stops after budget_s [s]
-        or when pause() is true.  solve(key) -> (gains, solve_s, how): where the SDPs run
-        (default: here; the manager passes its solver process).  Returns counts."""
+        or when pause() is true, except for the contingencies of the kinds in `must` (the
+        splits: an island must get its certified design at once), which are finished past
+        the budget (up to MUST_CAP_FACTOR x budget_s: a slow machine is not a hang).
+        solve(key) -> (gains, solve_s, how): where the SDPs run (default: here; the manager
+        passes its solver process).  Returns counts."""
         t0 = time.perf_counter()
         done = failed = 0
         solve = solve or self.gains
         known = lambda k: k in self.cache or k in self.failed  # noqa: E731
+        needed = {key, *self.neighbours(key, tuple(k for k in kinds if k in must))} if must else set()
         todo = [] if (self.gains(key, solve=False) is not None or key in self.failed) else [key]
         if not todo:
             todo = [k for k in self.neighbours(key, kinds) if not known(k)]
         n = 0
         while n < len(todo):
-            if (budget_s is not None and time.perf_counter() - t0 > budget_s) or (pause and pause()):
+            el = time.perf_counter() - t0
+            over = budget_s is not None and el > budget_s
+            capped = over and budget_s > 0 and el > MUST_CAP_FACTOR * budget_s
+            if (over and (todo[n] not in needed or capped)) or (pause and pause()):
                 break
             k = todo[n]
             n += 1
@@ -445,7 +456,9 @@ class Redesigner:
         Without a certified starting design: reaction()."""
         t0 = time.perf_counter()
         if not self.enabled:
-            d = reaction(grid, st, last, lost_links, absent, self.u_hold, self.V_fix)
+            # the starting design less what is lost or gone now (every design of this mode is one:
+            # a restored link comes back with its starting gain, docs/drills.md "Restored links")
+            d = reaction(grid, st, self.design0, lost_links, absent, self.u_hold, self.V_fix)
             info = RedesignInfo(method="links removed by the manager" if (lost_links or absent) else "gains kept",
                                 certified=d.certified, covers=d.certificate.covers.text())
         else:

@@ -244,3 +244,25 @@ def test_plant_sheds_a_dead_island_precharges_and_picks_it_up(paper5):
     for j in range(k, k + int(PICKUP_RAMP_S / 1e-3) + 2):
         ev.apply(j, st, xp)
     assert (st.loads.Y[4], st.loads.I[4], st.loads.P[4]) == pytest.approx((Y0, I0, P0))
+
+
+def test_the_splits_are_certified_at_start_past_the_budget(paper5):
+    """The manager's start: the 'splits' contingencies are finished past precompute_s (an
+    island must get its certified design at once, docs/theory.md §13); the others stop at the
+    budget.  Budget 0: only the must-kinds are solved."""
+    from services.manager import Redesigner
+    from services.manager.detect import ChangeDetector
+
+    sc, d0 = paper5
+    g = sc.grid
+    R = Redesigner(sc, d0)
+    ch = ChangeDetector(g, d0, 0.05, 50)
+    R.anticipate(ch.threshold * ch.I_nom, ch.est.gamma_lo, ch.est.gamma_hi)
+    k0 = R.key(PlantState.nominal(g), estimate=R.extra[R.anticipated[0] - 1])
+    r = R.precompute(k0, budget_s=0.0, kinds=("splits", "links"), must=())
+    assert r["solved"] == 0 and r["left"] >= 1, r  # no budget, nothing required: nothing solved
+    r = R.precompute(k0, budget_s=0.0, kinds=("splits", "links"), must=("splits",))
+    assert r["solved"] == 3, r  # the key, then L1 (DG1 alone) and L5 (DG5 alone); no link
+    splits = [k for k in R.neighbours(k0, ("splits",))]
+    assert len(splits) == 2 and all(k in R.cache for k in splits)
+    assert not [k for k in R.neighbours(k0, ("links",)) if k in R.cache]

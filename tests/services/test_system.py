@@ -139,9 +139,14 @@ def test_b_load_step_redesign(tmp_path, design_file):
 
 def test_c_reconfiguration_changes_subscriptions(tmp_path, design_file):
     """DG1 (index 0, a leaf) listens only to DG2 (index 1).  A lost link 0 <- 1 is reported
-    (as controller 0 would after k stale ticks); the manager re-designs without it and
-    controller 0 must undeclare its subscriber: the shares of DG 1 it receives stop
-    while the system keeps running and the other listeners of DG 1 still receive them."""
+    (as controller 0 would after k stale ticks) while DG 1's shares actually arrive: the
+    manager re-designs without it - controller 0's law no longer uses DG 1 (its config's
+    peers leave it out) but its config watches it (Config.watch), so it keeps DG 1's
+    subscriber and reports its shares fresh; the manager restores the link 200 ticks later
+    and re-designs with it (docs/drills.md "Restored links").  The other listeners of DG 1
+    receive its shares throughout; the system keeps running."""
+    from services.recorder import load_streams
+
     with launcher(tmp_path, "--scenario", "paper", "--design", str(design_file), "--duration", "8",
                   "--record", "essential") as (p, ep, out):
         with open_session(client_config(ep)) as s:
@@ -157,22 +162,25 @@ def test_c_reconfiguration_changes_subscriptions(tmp_path, design_file):
                     time.sleep(LOST_AFTER_S + 0.05)
                 s.put(P.Keys("paper").status("controller", 0),
                       P.encode(P.Status(V, "controller", 0, 10**6, 1, {}, [1], {}, "injected")))
-            m = wait_for(lambda: (m := w.get("controller/0")) and m.text == "" and m.epoch >= 2 and m,
-                         20, "controller 0 to drop its subscriber of DG 1")
-            assert m.counters.get("unsubscribe", 0) >= 1
-            n1 = m.counters.get("rx.share.1", 0)
-            t1 = m.tick
+            m = wait_for(lambda: (m := w.get("controller/0")) and m.epoch >= 3 and m, 30,
+                         "controller 0 on the epoch that restores the link")
+            t1, n1 = m.tick, m.counters.get("rx.share.1", 0)
             time.sleep(1.0)
             m2 = w.get("controller/0")
             assert m2.tick > t1 + 100, "the system must still be running"
-            assert m2.counters.get("rx.share.1", 0) == n1, "still receiving shares of DG 1"
-            # the others still receive DG 1's shares (its publisher is alive)
+            assert m2.counters.get("rx.share.1", 0) > n1, "listening to DG 1 again"
             c2 = w.get("controller/2")
-            assert c2.counters.get("rx.share.1", 0) > 0
+            assert c2.counters.get("rx.share.1", 0) > 0  # the others heard DG 1 throughout
         rc = p.wait(60)
     man = json.loads((out / "manager.json").read_text())
-    assert any("lost links [(0, 1)]" in r["reason"] for r in man["reconfigs"]), man["reconfigs"]
-    assert [0, 1] in man["lost_links"]
+    rec = {r["reason"]: r for r in man["reconfigs"]}
+    lost = next(r for k, r in rec.items() if "lost links [(0, 1)]" in k)
+    back = next(r for k, r in rec.items() if "links restored [(0, 1)]" in k)
+    assert lost["lost_links"] == [[0, 1]] and back["lost_links"] == [] and back["epoch"] > lost["epoch"]
+    assert [0, 1] not in man["lost_links"]
+    cfg0 = {c.epoch: c for c in load_streams(out / "raw" / "streams.parquet", ["config"])["config"] if c.dg == 0}
+    assert 1 not in cfg0[lost["epoch"]].law.peer_js() and cfg0[lost["epoch"]].watch == [1]
+    assert 1 in cfg0[back["epoch"]].law.peer_js() and cfg0[back["epoch"]].watch == []
 
 
 def _pid_of(ep: str, *needles: str) -> int:
