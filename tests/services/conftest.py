@@ -6,7 +6,6 @@ names the test's endpoint)."""
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
@@ -69,14 +68,19 @@ def leftover(endpoint: str) -> list[int]:
     return pids
 
 
-def kill_leftovers(endpoint: str) -> list[int]:
-    pids = leftover(endpoint)
+def kill_pids(pids) -> list[int]:
+    """SIGKILL each pid (one already gone is skipped); the pids."""
+    pids = list(pids)
     for pid in pids:
         try:
             os.kill(pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
     return pids
+
+
+def kill_leftovers(endpoint: str) -> list[int]:
+    return kill_pids(leftover(endpoint))
 
 
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")

@@ -111,14 +111,10 @@ def remove_stale() -> list[str]:
 
 
 def _kill_netns_pids(ns: str) -> list[int]:
+    from .conftest import kill_pids
+
     r = _ip("netns", "pids", ns, check=False)
-    pids = [int(p) for p in r.stdout.split() if p.isdigit()]
-    for pid in pids:
-        try:
-            os.kill(pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-    return pids
+    return kill_pids(int(p) for p in r.stdout.split() if p.isdigit())
 
 
 class Lab:
