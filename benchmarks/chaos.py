@@ -58,8 +58,20 @@ def run_seed(work: Path, grid: str | None, seed: int, faults: int) -> dict:
     else:
         row["passed"] = False
         row["failed"] = [f"no report (exit {p.returncode}): {p.stderr.strip().splitlines()[-1:] or ''}"]
-    row["drill_file"] = str(drill)
+    row["_drill"] = drill  # the run's copy (a temporary folder: not in the results)
     return row
+
+
+def _commit() -> str:
+    """The commit the seeds ran on (a '+' when the tree has changes)."""
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                             check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True).stdout.strip()
+        return rev + ("+" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
 
 
 def table(rows: list[dict]) -> str:
@@ -95,13 +107,14 @@ def main(argv=None) -> int:
         print(f"[{n}/{len(plan)}] {r['grid']:<8} seed {seed:3d}: {'PASS' if r['passed'] else 'FAIL'} "
               f"{r['wall_s']:6.1f} s  {'; '.join(r['faults'])}" + (f"  -- {'; '.join(r['failed'])}" if r["failed"] else ""),
               flush=True)
-        if not r["passed"] and Path(r["drill_file"]).exists():
+        drill = r.pop("_drill")
+        if not r["passed"] and drill.exists():
             keep = ROOT / "benchmarks" / "results" / "chaos-failures"
             keep.mkdir(parents=True, exist_ok=True)
-            shutil.copy(r["drill_file"], keep / f"{r['grid']}-{seed}.toml")
+            shutil.copy(drill, keep / f"{r['grid']}-{seed}.toml")
             r["kept_as"] = str((keep / f"{r['grid']}-{seed}.toml").relative_to(ROOT))
-    res = {"faults": ns.faults, "rows": rows, "passed": sum(r["passed"] for r in rows), "runs": len(rows),
-           "work": str(work)}
+    res = {"faults": ns.faults, "commit": _commit(), "rows": rows, "passed": sum(r["passed"] for r in rows),
+           "runs": len(rows)}
     Path(ns.out).parent.mkdir(parents=True, exist_ok=True)
     Path(ns.out).write_text(json.dumps(res, indent=1))
     doc = Path(ns.doc)

@@ -70,24 +70,6 @@ def package_version() -> str:
         return tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"]["version"]
 
 
-def add_log_flags(p) -> None:
-    from .runtime import add_log_flags as add
-
-    add(p)
-
-
-def apply_log_flags(ns):
-    from .runtime import apply_log_flags as apply
-
-    return apply(ns)
-
-
-def show_defaults(p) -> None:
-    from .runtime import show_defaults as show
-
-    show(p)
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="dcmg",
@@ -101,6 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
         sp.set_defaults(_func=sc.func, _name=sc.name)
     _add_codesign_parsers(sub)
     _add_service_parsers(sub)
+    from .runtime import add_log_flags, show_defaults  # (the service modules above import it anyway)
+
     for sp in sub.choices.values():  # -v / -q on every subcommand (service_cli adds its own)
         if "--verbose" not in sp._option_string_actions:
             add_log_flags(sp)
@@ -147,6 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(ns, "command", None) is None:  # bare `dcmg`: the help, not an error
         parser.print_help()
         return 0
+    from .runtime import apply_log_flags
+
     restore = apply_log_flags(ns)
     try:
         return _call(ns)

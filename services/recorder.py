@@ -312,41 +312,49 @@ def _gaps(seqs) -> int:
     return (max(s) + 1 - len(s)) if s else 0
 
 
-def iter_stream(path, cats) -> Iterator[tuple[str, object]]:
-    """(category, decoded message) of the samples of `cats` in a streams file (or the parts
-    of a killed recorder), in arrival order, read a row group at a time: memory of one group,
-    whatever the length of the run.  Malformed samples are skipped (recorder.json counts them)."""
+def iter_samples(path) -> Iterator[tuple[int, str, bytes]]:
+    """(recv_ns, key, payload) of every sample of a streams file, in arrival order, read a row
+    group at a time (memory of one group, whatever the length of the run); where no
+    streams.parquet exists (a recorder killed before it combined its parts), of the parts."""
     import pyarrow.parquet as pq
 
-    cats = set(cats)
     path = Path(path)
     if path.exists():
         f = pq.ParquetFile(str(path))
-        for b in f.iter_batches(columns=["category", "payload"], batch_size=4096):
-            for c, data in zip(b.column(0).to_pylist(), b.column(1).to_pylist()):
-                if c in cats:
-                    try:
-                        yield c, P.decode(data, KINDS[c])
-                    except P.ProtocolError:
-                        pass
+        for b in f.iter_batches(columns=["recv_ns", "key", "payload"], batch_size=4096):
+            yield from zip(b.column(0).to_pylist(), b.column(1).to_pylist(), b.column(2).to_pylist())
         return
     files = part_files(path.parent)
     if not files and not (path.parent / PARTS).exists():
         raise FileNotFoundError(f"{path}: no such file (and no {PARTS} beside it)")
     for fp in files:
-        for _, key, data in read_part(fp):
-            c = category(key)
-            if c in cats:
-                try:
-                    yield c, P.decode(data, KINDS[c])
-                except P.ProtocolError:
-                    pass
+        yield from read_part(fp)
+
+
+def iter_stream(path, cats) -> Iterator[tuple[str, object]]:
+    """(category, decoded message) of the samples of `cats` (iter_samples: a streams file or
+    the parts of a killed recorder), in arrival order.  Malformed samples are skipped
+    (recorder.json counts them)."""
+    import pyarrow.parquet as pq
+
+    cats, path = set(cats), Path(path)
+    if path.exists():  # the combined file: its category column (nothing else is read)
+        rows = ((c, d) for b in pq.ParquetFile(str(path)).iter_batches(columns=["category", "payload"],
+                                                                       batch_size=4096)
+                for c, d in zip(b.column(0).to_pylist(), b.column(1).to_pylist()))
+    else:
+        rows = ((category(k), d) for _, k, d in iter_samples(path))
+    for c, data in rows:
+        if c in cats:
+            try:
+                yield c, P.decode(data, KINDS[c])
+            except P.ProtocolError:
+                pass
 
 
 def load_streams(path, kinds=None) -> dict[str, list]:
     """{category: [decoded messages in arrival order]} of a streams.parquet (malformed skipped);
-    `kinds`: decode only these categories (the others are not even read: a long run's
-    per-tick streams cost nothing then).
+    `kinds`: decode only these categories (default: every kind of KINDS).
 
     Batches are expanded: ``truth`` holds the TruthRows of the TruthBatch samples (one per
     plant tick and the closing row: the ground truth, what the trace and the drill judge
@@ -354,31 +362,9 @@ def load_streams(path, kinds=None) -> dict[str, list]:
     (``log``) when those keys were not recorded one by one.  ``telemetry`` holds the
     Telemetry samples (the instruments' readings, every few ticks) only when that key was
     recorded (``--streams all``)."""
-    import pyarrow.parquet as pq
-
-    path = Path(path)
-    if kinds is not None:
-        out: dict[str, list] = {}
-        for c, m in iter_stream(path, set(kinds)):
-            out.setdefault(c, []).append(m)
-        return _expand(out)
-    if path.exists():
-        t = pq.read_table(str(path), columns=["category", "payload"])
-        pairs = zip(t.column("category").to_pylist(), t.column("payload").to_pylist())
-    else:  # a recorder killed before it combined its parts: what it had flushed
-        parts = read_parts(path.parent)
-        if not parts and not (path.parent / PARTS).exists():
-            raise FileNotFoundError(f"{path}: no such file (and no {PARTS} beside it)")
-        pairs = ((category(k), d) for _, k, d in parts)
     out: dict[str, list] = {}
-    for c, data in pairs:
-        typ = KINDS.get(c)
-        if typ is None:
-            continue
-        try:
-            out.setdefault(c, []).append(P.decode(data, typ))
-        except P.ProtocolError:
-            pass
+    for c, m in iter_stream(path, KINDS if kinds is None else kinds):
+        out.setdefault(c, []).append(m)
     return _expand(out)
 
 

@@ -77,26 +77,11 @@ def flatten(obj, prefix: str = "", out: dict | None = None) -> dict:
     return out
 
 
-def _triples(path: Path):
-    """(recv_ns, key, payload) of a streams file, or of its parts after a recorder crash."""
-    import pyarrow.parquet as pq
-
-    from .recorder import PARTS, read_parts
-
-    path = Path(path)
-    if path.exists():
-        t = pq.read_table(str(path), columns=["recv_ns", "key", "payload"])
-        return zip(t.column("recv_ns").to_pylist(), t.column("key").to_pylist(), t.column("payload").to_pylist())
-    if not (path.parent / PARTS).exists():
-        raise FileNotFoundError(f"{path}: no such file (and no {PARTS} beside it)")
-    return read_parts(path.parent)
-
-
 def names(path) -> list[str]:
     """The streams a file holds (the decodable ones: services.recorder.KINDS)."""
-    from .recorder import KINDS, category
+    from .recorder import KINDS, category, iter_samples
 
-    have = {category(k) for _, k, _ in _triples(Path(path))} & set(KINDS)
+    have = {category(k) for _, k, _ in iter_samples(Path(path))} & set(KINDS)
     if "log" in have:  # the controllers' logs are read as their commands and shares
         have = (have - {"log"}) | {"cmd", "share"}
     return sorted(have)
@@ -105,9 +90,9 @@ def names(path) -> list[str]:
 def _rows(path: Path, want=None):
     """(stream, recv_ns, key, message) of a streams file; only the streams in `want` (or
     every stream) are decoded (a log is decoded when cmd or share is wanted)."""
-    from .recorder import KINDS, category
+    from .recorder import KINDS, category, iter_samples
 
-    for recv, key, data in _triples(path):
+    for recv, key, data in iter_samples(path):
         c = category(key)
         typ = KINDS.get(c)
         if typ is None or want is not None and c not in want and not (c == "log" and want & {"cmd", "share"}):

@@ -101,3 +101,26 @@ def test_guard_orders_configs_by_term_then_epoch():
 def test_bad_manager_ids_are_named(mid):
     with pytest.raises(ValueError, match="manager id"):
         Lease(mid)
+
+
+def test_a_lease_state_that_does_not_decode_is_counted_and_not_followed():
+    """A standby given a lease message whose state is not a ManagerState keeps its own state,
+    counts it (rejected.lease) and names the manager and term in its log; the service goes on."""
+    import collections
+
+    from services.manager.service import Manager
+
+    class Core:
+        lock = __import__("threading").RLock()
+        adopted = 0
+
+        def adopt(self, doc):
+            self.adopted += 1
+
+    m = object.__new__(Manager)  # the lease handling alone, without a session
+    m.core, m.lease, m.mid, m.name = Core(), Lease(1, now=0.0), 1, "manager/1"
+    m.counters, m._adopted = collections.Counter(), None
+    bad = P.ManagerLease(V, "manager", 0, 0, 5, True, b'{"epoch": "five"}')
+    m._on_lease_event(("lease", bad, 1.0))
+    assert m.counters["rejected.lease"] == 1 and m.core.adopted == 0 and m._adopted is None
+    assert m.lease.followed and m.lease.max_epoch == 5  # the lease itself was seen
