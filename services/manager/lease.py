@@ -5,7 +5,9 @@ and 1) and a liveliness token (`alive/manager` for id 0, `alive/manager/<M>` for
 The rules, applied by :meth:`Lease.decide` on what the manager has seen:
 
 * **the lowest live id holds the lease**: a manager is active when no manager of a lower id
-  is alive;
+  is alive; alive is its liveliness token, or an active lease message of it not after its token
+  went (a manager publishes its lease before its token is up: a standby that saw only the lease
+  must not take it);
 * a manager that (re)starts while another manager is alive first *follows* for `grace_s`
   (default 1 s): it listens for the active manager's :class:`services.protocol.ManagerLease`
   (its term, epoch and state) and adopts that state, so that it takes over where the other
@@ -55,7 +57,8 @@ class Lease:
         self.mid, self.grace_s, self.alone_s = mid, float(grace_s), float(alone_s)
         self.t0 = now
         self.followed = False  # an active manager's lease has been seen (its state adopted)
-        self.live: set[int] = set()  # the other managers alive (liveliness)
+        self.live: set[int] = set()  # the other managers alive (liveliness, or an active lease)
+        self.gone: set[int] = set()  # managers whose liveliness went (until it comes back)
         self.seen: dict[int, Seen] = {}  # the newest lease message of each other manager
         self.active = False
         self.term = 0  # this manager's term while active (0: never active)
@@ -74,6 +77,7 @@ class Lease:
         if mid == self.mid:
             return
         (self.live.add if up else self.live.discard)(mid)
+        (self.gone.discard if up else self.gone.add)(mid)
         if not up:
             self.seen.pop(mid, None)
 
@@ -83,6 +87,11 @@ class Lease:
         self.seen[mid] = Seen(int(term), int(epoch), bool(active), now)
         if active:
             self.followed = True
+            if mid not in self.gone:
+                # an active lease is a manager alive even before its liveliness token is seen
+                # (a manager starting up publishes its lease first; the liveliness query of a
+                # standby may also answer late): without this the standby took the lease too
+                self.live.add(mid)
         self.max_term = max(self.max_term, int(term))
         self.max_epoch = max(self.max_epoch, int(epoch))
 

@@ -124,3 +124,19 @@ def test_a_lease_state_that_does_not_decode_is_counted_and_not_followed():
     m._on_lease_event(("lease", bad, 1.0))
     assert m.counters["rejected.lease"] == 1 and m.core.adopted == 0 and m._adopted is None
     assert m.lease.followed and m.lease.max_epoch == 5  # the lease itself was seen
+
+
+def test_an_active_lease_seen_before_the_liveliness_token_keeps_the_standby_following():
+    """CI failure of manager-failover: manager 0 publishes its lease before its liveliness
+    token is up; the standby, seeing only the lease, took the lease too (split brain, and the
+    renewed term of manager 0 after it).  An active lease is a manager alive."""
+    s = Lease(1, grace_s=1.0, now=0.0)
+    s.lease(0, term=0, epoch=1, active=True, now=0.1)  # no liveliness of manager 0 yet
+    assert s.decide(0.2) is None and s.decide(5.0) is None and not s.active
+    s.alive(0, True)
+    assert s.decide(6.0) is None
+    s.alive(0, False)  # killed: its token goes
+    s.lease(0, term=0, epoch=1, active=True, now=6.1)  # a lease message in flight after that
+    assert s.decide(6.2) == "take" and s.active  # not taken for a live manager again
+    s.alive(0, True)  # restarted
+    assert s.decide(7.0) == "yield"
