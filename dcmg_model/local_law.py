@@ -82,6 +82,32 @@ class Transfer(msgspec.Struct, **_S):
     d: float  # [V]
 
 
+class SetPoint(msgspec.Struct, **_S):
+    """What the network part of DG i's law hands to its converter for one secondary period
+    (LocalLaw.setpoint; the converter execution): the firmware runs, on its own readings at
+    the primary rate h_p (dcmg_model/firmware.py)::
+
+        u = a + k_V V + k_I I_t + k_v v          v <- v + h_p (V - r)   (frozen unless active)
+
+    and adds `dv` to v once (the bumpless switch of a new law).  Units: a, r [V]; k_V [V/V],
+    k_I [V/A] (the DG's own share of the consensus included), k_v [V/(V s)], dv [V s]."""
+
+    a: float
+    r: float
+    k_V: float
+    k_I: float
+    k_v: float
+    active: bool = True
+    dv: float = 0.0
+
+    def check(self, dg: int = -1) -> "SetPoint":
+        for f in ("a", "r", "k_V", "k_I", "k_v", "dv"):
+            x = getattr(self, f)
+            if not math.isfinite(x):
+                raise LawError(f"set-point of DG {dg}: {f} = {x!r} is not finite")
+        return self
+
+
 LEAD_OFF = 1e-6  # a lead whose factor f fell below this is over (LocalLaw.lead_factor)
 
 
@@ -188,19 +214,9 @@ class LocalLaw(msgspec.Struct, **_S):
 
     def u(self, V: float, I_t: float, v: float, shares=(), skip=(), tick: int = 0, delta: float = 0.0) -> float:
         """u_i [V] (Eq:Controller + Eq:ControllerG + lead + transfer); shares[j] = s_j;
-        delta [V] the secondary state (the reference V_r + delta)."""
-        kV, kI, kv = self.K0
-        u = self.u_s + kV * (V - self.V_r - delta) + kI * (I_t - self.I_t_ref) + kv * v
-        if self.active:  # a DG out of service leaves the consensus
-            u += self.consensus(I_t, shares, skip)
-        if self.lead is not None:
-            f = self.lead_factor(tick)
-            if f:
-                ld = self.lead
-                u += f * (ld.u - kV * ld.V - kI * ld.I)
-        if self.transfer is not None:
-            u += self.transfer_term(tick)
-        return u
+        delta [V] the secondary state (the reference V_r + delta).  :meth:`parts`."""
+        a, kI_eff, _, _ = self.parts(I_t, shares, skip, tick, delta)
+        return a + self.K0[0] * V + kI_eff * I_t + self.K0[2] * v
 
     def dv(self, V: float, tick: int = 0, delta: float = 0.0, I_t: float = 0.0, shares=(), skip=()) -> float:
         """dv_i/dt = V_i - V_r,i - delta_i - T_p d delta_i/dt (- f lead.V) [V] (Eq:error,
@@ -214,24 +230,36 @@ class LocalLaw(msgspec.Struct, **_S):
             ref += self.lead_factor(tick) * self.lead.V
         return V - ref
 
-    def step(self, V: float, I_t: float, v: float, shares=(), skip=(), tick: int = 0,
-             delta: float = 0.0) -> tuple[float, float, float]:
-        """(u_i(k), v_i(k+1), delta_i(k+1)): the command of tick k and the law's state after
-        it.  The per-tick path of the controller: u, dv and d delta written out in one (the
-        same arithmetic, f computed once; ~0.9 us for 6 peers)."""
+    def parts(self, I_t: float, shares=(), skip=(), tick: int = 0,
+              delta: float = 0.0) -> tuple[float, float, float, float]:
+        """(a, k_I', r, delta_next): the law of tick k as an affine map of the DG's own
+        signals, the one arithmetic of :meth:`step` and :meth:`setpoint`::
+
+            u_i(k)   = a + k_V V_i + k_I' I_ti + k_v v_i
+            v_i(k+1) = v_i(k) + h (V_i - r)             (v frozen out of service)
+
+        a [V] collects u_s, the references (V_r + delta, I_t_ref), the peers' part of the
+        consensus -sum_j k_ij s_j, the lead and the transfer; k_I' = k_I + sum_j k_ij / P_n
+        [V/A] (the DG's own share in the consensus, Eq:ControllerG); r [V] the integrator's
+        reference V_r + delta + T_p d delta/dt + f lead.V (Eq:error, Eq:secondary_pi);
+        delta_next = delta + h d delta/dt (Eq:secondary, kept within delta_max).  `I_t` is
+        read by the secondary layer only (its own share s_i in d delta/dt)."""
         kV, kI, kv = self.K0
         ref = self.V_r + delta
-        u = self.u_s + kV * (V - ref) + kI * (I_t - self.I_t_ref) + kv * v
-        active = self.active
-        if active:
-            s_i = I_t / self.P_n
-            u_g = 0.0
+        a = self.u_s - kV * ref - kI * self.I_t_ref
+        kI_eff = kI
+        if self.active:
+            g = 0.0
+            w = 0.0
             for p in self.peers:
                 j = p.j
                 if j not in skip:
-                    u_g += p.k * (s_i - shares[j])
-            u += u_g
+                    g += p.k
+                    w += p.k * shares[j]
+            a -= w
+            kI_eff = kI + g / self.P_n
             if self.sec:
+                s_i = I_t / self.P_n
                 d = 0.0
                 for p in self.sec:
                     j = p.j
@@ -249,11 +277,31 @@ class LocalLaw(msgspec.Struct, **_S):
         if ld is not None:
             f = self.lead_factor(tick)
             if f:
-                u += f * (ld.u - kV * ld.V - kI * ld.I)
+                a += f * (ld.u - kV * ld.V - kI * ld.I)
                 ref += f * ld.V
         if self.transfer is not None:
-            u += self.transfer_term(tick)
-        return u, (v + self.h * (V - ref) if active else v), delta
+            a += self.transfer_term(tick)
+        return a, kI_eff, ref, delta
+
+    def step(self, V: float, I_t: float, v: float, shares=(), skip=(), tick: int = 0,
+             delta: float = 0.0) -> tuple[float, float, float]:
+        """(u_i(k), v_i(k+1), delta_i(k+1)): the command of tick k and the law's state after
+        it (the networked execution: the whole law per tick; :meth:`parts`)."""
+        a, kI_eff, ref, delta = self.parts(I_t, shares, skip, tick, delta)
+        kV, _, kv = self.K0
+        u = a + kV * V + kI_eff * I_t + kv * v
+        return u, (v + self.h * (V - ref) if self.active else v), delta
+
+    def setpoint(self, I_t: float, shares=(), skip=(), tick: int = 0, delta: float = 0.0,
+                 dv: float = 0.0) -> tuple["SetPoint", float]:
+        """(SetPoint, delta_next): the network part of tick k for the converter's firmware
+        (the converter execution, docs/theory.md "Two executions"): held by the converter
+        over the secondary period, which runs u = a + K [V, I_t, v] on its own readings at
+        the primary rate.  dv [V s]: a one-shot correction of the firmware's integrator
+        (the bumpless switch of a new law)."""
+        a, kI_eff, ref, delta = self.parts(I_t, shares, skip, tick, delta)
+        kV, _, kv = self.K0
+        return SetPoint(a, ref, kV, kI_eff, kv, self.active, dv), delta
 
     # ------------------------------------------------------------ inverse, transfer
     def v_for(self, u_target: float, V: float, I_t: float, shares=(), skip=(), tick: int = 0,

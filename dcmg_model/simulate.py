@@ -157,6 +157,26 @@ class DiscreteController:
         self.v = self.v + self.h * self.law.dv_local(i, float(V), float(I_t), self.v, shares)
         return u
 
+    def setpoints(self, V, I_t) -> list:
+        """The converter execution's network part of tick k for every DG (vectorised
+        controller of a law with per-DG forms): [SetPoint] from LocalLaw.setpoint on the
+        readings of tick k and the shares of tick k; delta advances (v is the firmware's)."""
+        law = self.law
+        if getattr(self, "_version", None) != law.version:
+            self._locals = [law.local(i, self.h) for i in range(law.N)]
+            self._version = law.version
+        Il = np.asarray(I_t, float).tolist()
+        dl = self.delta.tolist() if self.S else [0.0] * law.N
+        shares = (np.asarray(I_t, float) / law.P_n).tolist()
+        sps = []
+        d1 = np.empty(law.N)
+        for i, lw in enumerate(self._locals):
+            sp, d1[i] = lw.setpoint(Il[i], shares, (), 0, dl[i])
+            sps.append(sp)
+        if self.S:
+            self.delta = d1
+        return sps
+
     def _step_local(self, V, I_t):
         """Every DG's dcmg_model.local_law.LocalLaw (HierarchicalLaw.local), each on its own
         measurements and the shares of tick k: the same code as the controller service."""
@@ -285,7 +305,8 @@ ATOL = {"V": 1e-5, "I_t": 1e-5, "v": 1e-8, "I_l": 1e-5, "delta": 1e-7}  # [V], [
 def simulate(scenario: Scenario, law, *, control_period: float | None = None,
              redesign: Callable | None = None, progress: Callable | None = None,
              method: str = "LSODA", rtol: float = 1e-6, output_dt: float | None = None,
-             x0: np.ndarray | None = None, zoh_substeps: int = 1, sensors=None) -> SimResult:
+             x0: np.ndarray | None = None, zoh_substeps: int = 1, sensors=None,
+             execution: str = "networked", primary_steps: int = 1) -> SimResult:
     """Simulate `scenario` under `law` (see module doc).
 
     progress(t, duration) is called as the run advances (about every 5 % of it).
@@ -294,6 +315,10 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
     steps per control period for the plant (ZOH mode).  sensors: a
     dcmg_model.sensors.SensorModel (ZOH mode only): the controllers see its readings of V
     and I_t at tick k, as the plant service's controllers do (None: the states themselves).
+    execution (ZOH mode): 'networked' (the whole law per control period) or 'converter'
+    (dcmg_model/firmware.py: the network part per control period h as set-points, the local
+    part in the converters at the primary period h / primary_steps, on readings with the
+    converters' own noise when `sensors` has noise).
     """
     grid = scenario.grid
     a = grid_arrays(grid)
@@ -306,6 +331,14 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
         raise GridError(f"control_period = {control_period!r} s must be positive")
     if sensors is not None and sensors.enabled and control_period is None:
         raise GridError("sensors need the sampled controller (give control_period)")
+    if execution not in ("networked", "converter"):
+        raise GridError(f"execution = {execution!r}: expected 'networked' or 'converter'")
+    if isinstance(primary_steps, bool) or not isinstance(primary_steps, int) or not 1 <= primary_steps <= 10000:
+        raise GridError(f"primary_steps = {primary_steps!r}: expected an integer 1..10000 (primary periods "
+                        "per control period)")
+    if execution == "converter" and (control_period is None or not hasattr(law, "local")):
+        raise GridError("execution = 'converter' needs the sampled controller (give control_period) and a law "
+                        f"with per-DG forms (the {getattr(law, 'name', type(law).__name__)} law has none)")
     wall0 = time.perf_counter()
     T = float(scenario.duration)
     state = PlantState.initial(scenario)
@@ -347,12 +380,18 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
     bounds = [0.0] + [g[0] for g in groups] + [T]
     stages, ts, xs, us = [], [], [], []
     counters = {"n_rhs": 0, "n_jac": 0, "n_steps": 0}
-    ctrl = None
+    ctrl = fw = None
     if control_period is not None:
         h = float(control_period)
         ctrl = DiscreteController(law, h, v0=x[idx.v], delta0=x[idx.delta])
         if sensors is not None and sensors.enabled:  # as the services' controllers start (owner A)
             ctrl.v = _bumpless_v0(law, a, h, *_measured(sensors, 0, x[idx.V], x[idx.I_t]), ctrl.v, ctrl.delta)
+        fw = None
+        if execution == "converter":
+            from .firmware import Firmware, sensor_noise
+
+            fw = Firmware(N, h / primary_steps, v0=ctrl.v)
+            fw.M, fw.noise = primary_steps, sensor_noise(sensors, N)
         n_steps = int(round(T / h))
         step_of = [min(n_steps, int(math.ceil(b / h - 1e-9))) for b in bounds]
         step_of[-1] = n_steps
@@ -400,7 +439,7 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
         else:
             s0, s1 = step_of[k], step_of[k + 1]
             x, tt, xx, uu = _run_zoh(a, state, law, ctrl, x, s0, s1, h, last, prog, idx, counters,
-                                     zoh_substeps, sensors)
+                                     zoh_substeps, sensors, fw)
         ts.append(tt)
         xs.append(xx)
         us.append(uu)
@@ -416,6 +455,8 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
         "method": method if ctrl is None else "ZOH + ETD2RK (expm)",
         "rtol": rtol if ctrl is None else None, "atol": ATOL if ctrl is None else None,
         "zoh_substeps": zoh_substeps if ctrl is not None else None,
+        "execution": execution if ctrl is not None else None,
+        "primary_period": (control_period / primary_steps) if fw is not None else None,
         **counters, "wall_time_s": wall, "duration_s": T,
         "speed_ratio": T / wall if wall > 0 else None, "redesign": redesign is not None,
     }
@@ -490,7 +531,7 @@ def _bumpless_v0(law, a, h, V, I_t, v, delta):
     return v
 
 
-def _run_zoh(a, state, law, ctrl, x, s0, s1, h, last, prog, idx, counters, substeps=1, sensors=None):
+def _run_zoh(a, state, law, ctrl, x, s0, s1, h, last, prog, idx, counters, substeps=1, sensors=None, fw=None):
     N = a.N
     n_out = s1 - s0 + (1 if last else 0)
     tt = (s0 + np.arange(n_out)) * h
@@ -498,24 +539,44 @@ def _run_zoh(a, state, law, ctrl, x, s0, s1, h, last, prog, idx, counters, subst
     uu = np.empty((n_out, N))
     if n_out == 0:
         return x, tt, xx, uu
-    plant = ZOHPlant(a, state, h, x[idx.V], substeps)
+    M = fw.M if fw is not None else 1
+    plant = ZOHPlant(a, state, h / M, x[idx.V], substeps)
     xp = idx.plant(x)
     V_sl, I_sl = slice(0, N), slice(N, 2 * N)
     nsteps = s1 - s0
     for j in range(nsteps):
         V, I_t = xp[V_sl], xp[I_sl]
         xx[j, :2 * N] = xp[:2 * N]
-        xx[j, idx.v] = ctrl.v
+        xx[j, idx.v] = ctrl.v if fw is None else fw.v
         xx[j, idx.I_l] = xp[2 * N:]
         xx[j, idx.delta] = ctrl.delta
-        u = ctrl.step(*_measured(sensors, s0 + j, V, I_t))
+        if fw is None:
+            u = ctrl.step(*_measured(sensors, s0 + j, V, I_t))
+            xp = plant.step(xp, u)
+        else:  # the converter execution: set-points of tick k, M primary periods (firmware.py)
+            for i, sp in enumerate(ctrl.setpoints(*_measured(sensors, s0 + j, V, I_t))):
+                fw.take(i, sp)
+            from .firmware import run_primary
+
+            xp, u, _ = run_primary(plant.step, xp, fw, M, N, (s0 + j) * M, fw.noise)
         uu[j] = u
-        xp = plant.step(xp, u)
         if (j & 255) == 0:
             prog(tt[j])
     counters["n_steps"] += nsteps
-    x_end = np.concatenate([xp[:2 * N], ctrl.v, xp[2 * N:], ctrl.delta])
-    if last:
+    v_end = ctrl.v if fw is None else fw.v
+    if fw is not None:
+        ctrl.v = fw.v.copy()
+    x_end = np.concatenate([xp[:2 * N], v_end, xp[2 * N:], ctrl.delta])
+    if last and fw is not None:
+        from .firmware import command_now
+
+        xx[-1] = x_end
+        d_end = ctrl.delta.copy() if idx.S else ctrl.delta
+        for i, sp in enumerate(ctrl.setpoints(*_measured(sensors, s1, xp[V_sl], xp[I_sl]))):
+            fw.take(i, sp)  # the set-points of the closing tick (as the plant takes them)
+        ctrl.delta = d_end
+        uu[-1] = command_now(xp, fw, N, s1 * M, fw.noise)
+    elif last:
         xx[-1] = x_end
         uu[-1] = law.u(*_measured(sensors, s1, x_end[idx.V], x_end[idx.I_t]), x_end[idx.v],
                        *((x_end[idx.delta],) if idx.S else ()))

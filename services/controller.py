@@ -334,6 +334,8 @@ class Controller(Service):
                                  self.counters, self.name, R_t=float(arr.R_t[dg]))
         validate(opts)  # (after ConfigIntake: its messages name the transfer options as before)
         self.opts, self.grid, self.N, self.mode = opts, grid, grid.N, opts.mode
+        # the converter execution: the network part only, as set-points (LocalLaw.setpoint)
+        self.converter = opts.execution == "converter"
         self.switch_interval = 0.0005  # Service.run: the GIL within 0.5 ms (default 5 ms)
         self.lock = threading.RLock()
         self.links = PeerLinks(self, self.N, self.lock, opts.peer_timeout, self._pending, self._try_compute)
@@ -434,6 +436,10 @@ class Controller(Service):
             raise P.ProtocolError(f"measurement of DG {msg.dg} on the key of DG {self.dg}")
         if not (math.isfinite(msg.V) and math.isfinite(msg.I_t)):
             raise P.ProtocolError(f"measurement V = {msg.V!r}, I_t = {msg.I_t!r} not finite")
+        if self.converter and not (msg.xi is not None and math.isfinite(msg.xi)):
+            raise P.ProtocolError(f"measurement xi = {msg.xi!r} (the converter's integrator state) is not a "
+                                  "finite value: the controller runs the converter execution (is the plant "
+                                  "started with --execution converter?)")
         cfgs, links = self.cfgs, self.links
         with self.lock:
             if msg.tick <= self.done_tick:
@@ -520,6 +526,9 @@ class Controller(Service):
             # not only at 2 Hz
             self.defer(self.publish_status, self.status_msg(k, cfgs.epoch, stale_peers=list(stale),
                                                             fresh_peers=list(fresh), text="stale change"))
+        if self.converter:
+            cfgs.v = m.xi  # the converter's integrator is the state (dcmg_model/firmware.py)
+        xi_meas = cfgs.v
         if cfgs.prev is not None:
             cfgs.bumpless(m, links.shares, share_tick, stale)
         elif cfgs.starting:
@@ -527,9 +536,17 @@ class Controller(Service):
         if k >= cfgs.settle_at:
             cfgs.settle(k)
         xi, dl = cfgs.v, cfgs.delta
-        # u_i(k) (the terms k_ij, kappa_ij of a stale peer dropped), v_i(k+1), delta_i(k+1)
-        u, cfgs.v, cfgs.delta = cfgs.law.step(m.V, m.I_t, xi, links.shares, stale, k, dl)
-        c = P.Command(P.SCHEMA_VERSION, k, self.dg, u, xi, cfgs.epoch, m.stamp, stale, dl)
+        if self.converter:
+            # the network part of tick k as the converter's set-point (its integrator corrected
+            # once by what a bumpless start or switch changed), delta_i(k+1); u: the command the
+            # firmware gives at this tick's readings
+            sp, cfgs.delta = cfgs.law.setpoint(m.I_t, links.shares, stale, k, dl, xi - xi_meas)
+            u = sp.a + sp.k_V * m.V + sp.k_I * m.I_t + sp.k_v * xi
+        else:
+            # u_i(k) (the terms k_ij, kappa_ij of a stale peer dropped), v_i(k+1), delta_i(k+1)
+            u, cfgs.v, cfgs.delta = cfgs.law.step(m.V, m.I_t, xi, links.shares, stale, k, dl)
+            sp = None
+        c = P.Command(P.SCHEMA_VERSION, k, self.dg, u, xi, cfgs.epoch, m.stamp, stale, dl, sp)
         cmd = self.last_cmd = P.encode(c)
         self.pub_cmd.put(cmd)
         self.done_tick = k

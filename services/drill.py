@@ -104,9 +104,11 @@ def run_fault(ns) -> int:
 
 
 def with_overrides(d: Drill, opts: DrillOptions) -> Drill:
-    """The drill `d` with the command line's --mode, --period and --sensor-noise on|off."""
+    """The drill `d` with the command line's --mode, --execution, --period and --sensor-noise on|off."""
     if opts.mode:
         d.mode = opts.mode
+    if getattr(opts, "execution", None):
+        d.execution = opts.execution
     sn = getattr(opts, "sensor_noise", None)
     if sn is not None:
         d.sensor_noise = sn in (True, "on")

@@ -73,6 +73,7 @@ class Drill(msgspec.Struct, forbid_unknown_fields=True):
     duration: float = 3.0  # [s] plant time
     mode: str = "lockstep"
     period: float = 1e-3  # [s]
+    execution: str = "networked"  # where the law runs: networked | converter (dcmg up --execution)
     design: str | None = None  # design.json (default: the co-design of the scenario)
     keep_scenario_events: bool = True  # the scenario's own events (within duration) stay
     margin: int | None = None  # activation margin [ticks]
@@ -119,6 +120,8 @@ def load_drill(name_or_file: str) -> Drill:
 def check_drill(d: Drill, where: str = "drill") -> None:
     if d.mode not in ("lockstep", "realtime"):
         raise ValueError(f"{where}: mode = {d.mode!r}, expected lockstep or realtime")
+    if d.execution not in ("networked", "converter"):
+        raise ValueError(f"{where}: execution = {d.execution!r}, expected networked or converter")
     if not 1 <= d.managers <= 4:
         raise ValueError(f"{where}: managers = {d.managers}: expected 1..4")
     if not d.duration > 0 or not d.period > 0:

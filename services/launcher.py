@@ -393,10 +393,11 @@ def run_up(opts: UpOptions, hook=None) -> int:
                     redesign=opts.redesign, redesign_initial=opts.redesign_initial, manager_id=m, **margin))
             for i in range(N):
                 sup.spawn_service(f"controller/{i}", "controller", ControllerOptions(
-                    **base(f"controller/{i}"), dg=i, mode=mode, rt_priority=opts.rt_priority))
+                    **base(f"controller/{i}"), dg=i, mode=mode, rt_priority=opts.rt_priority,
+                    execution=opts.execution))
             plant = sup.spawn_service("plant", "plant", PlantOptions(
                 **base("plant"), mode=mode, period=opts.period, duration=sc.duration,
-                stats_out=str(stats_path), timeout=opts.timeout, rt_priority=opts.rt_priority,
+                execution=opts.execution, primary_steps=opts.primary_steps, stats_out=str(stats_path), timeout=opts.timeout, rt_priority=opts.rt_priority,
                 sensor_noise=opts.sensor_noise, sensor_seed=opts.sensor_seed, design=str(out / "design.json")))
             if opts.monitor:
                 sup.spawn_service("monitor", "monitor", MonitorOptions(**base("monitor")))

@@ -75,6 +75,14 @@ SensorNoise = opt(OnOff, SENSOR_NOISE_HELP)
 SensorSeed = opt(int, "seed of the sensors' noise (a function of seed, channel, index, tick)",
                  ge=0, le=2 ** 63 - 1)
 PERIOD = 1e-3  # [s] the control period h
+Execution = Literal["networked", "converter"]
+EXECUTION_HELP = ("where the law runs (docs/theory.md \"Two executions\"): networked (the whole law in the "
+                  "controller process, per control period) or converter (the local PI in the emulated "
+                  "converter at the primary rate, the network part in the controller as set-points per "
+                  "control period)")
+PRIMARY_STEPS = 10  # primary periods of the converter firmware per control period (10 kHz at 1 ms)
+PrimarySteps = opt(int, "converter execution: primary periods of the converters' firmware per control "
+                        "period (the primary rate is this / the control period)", ge=1, le=1000)
 PLANT_TIMEOUT = 2.0  # [s] the plant's lockstep command timeout
 RT_PRIORITY_HELP = ("realtime mode: run under SCHED_FIFO priority P (1..99; 0 = normal "
                     "scheduling); dcmg up / drill: the plant and the controllers")
@@ -141,6 +149,8 @@ class PlantOptions(ServiceOptions, kw_only=True):
     period: opt(float, "control period h [s]", gt=0) = PERIOD
     duration: opt(float | None, "[s] (default: the scenario's)", gt=0) = None
     substeps: opt(int, "ETD2RK steps per period", ge=1) = 1
+    execution: opt(Execution, EXECUTION_HELP) = "networked"
+    primary_steps: PrimarySteps = PRIMARY_STEPS
     timeout: opt(float, "lockstep command timeout [s]", gt=0) = PLANT_TIMEOUT
     wait_start: opt(bool, "start once every controller is alive (no `start` command)") = True
     stats_out: opt(str | None, "write timing statistics JSON here") = None
@@ -158,6 +168,7 @@ class PlantOptions(ServiceOptions, kw_only=True):
 class ControllerOptions(ServiceOptions, kw_only=True):
     dg: opt(int, "0-based DG index", ge=0)
     mode: opt(Mode, "timing mode") = MODE
+    execution: opt(Execution, EXECUTION_HELP) = "networked"
     peer_timeout: opt(float, "lockstep: wait at most this long for a peer's share [s]", gt=0) = 0.5
     log_every: opt(int, "commands per ControllerLog sample to the recorder", ge=1) = 50
     transfer: opt(Literal["feedforward", "integrator"],
@@ -264,6 +275,8 @@ class UpOptions(Options, kw_only=True):
     mode: opt(Mode, "timing mode") = MODE
     duration: opt(float | None, "[s] (default: the scenario's)", gt=0) = None
     period: opt(float, "control period [s]", gt=0) = PERIOD
+    execution: opt(Execution, EXECUTION_HELP) = "networked"
+    primary_steps: PrimarySteps = PRIMARY_STEPS
     out: opt(str, "output directory") = "out/up"
     listen: opt(str, "the launcher's zenoh router endpoint", metavar="ENDPOINT") = DEFAULT_ENDPOINT
     connect: opt(str | None, "join an existing zenoh router instead of listening (with "
@@ -295,6 +308,7 @@ class DrillOptions(Options, kw_only=True):
     out: opt(str | None, "output directory (default out/drill/<name>)") = None
     mode: opt(Mode | None, "override the drill's mode") = None
     period: opt(float | None, "override the drill's control period [s]", gt=0) = None
+    execution: opt(Execution | None, "override the drill's execution: " + EXECUTION_HELP) = None
     listen: opt(str | None, "the launcher's endpoint (default: a free loopback port)") = None
     connect: opt(str | None, "join an existing zenoh router instead of listening (with "
                              "$DCMG_ZENOH_CONFIG: a deployment's router, see docs/deploy.md)",

@@ -61,6 +61,7 @@ from .plant_events import ConfigAcks, PlantEvents
 from .plant_io import TickPublisher, TickTimes, pct
 from .plant_loops import Lockstep, Realtime
 from .plant_zoh import FastZOH
+from dcmg_model.firmware import Firmware, command_now, run_primary, sensor_noise
 from .runtime import Service, log, scenario_from_args, service_cli, set_rt_priority, zenoh_kw
 
 
@@ -150,6 +151,12 @@ class Plant(Service):
         self.out = TickPublisher(N, self.h, max(1, int(opts.telemetry_every)), max(1, int(opts.trace_batch)),
                                  self.defer, self.sensors, [ln.meter for ln in self.grid.lines], mode=self.mode)
         self.lockstep = Lockstep(self)
+        # the converter execution (dcmg_model/firmware.py): the converters' firmware runs the
+        # local law at h / M on the set-points of the commands; None: the networked execution
+        self.execution = opts.execution
+        self.M = int(opts.primary_steps) if opts.execution == "converter" else 1
+        self.fw: Firmware | None = None
+        self.fw_noise = None
 
     @property
     def pending_events(self) -> list:
@@ -192,7 +199,11 @@ class Plant(Service):
 
     def hold(self, i: int) -> None:
         """(lock held) DG i's controller is silent: its converter holds the trailing mean of
-        its commands (HOLD_TAU), not the last noisy sample."""
+        its commands (HOLD_TAU), not the last noisy sample; in the converter execution it keeps
+        its last set-point and its local loop."""
+        if self.fw is not None:
+            self.counters[f"held.{i}"] += 1
+            return
         if self.u_avg[i] is not None:
             self.u[i] = self.u_avg[i]
             self.counters[f"held.{i}"] += 1
@@ -213,6 +224,15 @@ class Plant(Service):
             raise P.ProtocolError(f"command for DG {i} on {sample.key_expr}")
         if not math.isfinite(msg.u):
             raise P.ProtocolError(f"command u = {msg.u!r} of DG {i} is not finite")
+        if self.execution == "converter":
+            if msg.sp is None:
+                raise P.ProtocolError(f"command of DG {i} (tick {msg.tick}) has no set-point (sp): the plant "
+                                      "runs the converter execution (start the controllers with "
+                                      "--execution converter)")
+            try:
+                msg.sp.check(i)
+            except P.LawError as e:
+                raise P.ProtocolError(str(e)) from None
         with self.lock:
             k = self.tick
             tick = msg.tick
@@ -226,6 +246,8 @@ class Plant(Service):
             # measurement-to-command latency of every first answer (late ones included)
             self.times.answered(tick, i, now, msg.meas_stamp)
             cmd_tick[i] = tick
+            if self.fw is not None:  # the converter takes the newest set-point, late or not
+                self.fw.take(i, msg.sp)
             if self.realtime and tick < k:
                 self.counters["late_commands"] += 1  # arrived after its deadline: not applied
                 return
@@ -265,6 +287,28 @@ class Plant(Service):
         """(tick, u, xi, delta) of the commands applied over [t_k, t_k+1) (lock held)."""
         return (k, u, self.xi[:], self.delta[:] if self.has_delta else [])
 
+    def snapshot_now(self, k: int) -> tuple:
+        """The snapshot of tick k without stepping (the closing row): the held commands, or
+        in the converter execution the firmware's command on the state now and its v."""
+        if self.fw is None:
+            return self.snapshot(k, self.u[:])
+        u = command_now(self.xp, self.fw, self.N, k * self.M, self.fw_noise)
+        return (k, u.tolist(), self.fw.v.tolist(), self.delta[:])
+
+    def advance(self, k: int) -> None:
+        """(lock held) The plant over [t_k, t_k+1): the held commands (networked), or M
+        primary periods of the converters' firmware on its set-points (converter, with the
+        converters' own sensor noise); sets `applied` for the next tick's rows (the first
+        primary command and the integrator states at t_k)."""
+        if self.fw is None:
+            u = self.u[:]
+            self.applied = self.snapshot(k, u)
+            self.xp = self.zoh.step(self.xp, u)
+            return
+        xi = self.fw.v.tolist()
+        self.xp, u0, _ = run_primary(self.zoh.step_np, self.xp, self.fw, self.M, self.N, k * self.M, self.fw_noise)
+        self.applied = (k, u0.tolist(), xi, self.delta[:])
+
     def _main(self):
         try:
             self._run_loop()
@@ -299,7 +343,12 @@ class Plant(Service):
             self.u = [float(v) for v in x[:N] + self.arr.R_t * x[N:2 * N]]  # u = V + R_t I_t (dI_t/dt = 0)
         self.state = PlantState.initial(self.scenario)
         self.events.load_scenario(self.scenario, self.T, self.n_steps)
-        self.zoh = FastZOH(ZOHPlant(self.arr, self.state, self.h, self.xp[:N], self.opts.substeps), self.xp)
+        if self.execution == "converter":
+            self.fw = Firmware(N, self.h / self.M, v0=x[idx.v])
+            self.fw_noise = sensor_noise(self.sensors, N)
+            initial_setpoints(self.fw, self.scenario, design, x, idx, self.state, self.h)
+            self.out.fw = self.fw
+        self.zoh = FastZOH(ZOHPlant(self.arr, self.state, self.h / self.M, self.xp[:N], self.opts.substeps), self.xp)
         self.out.set_state(self.state)
         # wait for the start (launcher) and for every controller to be alive
         self.phase = "waiting"
@@ -359,7 +408,7 @@ class Plant(Service):
         N, st, xp = self.N, self.state, self.xp
         xp[N:2 * N] = np.where(st.tripped, 0.0, xp[N:2 * N])  # breaker opens: current 0
         xp[2 * N:] = np.where(st.closed, xp[2 * N:], 0.0)
-        self.zoh = FastZOH(ZOHPlant(self.arr, st, self.h, xp[:N], self.opts.substeps), xp)
+        self.zoh = FastZOH(ZOHPlant(self.arr, st, self.h / self.M, xp[:N], self.opts.substeps), xp)
         self.out.set_state(st, *self.events.contacts())
         return descr
 
@@ -423,6 +472,23 @@ def initial_state(scenario, design):
     if x.size != idx.n:
         raise RuntimeError(f"initial state has {x.size} entries, expected {idx.n}")
     return x, idx
+
+
+def initial_setpoints(fw, scenario, design, x, idx, state, h: float) -> None:
+    """The set-points the converters' firmware starts with (the converter execution): each
+    DG's law of `design` (LocalLaw.setpoint) at the initial state x, delta 0 - the firmware
+    configured before the run, so that a converter that never hears its controller still
+    runs its local loop."""
+    grid = scenario.grid
+    law = design.law(grid)
+    if hasattr(law, "set_active"):
+        law.set_active(state.active)
+    N = grid.N
+    I_t = x[idx.I_t]
+    shares = (I_t / law.P_n).tolist()
+    for i in range(N):
+        sp, _ = law.local(i, h).setpoint(float(I_t[i]), shares, (), 0, 0.0)
+        fw.take(i, sp)
 
 
 def run(opts: PlantOptions) -> int:

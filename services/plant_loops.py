@@ -109,15 +109,14 @@ class Lockstep:
         """All commands of the current tick are in: step and start the next."""
         p = self.p
         k = p.tick
-        u = p.u[:]
-        p.applied = p.snapshot(k, u)
         if k >= p.n_steps:
+            p.applied = p.snapshot_now(k)
             p._publish(k, [], final=True)  # the commands of the last tick
             self.state = "done"
             p.finished.set()
             p.cmd_event.set()
             return
-        p.xp = p.zoh.step(p.xp, u)
+        p.advance(k)
         self.begin(k + 1)
 
 
@@ -155,14 +154,12 @@ class Realtime:
             with p.lock:
                 missing = [j for j in p.live if p.cmd_tick[j] < k - 1]
                 p.misses += len(missing)
-                u = p.u[:]
-                p.applied = p.snapshot(k - 1, u)
-                p.xp = p.zoh.step(p.xp, u)
+                p.advance(k - 1)
                 descr = p._apply_events(k)
                 p._publish(k, descr)
         time.sleep(p.h)
         with p.lock:
-            p.applied = p.snapshot(p.tick, p.u[:])
+            p.applied = p.snapshot_now(p.tick)
             p._publish(p.tick, [], final=True)
         p.finished.set()
 

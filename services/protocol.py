@@ -49,7 +49,7 @@ import math
 
 import msgspec
 
-from dcmg_model.local_law import LawError, Lead, LocalLaw, Peer  # noqa: F401 (Config's law)
+from dcmg_model.local_law import LawError, Lead, LocalLaw, Peer, SetPoint  # noqa: F401 (Config's law, Command's set-point)
 from dcmg_model.schema import Event
 
 # a silent controller's converter (the plant) holds the trailing mean of its commands over this
@@ -57,7 +57,8 @@ from dcmg_model.schema import Event
 # same mean of the commands it sees in the telemetry (services/manager/core.py)
 HOLD_TAU = 0.05  # [s]
 
-SCHEMA_VERSION = 5  # 5: Config.term and ManagerLease (the standby manager, docs/protocol.md "Managers");
+SCHEMA_VERSION = 6  # 6: Command.sp, Measurement.xi (the converter execution, docs/protocol.md);
+# 5: Config.term and ManagerLease (the standby manager, docs/protocol.md "Managers");
 # 4: the observation boundary (Telemetry without Y/I/P/events, TruthRow on `truth`);
 # also 4: LocalLaw.sec (the secondary links, Config.law), Config.delta0, Command.delta (issue 11 item 3);
 # 3: Config carries the LocalLaw (2026-12-17); 2: Config.lead_*, Telemetry.leaving, dg_leave
@@ -85,6 +86,9 @@ class Measurement(msgspec.Struct, tag="meas", **_S):
     tripped_mask: int  # bit j set: DG j is tripped (the consensus drops it)
     stamp: int  # [ns] plant monotonic clock when published
     resend: bool = False  # a repeat of a lost tick (lockstep)
+    # [V s] the converter execution: the firmware's integrator state v_i at tick k (the
+    # converter reports it; None in the networked execution, where the controller keeps v_i)
+    xi: float | None = None
 
 
 class Command(msgspec.Struct, tag="cmd", **_S):
@@ -99,6 +103,9 @@ class Command(msgspec.Struct, tag="cmd", **_S):
     meas_stamp: int  # [ns] stamp of the measurement this answers (latency)
     stale: list[int] = []  # peers whose term was dropped this tick (stale share)
     delta: float = 0.0  # [V] the secondary state delta_i used for this tick (its reference V_r + delta)
+    # the converter execution: the set-point the converter's firmware holds from this tick on
+    # (dcmg_model.local_law.SetPoint; u is then the command it gives at the tick's readings)
+    sp: SetPoint | None = None
 
 
 class Share(msgspec.Struct, tag="share", **_S):

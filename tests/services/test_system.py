@@ -55,7 +55,7 @@ class Watch:
             return self.status.get(name)
 
 
-def _offline(design_path, duration, noise="on"):
+def _offline(design_path, duration, noise="on", execution="networked"):
     from dcmg_model import scenarios
     from dcmg_model.sensors import SensorModel
     from dcmg_model.simulate import simulate, trace_columns
@@ -66,20 +66,26 @@ def _offline(design_path, duration, noise="on"):
     sc.events = [e for e in sc.events if e.t <= duration]
     law = load_design(design_path).law(sc.grid)
     sens = SensorModel.for_grid(sc.grid, noise == "on", 0)  # the plant's default seed
-    return trace_columns(simulate(sc, law, control_period=1e-3, sensors=sens))
+    return trace_columns(simulate(sc, law, control_period=1e-3, sensors=sens, execution=execution,
+                                  primary_steps=10 if execution == "converter" else 1))
 
 
-@pytest.mark.parametrize("noise", ["on", "off"])
-def test_a_lockstep_equals_offline_zoh(tmp_path, design_file, noise):
+@pytest.mark.parametrize("noise,execution", [("on", "networked"), ("off", "networked"), ("on", "converter")])
+def test_a_lockstep_equals_offline_zoh(tmp_path, design_file, noise, execution):
+    """Both executions (docs/theory.md "Two executions"): the converter one with its firmware
+    at 10 primary periods per control period on the converters' own noisy readings."""
     dur = 1.5  # the constant-current loads are added at 1 s
     with launcher(tmp_path, "--scenario", "paper", "--design", str(design_file), "--duration", str(dur),
-                  "--no-redesign", "--sensor-noise", noise) as (p, ep, out):
+                  "--no-redesign", "--sensor-noise", noise, "--execution", execution) as (p, ep, out):
         rc = p.wait(90)
     assert rc == 0, launcher_log(tmp_path)
     import pandas as pd
 
     tr = pd.read_parquet(out / "trace.parquet")
-    off = _offline(design_file, dur, noise)
+    off = _offline(design_file, dur, noise, execution)
+    if execution == "converter":  # the control: the networked execution is not what ran
+        other = _offline(design_file, dur, noise, "networked")
+        assert np.max(np.abs(tr["V_DG1"].to_numpy() - other["V_DG1"])) > 1e-4
     if noise == "on":  # the control: the noiseless offline run is not what the noisy plant did
         quiet = _offline(design_file, dur, "off")
         assert np.max(np.abs(tr["V_DG1"].to_numpy() - quiet["V_DG1"])) > 1e-4
@@ -94,7 +100,7 @@ def test_a_lockstep_equals_offline_zoh(tmp_path, design_file, noise):
         rel = np.max(np.abs(a - b) / scale)
         worst = max(worst, rel)
         assert rel <= 1e-6, f"{c}: relative difference {rel:.3g}"
-    print(f"lockstep vs offline, sensor noise {noise}: worst relative difference {worst:.3g}")
+    print(f"lockstep vs offline ({execution}), sensor noise {noise}: worst relative difference {worst:.3g}")
     # the run really moved: the load step changed the currents by more than the tolerance
     assert np.ptp(tr["I_t_DG1"]) > 1.0
     stats = json.loads((out / "plant_stats.json").read_text())

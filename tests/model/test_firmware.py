@@ -1,0 +1,140 @@
+"""The converter execution (dcmg_model/firmware.py, issue 13 item 1): the law split into the
+network part (LocalLaw.setpoint, per control period) and the firmware's local part (per
+primary period).  With one primary period per control period it IS the networked execution;
+with more it is a faster local loop on the same law; a silent controller leaves the
+converter its set-point and its local loop."""
+
+import msgspec
+import numpy as np
+import pytest
+
+from dcmg_model import scenarios
+from dcmg_model.firmware import Firmware, run_primary
+from dcmg_model.local_law import Lead, LawError, LocalLaw, Peer, SetPoint, Transfer
+from dcmg_model.model import HierarchicalLaw, local_pi_gains
+from dcmg_model.schema import GridError, LoadEvent
+from dcmg_model.sensors import SensorModel
+from dcmg_model.simulate import simulate
+
+R = msgspec.structs.replace
+
+
+def _law(sc, kappa: float = 0.0):
+    g = sc.grid
+    N = g.N
+    k = np.zeros((N, N))
+    for a, b in g.endpoints():
+        k[a, b] = k[b, a] = -0.4
+    kap = None
+    if kappa:
+        kap = np.zeros((N, N))
+        for a, b in g.endpoints():
+            kap[a, b] = kap[b, a] = kappa
+    return HierarchicalLaw(g, local_pi_gains(g, omega=300.0), k, kappa=kap)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_setpoint_in_the_firmware_gives_the_networked_step(seed):
+    """u and v(k+1) of the firmware on a set-point equal LocalLaw.step, for laws with every
+    part: consensus with a skipped peer, secondary layer with T_p and a clamp, lead, transfer,
+    out of service."""
+    rng = np.random.default_rng(seed)
+    law = LocalLaw(dg=1, K0=(-3.0, -0.5, -300.0), V_r=47.9, u_s=48.6, I_t_ref=12.0, P_n=0.8, h=1e-3,
+                   peers=(Peer(0, -0.3), Peer(2, 0.7), Peer(3, -1.1)), sec=(Peer(0, 2.0), Peer(2, 1.5)),
+                   sec_tp=0.05, delta_max=0.4, lead=Lead(3, 0.2, 0.01, -0.3, 0.02), transfer=Transfer(4, 10, 0.3))
+    for trial in range(20):
+        lw = law if trial % 5 else R(law, active=False)
+        V, I_t, v, dl = 48 + rng.normal(), 12 + 3 * rng.normal(), 0.01 * rng.normal(), 0.3 * rng.normal()
+        shares = (15 + rng.normal(size=4)).tolist()
+        skip = [3] if trial % 2 else []
+        tick = int(rng.integers(0, 12))
+        u, v1, d1 = lw.step(V, I_t, v, shares, skip, tick, dl)
+        sp, d2 = lw.setpoint(I_t, shares, skip, tick, dl)
+        fw = Firmware(1, lw.h, v0=[v])
+        fw.take(0, sp)
+        assert fw.u(np.array([V]), np.array([I_t]))[0] == pytest.approx(u, rel=1e-13, abs=1e-12)
+        fw.integrate(np.array([V]))
+        assert fw.v[0] == pytest.approx(v1, rel=1e-13, abs=1e-15) and d2 == d1
+
+
+def test_setpoint_fields_are_checked():
+    with pytest.raises(LawError, match=r"set-point of DG 2: k_I = nan"):
+        SetPoint(1.0, 48.0, -3.0, float("nan"), -300.0).check(2)
+
+
+@pytest.fixture(scope="module")
+def paper():
+    sc = scenarios.paper()
+    sc.duration = 0.6
+    sc.events = [LoadEvent(t=0.2, dg="DG2", part="I", scale=1.5)]
+    return sc
+
+
+def test_one_primary_period_is_the_networked_execution(paper):
+    law = _law(paper, kappa=3.0)
+    a = simulate(paper, law, control_period=1e-3)
+    b = simulate(paper, _law(paper, kappa=3.0), control_period=1e-3, execution="converter", primary_steps=1)
+    assert b.meta["execution"] == "converter" and b.meta["primary_period"] == 1e-3
+    np.testing.assert_allclose(b.x, a.x, rtol=1e-11, atol=1e-9)
+    np.testing.assert_allclose(b.u, a.u, rtol=1e-11, atol=1e-9)
+
+
+def test_a_faster_primary_loop_is_the_same_law_sampled_finer(paper):
+    """M = 10 and M = 20 approach the continuous-time local loop: their difference is far
+    smaller than their difference to M = 1 (a first-order convergence in h_p), and the load
+    step is regulated back (the integrators), with noise on the converters' own readings."""
+    runs = {M: simulate(paper, _law(paper), control_period=1e-3, execution="converter", primary_steps=M)
+            for M in (1, 10, 20)}
+    d_1_10 = np.max(np.abs(runs[1].V - runs[10].V))
+    d_10_20 = np.max(np.abs(runs[10].V - runs[20].V))
+    assert d_1_10 > 1e-4 and d_10_20 < 0.6 * d_1_10, (d_1_10, d_10_20)
+    noisy = simulate(paper, _law(paper), control_period=1e-3, execution="converter", primary_steps=10,
+                     sensors=SensorModel.for_grid(paper.grid, True, 0))
+    end = noisy.V[-50:].mean(axis=0)
+    assert np.all(np.abs(end - noisy.V[0]) < 0.05 * 48), end
+    assert np.max(np.abs(noisy.V - runs[10].V)) > 1e-3  # the noise is there
+
+
+def test_a_silent_controller_leaves_the_converter_its_local_loop():
+    """A converter that keeps one set-point (no further ones: its controller is gone) still
+    regulates its own voltage against a load step through its local PI; one held command
+    (no firmware, the networked execution's hold) does not."""
+    sc = scenarios.paper()
+    law = _law(sc)
+    from dcmg_model.model import PlantState, steady_state
+    from dcmg_model.network import arrays
+    from dcmg_model.simulate import ZOHPlant
+
+    st = PlantState.initial(sc)
+    law.set_active(st.active)
+    x = steady_state(sc.grid, st, law)
+    N = sc.grid.N
+    a = arrays(sc.grid)
+    I_t = x[N:2 * N]
+    fw = Firmware(N, 1e-4, v0=x[2 * N:3 * N])
+    for i in range(N):
+        fw.take(i, law.local(i, 1e-3).setpoint(float(I_t[i]), (I_t / law.P_n).tolist())[0])
+    st.loads.I[2] += 8.0  # a load step the set-points never hear of
+    z = ZOHPlant(a, st, 1e-4, x[:N])
+    xp = np.concatenate([x[:2 * N], x[3 * N:3 * N + sc.grid.L]])
+    u_held = fw.u(xp[:N], xp[N:2 * N]).copy()
+    xh = xp.copy()
+    for _ in range(300):  # 0.3 s
+        xp, _, _ = run_primary(z.step, xp, fw, 10, N)
+        for _ in range(10):
+            xh = z.step(xh, u_held)
+    dev_fw = np.max(np.abs(xp[:N] - x[:N]))
+    dev_held = np.max(np.abs(xh[:N] - x[:N]))
+    assert dev_fw < 0.3 * dev_held, (dev_fw, dev_held)
+
+
+def test_bad_execution_options_are_named(paper):
+    law = _law(paper)
+    with pytest.raises(GridError, match="execution = 'firmware'"):
+        simulate(paper, law, control_period=1e-3, execution="firmware")
+    with pytest.raises(GridError, match="primary_steps = 0"):
+        simulate(paper, law, control_period=1e-3, execution="converter", primary_steps=0)
+    with pytest.raises(GridError, match="needs the sampled controller"):
+        simulate(paper, law, execution="converter")
+    with pytest.raises(ValueError, match="primary period h_p = 0"):
+        Firmware(2, 0.0)
