@@ -20,6 +20,21 @@ set-point's one-shot correction dv is added to v_i when the set-point is taken.
 stepped by the offline simulation (dcmg_model.simulate, ``execution='converter'``) and by
 the plant emulator (services/plant.py) with the same code: :func:`run_primary`.
 
+The M primary periods of a secondary period are propagated as one map (:class:`Lifted`,
+:func:`propagate`): between two set-points the firmware and the plant's ZOH step are linear
+but for the constant-power remainder r(V) of the plant's propagator (dcmg_model.simulate.
+ZOHPlant: the CPL linearised at the segment's start voltages, ETD2RK on the rest), so with
+y = [x_p; v] one primary period is
+
+    y(m+1) = G y(m) + H_r r(m) + H_d (r(m+1) - r(m)) + H_a a + H_rr r_ref + h_0 + H_n n(m)
+
+(n(m) the converters' reading noise) and M of them, with r(m) taken linear in m between
+the ends (predictor y_a with r constant, corrector with r(V(y_a))), are two products of
+precomputed matrices: exact for the linear part, ETD2RK's order for the remainder, and for
+M = 1 the per-step propagator itself.  Where a command leaves [0, V_dc] at either end of
+the period, or a voltage is below the CPL's floor, the periods are stepped one by one
+(:func:`run_primary`, which clips).
+
 The converter's own readings: ``noise`` (None: the states themselves) is a callable
 ``noise(m0, M) -> (zV, zI)`` of (M, N) arrays [V], [A] added to V, I_t at the primary ticks
 m0 .. m0 + M - 1 (:func:`sensor_noise`: the plant's instruments' Gaussian noise model on a
@@ -120,3 +135,108 @@ def sensor_noise(sensors, N: int):
         return own.noise("V", ticks, N) * sV, own.noise("I_t", ticks, N) * sI
 
     return noise
+
+
+# ---------------------------------------------------------------- the lifted map
+class Lifted:
+    """M primary periods of the firmware on the plant propagator `z` (a ZOHPlant at h_p) as
+    one map (module doc), for the gains and in-service flags of `fw` (rebuilt when they
+    change: :meth:`fits`)."""
+
+    def __init__(self, z, fw: Firmware, M: int):
+        N, n = z.N, z.E.shape[0]
+        self.N, self.n, self.M = N, n, int(M)
+        self.key = (fw.K.tobytes(), fw.act.tobytes())
+        h_p = fw.h_p
+        Bu = z.F1I * z.gu[None, :]  # x' += Bu u
+        kV, kI, kv = fw.K
+        G = np.zeros((n + N, n + N))
+        G[:n, :n] = z.E
+        G[:n, :N] += Bu * kV[None, :]
+        G[:n, N:2 * N] += Bu * kI[None, :]
+        G[:n, n:] = Bu * kv[None, :]
+        G[n:, :N] = np.diag(h_p * fw.act)
+        G[n:, n:] = np.eye(N)
+        Hr = np.zeros((n + N, N))
+        Hr[:n] = z.F1V
+        Hd = np.zeros((n + N, N))
+        Hd[:n] = z.F2V
+        Ha = np.zeros((n + N, N))
+        Ha[:n] = Bu
+        Hrr = np.zeros((n + N, N))
+        Hrr[n:] = np.diag(-h_p * fw.act)
+        h0 = np.zeros(n + N)
+        h0[:n] = z.F1b
+        Hn = np.zeros((n + N, 2 * N))  # noise [nV; nI] of one primary period
+        Hn[:n, :N] = Bu * kV[None, :]
+        Hn[:n, N:] = Bu * kI[None, :]
+        Hn[n:, :N] = np.diag(h_p * fw.act)
+        # powers G^j, S0 = sum_m G^(M-1-m), S1 = sum_m (m/M) G^(M-1-m), noise map
+        pw = [np.eye(n + N)]
+        for _ in range(1, self.M):
+            pw.append(G @ pw[-1])
+        GM = G @ pw[-1]
+        S0 = sum(pw)
+        S1 = sum((m / self.M) * pw[self.M - 1 - m] for m in range(self.M))
+        self.P_r0 = S0 @ Hr
+        self.P_d = S1 @ Hr + S0 @ Hd / self.M
+        self.P_a = S0 @ Ha
+        self.P_rr = S0 @ Hrr
+        self.p0 = S0 @ h0
+        self.P = np.ascontiguousarray(np.hstack([GM, self.P_r0, self.P_a, self.P_rr]))  # one product
+        self.Wn = np.hstack([pw[self.M - 1 - m] @ Hn for m in range(self.M)])  # (n+N, M 2N)
+        self.z = z
+        self.V_dc = np.asarray(z.a.V_dc, float)
+
+    def fits(self, fw: Firmware) -> bool:
+        return self.key == (fw.K.tobytes(), fw.act.tobytes())
+
+    def advance(self, xp, fw: Firmware, zV=None, zI=None):
+        """(xp, u of the first primary period) after the M periods, or None when they must be
+        stepped one by one (a command outside [0, V_dc] at an end, a voltage below the floor)."""
+        from .model import CPL_V_MIN
+
+        N, n = self.N, self.n
+        V = xp[:N]
+        if V.min() < CPL_V_MIN:
+            return None
+        V0r, I0r = (V, xp[N:2 * N]) if zV is None else (V + zV[0], xp[N:2 * N] + zI[0])
+        u0 = fw.u(V0r, I0r)
+        if not fw.loaded.all() or u0.min() < 0.0 or np.any(u0 > self.V_dc):
+            return None
+        y = np.concatenate([xp, fw.v])
+        r0 = self.z._r(V)  # the CPL's remainder at the period's start (ZOHPlant)
+        base = self.P @ np.concatenate([y, r0, fw.a, fw.r]) + self.p0
+        if zV is not None:
+            base += self.Wn @ np.hstack([zV, zI]).ravel()
+        Va = base[:N]
+        if Va.min() < CPL_V_MIN:
+            return None
+        y1 = base + self.P_d @ (self.z._r(Va) - r0)
+        u1 = fw.a + fw.K[0] * y1[:N] + fw.K[1] * y1[N:2 * N] + fw.K[2] * y1[n:]
+        if u1.min() < 0.0 or np.any(u1 > self.V_dc):
+            return None
+        fw.v = y1[n:].copy()
+        return y1[:n].copy(), u0
+
+
+def propagate(z, xp, fw: Firmware, M: int, N: int, m0: int = 0, noise=None, cache=None):
+    """The converters over one secondary period (M primary periods) on the plant propagator
+    `z` (a ZOHPlant at h_p): the lifted map (:class:`Lifted`, kept in `cache`, a dict) where
+    it holds, else :func:`run_primary`.  Returns (xp, u of the first primary period)."""
+    zV = zI = None
+    if noise is not None:
+        zV, zI = noise(m0, M)
+    lf = None if cache is None else cache.get("lifted")
+    if lf is None or lf.z is not z or not lf.fits(fw):
+        lf = Lifted(z, fw, M)
+        if cache is not None:
+            cache["lifted"] = lf
+            cache["builds"] = cache.get("builds", 0) + 1
+    out = lf.advance(xp, fw, zV, zI)
+    if out is not None:
+        return out
+    if cache is not None:
+        cache["stepped"] = cache.get("stepped", 0) + 1
+    xp, u0, _ = run_primary(z.step, xp, fw, M, N, m0, (lambda _m0, _M: (zV, zI)) if zV is not None else None)
+    return xp, u0

@@ -391,7 +391,7 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
             from .firmware import Firmware, sensor_noise
 
             fw = Firmware(N, h / primary_steps, v0=ctrl.v)
-            fw.M, fw.noise = primary_steps, sensor_noise(sensors, N)
+            fw.M, fw.noise, fw.cache = primary_steps, sensor_noise(sensors, N), {}
         n_steps = int(round(T / h))
         step_of = [min(n_steps, int(math.ceil(b / h - 1e-9))) for b in bounds]
         step_of[-1] = n_steps
@@ -457,6 +457,8 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
         "zoh_substeps": zoh_substeps if ctrl is not None else None,
         "execution": execution if ctrl is not None else None,
         "primary_period": (control_period / primary_steps) if fw is not None else None,
+        "primary": ({"lifted_builds": fw.cache.get("builds", 0), "stepped_periods": fw.cache.get("stepped", 0)}
+                    if fw is not None else None),
         **counters, "wall_time_s": wall, "duration_s": T,
         "speed_ratio": T / wall if wall > 0 else None, "redesign": redesign is not None,
     }
@@ -556,9 +558,9 @@ def _run_zoh(a, state, law, ctrl, x, s0, s1, h, last, prog, idx, counters, subst
         else:  # the converter execution: set-points of tick k, M primary periods (firmware.py)
             for i, sp in enumerate(ctrl.setpoints(*_measured(sensors, s0 + j, V, I_t))):
                 fw.take(i, sp)
-            from .firmware import run_primary
+            from .firmware import propagate
 
-            xp, u, _ = run_primary(plant.step, xp, fw, M, N, (s0 + j) * M, fw.noise)
+            xp, u = propagate(plant, xp, fw, M, N, (s0 + j) * M, fw.noise, fw.cache)
         uu[j] = u
         if (j & 255) == 0:
             prog(tt[j])

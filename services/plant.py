@@ -61,7 +61,7 @@ from .plant_events import ConfigAcks, PlantEvents
 from .plant_io import TickPublisher, TickTimes, pct
 from .plant_loops import Lockstep, Realtime
 from .plant_zoh import FastZOH
-from dcmg_model.firmware import Firmware, command_now, run_primary, sensor_noise
+from dcmg_model.firmware import Firmware, command_now, propagate, sensor_noise
 from .runtime import Service, log, scenario_from_args, service_cli, set_rt_priority, zenoh_kw
 
 
@@ -157,6 +157,7 @@ class Plant(Service):
         self.M = int(opts.primary_steps) if opts.execution == "converter" else 1
         self.fw: Firmware | None = None
         self.fw_noise = None
+        self.fw_cache: dict = {}  # the lifted map of the primary periods (firmware.propagate)
 
     @property
     def pending_events(self) -> list:
@@ -306,7 +307,8 @@ class Plant(Service):
             self.xp = self.zoh.step(self.xp, u)
             return
         xi = self.fw.v.tolist()
-        self.xp, u0, _ = run_primary(self.zoh.step_np, self.xp, self.fw, self.M, self.N, k * self.M, self.fw_noise)
+        self.xp, u0 = propagate(self.zoh.z, self.xp, self.fw, self.M, self.N, k * self.M, self.fw_noise,
+                                self.fw_cache)
         self.applied = (k, u0.tolist(), xi, self.delta[:])
 
     def _main(self):

@@ -138,3 +138,60 @@ def test_bad_execution_options_are_named(paper):
         simulate(paper, law, execution="converter")
     with pytest.raises(ValueError, match="primary period h_p = 0"):
         Firmware(2, 0.0)
+
+
+def _grid_at_rest(sc, h_p):
+    from dcmg_model.model import PlantState, steady_state
+    from dcmg_model.network import arrays
+    from dcmg_model.simulate import ZOHPlant
+
+    law = _law(sc)
+    st = PlantState.initial(sc)
+    law.set_active(st.active)
+    x = steady_state(sc.grid, st, law)
+    N = sc.grid.N
+    I_t = x[N:2 * N]
+    fw = Firmware(N, h_p, v0=x[2 * N:3 * N])
+    for i in range(N):
+        fw.take(i, law.local(i, 1e-3).setpoint(float(I_t[i]), (I_t / law.P_n).tolist())[0])
+    st.loads.P[1] = 300.0  # a constant-power load switched on [W]: the remainder r(V) of the propagator works
+    z = ZOHPlant(arrays(sc.grid), st, h_p, x[:N])
+    return fw, z, np.concatenate([x[:2 * N], x[3 * N:3 * N + sc.grid.L]]), N
+
+
+@pytest.mark.parametrize("M", [1, 10])
+def test_the_lifted_primary_periods_equal_the_periods_one_by_one(M):
+    """propagate (one map per secondary period) against run_primary (M steps of the
+    plant's propagator): equal for M = 1 (the same ETD2RK step), within the remainder's
+    second-order error for M = 10; with the converters' noise in both."""
+    from dcmg_model.firmware import propagate, sensor_noise
+
+    sc = scenarios.paper()
+    fw_a, z, xp, N = _grid_at_rest(sc, 1e-3 / M)
+    fw_b = Firmware(N, fw_a.h_p, v0=fw_a.v)
+    for name in ("a", "r", "K", "act", "loaded"):
+        setattr(fw_b, name, getattr(fw_a, name).copy())
+    noise = sensor_noise(SensorModel.for_grid(sc.grid, True, 0), N)
+    xa, xb, cache, worst, moved = xp.copy(), xp.copy(), {}, 0.0, 0.0
+    for k in range(200):
+        xa, ua = propagate(z, xa, fw_a, M, N, k * M, noise, cache)
+        xb, ub, _ = run_primary(z.step, xb, fw_b, M, N, k * M, noise)
+        worst = max(worst, float(np.max(np.abs(xa[:N] - xb[:N]))))
+        moved = max(moved, float(np.max(np.abs(xb[:N] - xp[:N]))))
+    assert cache["builds"] == 1 and cache.get("stepped", 0) == 0
+    assert moved > 0.5, moved  # the step moved the voltages [V]
+    assert worst <= (1e-10 if M == 1 else 0.01 * moved), (worst, moved)  # measured: 3.3 mV of 0.6 V
+    np.testing.assert_allclose(fw_a.v, fw_b.v, rtol=1e-6 if M > 1 else 1e-10, atol=1e-9)
+
+
+def test_a_saturated_command_steps_the_periods_one_by_one():
+    """A command outside [0, V_dc] at an end of the period: the periods are stepped one by
+    one (the firmware's command is clipped there), counted."""
+    from dcmg_model.firmware import propagate
+
+    sc = scenarios.paper()
+    fw, z, xp, N = _grid_at_rest(sc, 1e-4)
+    fw.a[0] += 500.0  # a set-point that drives DG 0's command past V_dc
+    cache = {}
+    x1, u0 = propagate(z, xp, fw, 10, N, 0, None, cache)
+    assert cache["stepped"] == 1 and u0[0] > z.a.V_dc[0] and np.all(np.isfinite(x1))
