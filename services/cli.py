@@ -241,6 +241,12 @@ def streams_cmd(ns) -> int:
              "'on' = the 16-bit chain with 0.1 %% / 0.5 %% of full scale noise, 'off' = the states "
              "(default: on with --control-period, off in continuous mode)"),
     arg("--sensor-seed", type=int, default=0, help="seed of the sensors' noise (default: 0, the plant's)"),
+    arg("--execution", choices=["networked", "converter"], default="networked",
+        help="with --period and --design: where the law runs (docs/theory.md \"Two executions\"): networked "
+             "(the whole law per period) or converter (the network part per period, the local PI in the "
+             "converters at the primary rate) (default: networked)"),
+    arg("--primary-steps", type=int, default=10, help="converter execution: primary periods per control "
+        "period (default: 10)"),
     arg("--out", default="out/simulate", help="output directory"),
 )
 def cmd_simulate(ns) -> int:
@@ -256,6 +262,11 @@ def cmd_simulate(ns) -> int:
         raise CliError("--sensor-noise on needs --control-period (the sensors are sampled with the controller)")
     if not 0 <= ns.sensor_seed < 2 ** 63:
         raise CliError(f"--sensor-seed = {ns.sensor_seed} must be in 0 .. 2^63 - 1")
+    if ns.execution == "converter" and (ns.control_period is None or not ns.design):
+        raise CliError("--execution converter needs --period SECONDS and --design FILE (the converters run "
+                       "the design's local law at the primary rate)")
+    if not 1 <= ns.primary_steps <= 10000:
+        raise CliError(f"--primary-steps = {ns.primary_steps} must be in 1 .. 10000")
     from dcmg_model.equilibrium import operating_point
     from dcmg_model.figures import write_figures
     from dcmg_model.metrics import metrics
@@ -275,8 +286,9 @@ def cmd_simulate(ns) -> int:
         cb = None if ns.quiet else _progress_printer(f"simulate {scenario.name} ({name})")
         rd = redesign if (hasattr(law, "set_operating_point") and ns.redesign) else None
         sens = SensorModel.for_grid(grid, noise == "on", ns.sensor_seed)  # a fresh model per run
+        ex = ns.execution if hasattr(law, "local") else "networked"  # the droop baseline: networked
         res = simulate(scenario, law, control_period=ns.control_period, redesign=rd, progress=cb,
-                       sensors=sens)
+                       sensors=sens, execution=ex, primary_steps=ns.primary_steps if ex == "converter" else 1)
         res.meta["sensor_noise"] = noise
         return res
 

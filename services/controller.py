@@ -440,6 +440,10 @@ class Controller(Service):
             raise P.ProtocolError(f"measurement xi = {msg.xi!r} (the converter's integrator state) is not a "
                                   "finite value: the controller runs the converter execution (is the plant "
                                   "started with --execution converter?)")
+        if not self.converter and msg.xi is not None:
+            raise P.ProtocolError(f"measurement carries xi = {msg.xi!r} (a converter's integrator state): the "
+                                  "plant runs the converter execution, this controller the networked one "
+                                  "(start it with --execution converter)")
         cfgs, links = self.cfgs, self.links
         with self.lock:
             if msg.tick <= self.done_tick:

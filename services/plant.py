@@ -234,6 +234,9 @@ class Plant(Service):
                 msg.sp.check(i)
             except P.LawError as e:
                 raise P.ProtocolError(str(e)) from None
+        elif msg.sp is not None:
+            raise P.ProtocolError(f"command of DG {i} (tick {msg.tick}) carries a set-point (sp): the plant runs "
+                                  "the networked execution (start it with --execution converter)")
         with self.lock:
             k = self.tick
             tick = msg.tick

@@ -140,3 +140,26 @@ def test_simulate_with_design_compares_both(tmp_path, capsys):
     hier = m["comparison"]["hierarchical"]["summary"]
     assert hier["max_end_error_rel"] < 0.01 < m["summary"]["max_end_error_rel"]
     assert (out / "average_voltage.png").stat().st_size > 1000
+
+
+def test_simulate_in_the_converter_execution(tmp_path, capsys):
+    """`dcmg simulate --execution converter`: the hierarchical law's local part at the primary
+    rate (the trace's meta says so); without --period it is a one-line error."""
+    g = scenarios.paper_grid()
+    d = _fixture_design(g, tmp_path / "design.json")
+    sc = tmp_path / "short.toml"
+    s = scenarios.paper()
+    s.duration = 0.3
+    s.events = [e for e in s.events if e.t <= 0.3]
+    sc.write_text(dumps_toml(s))
+    out = tmp_path / "o"
+    rc, _, err = _run(capsys, "simulate", "--scenario", str(sc), "--design", str(d), "--period", "0.001",
+                      "--execution", "converter", "--primary-steps", "5", "--out", str(out), "--quiet")
+    assert rc == 0, err
+    import pyarrow.parquet as pq
+
+    meta = json.loads(pq.read_schema(out / "trace.parquet").metadata[b"dcmg.meta"])
+    assert meta["execution"] == "converter" and meta["primary_period"] == pytest.approx(2e-4)
+    rc, _, err = _run(capsys, "simulate", "--design", str(d), "--execution", "converter", "--out",
+                      str(tmp_path / "p"), "--quiet")
+    assert rc == 2 and "--execution converter needs --period" in err and len(err.strip().splitlines()) == 1
