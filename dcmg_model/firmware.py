@@ -107,6 +107,18 @@ def run_primary(step, xp: np.ndarray, fw: Firmware, M: int, N: int, m0: int = 0,
     return xp, u_first, u_sum / M
 
 
+def configure(fw: Firmware, law, I_t, h: float, delta=None) -> None:
+    """Load every DG's set-point of `law` (a law with per-DG forms, HierarchicalLaw) at the
+    converter currents I_t [A] (their shares), the secondary states `delta` (None: 0): the
+    firmware's configuration before a run (the plant and the offline simulation alike)."""
+    I_t = np.asarray(I_t, float)
+    shares = (I_t / law.P_n).tolist()
+    d = [0.0] * law.N if delta is None or np.size(delta) != law.N else np.asarray(delta, float).tolist()
+    for i in range(law.N):
+        sp, _ = law.local(i, h).setpoint(float(I_t[i]), shares, (), 0, d[i])
+        fw.take(i, sp)
+
+
 def command_now(xp: np.ndarray, fw: Firmware, N: int, m: int, noise=None) -> np.ndarray:
     """The firmware's command at primary tick m on the state xp, without stepping (the
     closing row of a run)."""

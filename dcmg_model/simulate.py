@@ -384,14 +384,22 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
     if control_period is not None:
         h = float(control_period)
         ctrl = DiscreteController(law, h, v0=x[idx.v], delta0=x[idx.delta])
-        if sensors is not None and sensors.enabled:  # as the services' controllers start (owner A)
-            ctrl.v = _bumpless_v0(law, a, h, *_measured(sensors, 0, x[idx.V], x[idx.I_t]), ctrl.v, ctrl.delta)
         fw = None
         if execution == "converter":
-            from .firmware import Firmware, sensor_noise
+            from .firmware import Firmware, command_now, configure, sensor_noise
 
-            fw = Firmware(N, h / primary_steps, v0=ctrl.v)
+            # the converters start on the law's set-points at x (as the plant's), then every
+            # controller starts bumplessly from the converter's present command
+            fw = Firmware(N, h / primary_steps, v0=x[idx.v])
             fw.M, fw.noise, fw.cache = primary_steps, sensor_noise(sensors, N), {}
+            configure(fw, law, x[idx.I_t], h)
+            if sensors is not None and sensors.enabled:
+                u_now = command_now(idx.plant(x), fw, N, 0, fw.noise)
+                fw.v = _bumpless_v0(law, a, h, *_measured(sensors, 0, x[idx.V], x[idx.I_t]), fw.v, ctrl.delta,
+                                    target=u_now)
+            ctrl.v = fw.v.copy()
+        elif sensors is not None and sensors.enabled:  # as the services' controllers start (owner A)
+            ctrl.v = _bumpless_v0(law, a, h, *_measured(sensors, 0, x[idx.V], x[idx.I_t]), ctrl.v, ctrl.delta)
         n_steps = int(round(T / h))
         step_of = [min(n_steps, int(math.ceil(b / h - 1e-9))) for b in bounds]
         step_of[-1] = n_steps
@@ -512,10 +520,11 @@ def _measured(sensors, k, V, I_t):
     return sensors.measure("V", k, V), sensors.measure("I_t", k, I_t)
 
 
-def _bumpless_v0(law, a, h, V, I_t, v, delta):
+def _bumpless_v0(law, a, h, V, I_t, v, delta, target=None):
     """The integrator states a controller starts with from its first readings V, I_t (a
     first config without v0, services/controller_law.ConfigIntake.start): v_i such that
-    u_i = V_i + R_t,i I_ti (the filter's equilibrium command, dI_t/dt = 0); `v` where the
+    u_i = V_i + R_t,i I_ti (the filter's equilibrium command, dI_t/dt = 0), or u_i =
+    target_i (the converter execution: the converter's present command); `v` where the
     law has no per-DG form or k_v = 0."""
     if not hasattr(law, "local"):
         return v
@@ -526,8 +535,8 @@ def _bumpless_v0(law, a, h, V, I_t, v, delta):
     dl = np.asarray(delta, float).tolist() if np.size(delta) == law.N else [0.0] * law.N
     for i in range(law.N):
         try:
-            v[i] = law.local(i, h).v_for(float(V[i] + a.R_t[i] * I_t[i]), float(V[i]), float(I_t[i]),
-                                         shares, (), 0, dl[i])
+            u_t = float(V[i] + a.R_t[i] * I_t[i]) if target is None else float(target[i])
+            v[i] = law.local(i, h).v_for(u_t, float(V[i]), float(I_t[i]), shares, (), 0, dl[i])
         except LawError:
             pass
     return v

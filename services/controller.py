@@ -335,7 +335,7 @@ class Controller(Service):
         validate(opts)  # (after ConfigIntake: its messages name the transfer options as before)
         self.opts, self.grid, self.N, self.mode = opts, grid, grid.N, opts.mode
         # the converter execution: the network part only, as set-points (LocalLaw.setpoint)
-        self.converter = opts.execution == "converter"
+        self.converter = self.cfgs.converter = opts.execution == "converter"
         self.switch_interval = 0.0005  # Service.run: the GIL within 0.5 ms (default 5 ms)
         self.lock = threading.RLock()
         self.links = PeerLinks(self, self.N, self.lock, opts.peer_timeout, self._pending, self._try_compute)
@@ -440,6 +440,9 @@ class Controller(Service):
             raise P.ProtocolError(f"measurement xi = {msg.xi!r} (the converter's integrator state) is not a "
                                   "finite value: the controller runs the converter execution (is the plant "
                                   "started with --execution converter?)")
+        if self.converter and not (msg.u_now is not None and math.isfinite(msg.u_now)):
+            raise P.ProtocolError(f"measurement u_now = {msg.u_now!r} (the converter's command) is not a finite "
+                                  "value: the controller runs the converter execution")
         if not self.converter and msg.xi is not None:
             raise P.ProtocolError(f"measurement carries xi = {msg.xi!r} (a converter's integrator state): the "
                                   "plant runs the converter execution, this controller the networked one "

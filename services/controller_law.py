@@ -68,6 +68,7 @@ class ConfigIntake:
         # every delta on their links), this DG's own delta frozen while it is one of them
         self.join_hold: dict[int, int] = {}
         self.hold_end = NEVER  # the first tick at which a hold ends (refresh)
+        self.converter = False  # the converter execution (services/controller.py sets it)
 
     def check(self, msg: P.Config) -> None:
         """ProtocolError naming the field of a config that is not a valid law of this DG."""
@@ -109,7 +110,9 @@ class ConfigIntake:
             cfg = self.pending.pop(0)
             if self.config is None:
                 self.v = cfg.v0 if cfg.v0 is not None else 0.0
-                self.starting = cfg.v0 is None
+                # the converter execution: always from the converter's present command (its
+                # integrator has a state of its own, reported in the measurement)
+                self.starting = cfg.v0 is None or self.converter
                 self.delta = cfg.delta0 if cfg.delta0 is not None else 0.0
             elif self.prev is None:  # bumpless transfer at the next command, from this law
                 self.prev = (self.base, self.config.stale_ticks)
@@ -171,10 +174,14 @@ class ConfigIntake:
     def start(self, m: P.Measurement, shares, stale) -> None:
         """The bumpless start of a first config without v0, at its first measurement: v_i
         such that u_i = V_i + R_t I_ti, the command that holds the filter current (L_t
-        dI_t/dt = u - V - R_t I_t = 0), with delta_i as it is.  v_i stays 0 when k_v = 0."""
+        dI_t/dt = u - V - R_t I_t = 0), with delta_i as it is; in the converter execution
+        such that u_i is the converter's present command (Measurement.u_now: the converter
+        kept running on its set-point while no controller was there).  v_i stays as it is
+        when k_v = 0."""
         self.starting = False
+        target = m.u_now if m.u_now is not None else m.V + self.R_t * m.I_t
         try:
-            self.v = self.law.v_for(m.V + self.R_t * m.I_t, m.V, m.I_t, shares, stale, m.tick, self.delta)
+            self.v = self.law.v_for(target, m.V, m.I_t, shares, stale, m.tick, self.delta)
         except LawError:
             return
         self.counters["bumpless_start"] += 1

@@ -353,6 +353,7 @@ class Plant(Service):
             self.fw_noise = sensor_noise(self.sensors, N)
             initial_setpoints(self.fw, self.scenario, design, x, idx, self.state, self.h)
             self.out.fw = self.fw
+            self.out.fw_u = lambda k, xp: command_now(xp, self.fw, N, k * self.M, self.fw_noise).tolist()
         self.zoh = FastZOH(ZOHPlant(self.arr, self.state, self.h / self.M, self.xp[:N], self.opts.substeps), self.xp)
         self.out.set_state(self.state)
         # wait for the start (launcher) and for every controller to be alive
@@ -481,19 +482,15 @@ def initial_state(scenario, design):
 
 def initial_setpoints(fw, scenario, design, x, idx, state, h: float) -> None:
     """The set-points the converters' firmware starts with (the converter execution): each
-    DG's law of `design` (LocalLaw.setpoint) at the initial state x, delta 0 - the firmware
-    configured before the run, so that a converter that never hears its controller still
-    runs its local loop."""
-    grid = scenario.grid
-    law = design.law(grid)
+    DG's law of `design` at the initial state x, delta 0 (dcmg_model.firmware.configure) -
+    the firmware configured before the run, so that a converter that never hears its
+    controller still runs its local loop."""
+    from dcmg_model.firmware import configure
+
+    law = design.law(scenario.grid)
     if hasattr(law, "set_active"):
         law.set_active(state.active)
-    N = grid.N
-    I_t = x[idx.I_t]
-    shares = (I_t / law.P_n).tolist()
-    for i in range(N):
-        sp, _ = law.local(i, h).setpoint(float(I_t[i]), shares, (), 0, 0.0)
-        fw.take(i, sp)
+    configure(fw, law, x[idx.I_t], h)
 
 
 def run(opts: PlantOptions) -> int:

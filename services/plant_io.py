@@ -49,6 +49,7 @@ class TickPublisher:
         self._read = (-1, None)  # (tick, readings V, I_t, I_load, I_l) of the latest tick
         self._contacts = None  # the breakers of the latest Telemetry (a change: a Telemetry at once)
         self.fw = None  # the converter execution: the firmware whose v_i the measurements carry
+        self.fw_u = None  # and fw_u(k, xp): its commands now (Measurement.u_now)
 
     def declare(self, session, keys) -> None:
         N = self.N
@@ -109,10 +110,12 @@ class TickPublisher:
         mV, mI, mL, mIl = self.readings(k, V, I_t, I_load, I_l)
         if not final:
             tmask, Meas, pubs = self.tmask, P.Measurement, self.pub_meas
-            fv = self.fw.v.tolist() if self.fw is not None else None
+            fv = fu = None
+            if self.fw is not None:
+                fv, fu = self.fw.v.tolist(), self.fw_u(k, xp)
             for i in (range(N) if only is None else only):
                 pubs[i].put(enc(Meas(V_, k, t_k, i, mV[i], mI[i], mL[i], tmask, stamp, resend,
-                                     None if fv is None else fv[i])))
+                                     None if fv is None else fv[i], None if fu is None else fu[i])))
         if resend:
             return
         ct, uu, xi, dl = applied if applied is not None else (-1, [], [], [])

@@ -89,6 +89,9 @@ class Measurement(msgspec.Struct, tag="meas", **_S):
     # [V s] the converter execution: the firmware's integrator state v_i at tick k (the
     # converter reports it; None in the networked execution, where the controller keeps v_i)
     xi: float | None = None
+    # [V] the converter execution: the converter's command at this tick's readings on the
+    # set-point it holds (a (re)started controller starts bumplessly from it)
+    u_now: float | None = None
 
 
 class Command(msgspec.Struct, tag="cmd", **_S):

@@ -41,6 +41,8 @@ def test_a_converter_controller_refuses_a_measurement_without_the_integrator_sta
         c.on_meas(m, None)
     with pytest.raises(P.ProtocolError, match=r"xi = nan"):
         c.on_meas(P.Measurement(V, 1, 1e-3, 0, 48.0, 10.0, 10.0, 0, 0, False, float("nan")), None)
+    with pytest.raises(P.ProtocolError, match=r"u_now = None \(the converter's command\)"):
+        c.on_meas(P.Measurement(V, 1, 1e-3, 0, 48.0, 10.0, 10.0, 0, 0, False, 0.0), None)
     n = Controller(scenarios.paper(), ControllerOptions(dg=0))
     with pytest.raises(P.ProtocolError, match=r"carries xi = 0.1 .* this controller the networked one"):
         n.on_meas(P.Measurement(V, 1, 1e-3, 0, 48.0, 10.0, 10.0, 0, 0, False, 0.1), None)
