@@ -14,7 +14,7 @@ primary rate h_p = T_s / M::
 With M = 1 (h_p = T_s) this is exactly the networked execution's LocalLaw.step.  A
 converter whose controller is silent keeps its last set-point, and with it its local loop.
 The integrator v_i lives here (the converter reports it with its measurements); a
-set-point's one-shot correction dv is added to v_i when the set-point is taken.
+set-point's correction dv is added to v_i once per correction id (SetPoint.reset).
 
 :class:`Firmware` is vectorised over the N DGs (numpy arrays of the set-points); it is
 stepped by the offline simulation (dcmg_model.simulate, ``execution='converter'``) and by
@@ -63,6 +63,7 @@ class Firmware:
         self.K = np.zeros((3, N))  # rows k_V, k_I, k_v
         self.act = np.zeros(N)
         self.v = np.zeros(N) if v0 is None else np.array(v0, float).reshape(N)
+        self.reset = np.zeros(N, np.int64)  # the id of the last integrator correction applied
         self.loaded = np.zeros(N, bool)  # a set-point has been taken (else u is held: `hold`)
         self.hold = np.zeros(N)  # [V] the command of a converter that never had a set-point
 
@@ -71,8 +72,9 @@ class Firmware:
         self.a[i], self.r[i] = sp.a, sp.r
         self.K[0, i], self.K[1, i], self.K[2, i] = sp.k_V, sp.k_I, sp.k_v
         self.act[i] = 1.0 if sp.active else 0.0
-        if sp.dv:
+        if sp.reset and sp.reset != self.reset[i]:  # a correction not applied yet (once per id)
             self.v[i] += sp.dv
+            self.reset[i] = sp.reset
         self.loaded[i] = True
 
     def u(self, V, I_t) -> np.ndarray:

@@ -89,8 +89,11 @@ class SetPoint(msgspec.Struct, **_S):
 
         u = a + k_V V + k_I I_t + k_v v          v <- v + h_p (V - r)   (frozen unless active)
 
-    and adds `dv` to v once (the bumpless switch of a new law).  Units: a, r [V]; k_V [V/V],
-    k_I [V/A] (the DG's own share of the consensus included), k_v [V/(V s)], dv [V s]."""
+    and adds `dv` to v once per correction id `reset` (> 0; the bumpless start or switch of
+    a law): every set-point after a correction repeats it with the same id, so that a lost
+    or superseded set-point cannot lose it, and the converter applies it once.  Units: a, r
+    [V]; k_V [V/V], k_I [V/A] (the DG's own share of the consensus included), k_v [V/(V s)],
+    dv [V s]."""
 
     a: float
     r: float
@@ -99,6 +102,7 @@ class SetPoint(msgspec.Struct, **_S):
     k_v: float
     active: bool = True
     dv: float = 0.0
+    reset: int = 0  # the id of the correction dv (0: none)
 
     def check(self, dg: int = -1) -> "SetPoint":
         for f in ("a", "r", "k_V", "k_I", "k_v", "dv"):
@@ -293,15 +297,15 @@ class LocalLaw(msgspec.Struct, **_S):
         return u, (v + self.h * (V - ref) if self.active else v), delta
 
     def setpoint(self, I_t: float, shares=(), skip=(), tick: int = 0, delta: float = 0.0,
-                 dv: float = 0.0) -> tuple["SetPoint", float]:
+                 dv: float = 0.0, reset: int = 0) -> tuple["SetPoint", float]:
         """(SetPoint, delta_next): the network part of tick k for the converter's firmware
         (the converter execution, docs/theory.md "Two executions"): held by the converter
         over the secondary period, which runs u = a + K [V, I_t, v] on its own readings at
-        the primary rate.  dv [V s]: a one-shot correction of the firmware's integrator
+        the primary rate.  dv [V s], reset: the firmware's integrator correction and its id
         (the bumpless switch of a new law)."""
         a, kI_eff, ref, delta = self.parts(I_t, shares, skip, tick, delta)
         kV, _, kv = self.K0
-        return SetPoint(a, ref, kV, kI_eff, kv, self.active, dv), delta
+        return SetPoint(a, ref, kV, kI_eff, kv, self.active, dv, reset), delta
 
     # ------------------------------------------------------------ inverse, transfer
     def v_for(self, u_target: float, V: float, I_t: float, shares=(), skip=(), tick: int = 0,

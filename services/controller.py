@@ -336,6 +336,7 @@ class Controller(Service):
         self.opts, self.grid, self.N, self.mode = opts, grid, grid.N, opts.mode
         # the converter execution: the network part only, as set-points (LocalLaw.setpoint)
         self.converter = self.cfgs.converter = opts.execution == "converter"
+        self.reset = (0.0, 0)  # (dv, id) of the last integrator correction (SetPoint.reset)
         self.switch_interval = 0.0005  # Service.run: the GIL within 0.5 ms (default 5 ms)
         self.lock = threading.RLock()
         self.links = PeerLinks(self, self.N, self.lock, opts.peer_timeout, self._pending, self._try_compute)
@@ -547,7 +548,9 @@ class Controller(Service):
             # the network part of tick k as the converter's set-point (its integrator corrected
             # once by what a bumpless start or switch changed), delta_i(k+1); u: the command the
             # firmware gives at this tick's readings
-            sp, cfgs.delta = cfgs.law.setpoint(m.I_t, links.shares, stale, k, dl, xi - xi_meas)
+            if xi != xi_meas:  # a bumpless start or switch: a new correction, repeated until the next
+                self.reset = (xi - xi_meas, k + 1)
+            sp, cfgs.delta = cfgs.law.setpoint(m.I_t, links.shares, stale, k, dl, *self.reset)
             u = sp.a + sp.k_V * m.V + sp.k_I * m.I_t + sp.k_v * xi
         else:
             # u_i(k) (the terms k_ij, kappa_ij of a stale peer dropped), v_i(k+1), delta_i(k+1)

@@ -21,11 +21,12 @@ class LinkFault(msgspec.Struct, tag="link", tag_field="type", forbid_unknown_fie
     kind: str  # drop | loss | delay | isolate
     dst: int = -1  # listening DG (the isolated DG for isolate); -1 every DG
     src: int = -1  # sending DG; -1 every DG
-    p: float = 0.0  # loss probability
+    p: float = 0.0  # loss probability; delay: the fraction of the messages delayed (0: all)
     delay_ticks: int = 0
     jitter_ticks: int = 0
     until: float | None = None  # [s] end of the fault (None: to the end of the run)
     seed: int = 0
+    stream: str = "share"  # share (peer shares j -> i) or cmd (commands of DG src -> plant)
 
 
 class ProcessFault(msgspec.Struct, tag="process", tag_field="type", forbid_unknown_fields=True):

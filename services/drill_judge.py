@@ -469,7 +469,8 @@ def analyse(d: Drill, sc, run_dir: Path, injector_log=(), sensor_noise: dict | N
 
     grid, h, c = sc.grid, d.period, d.criteria
     N = grid.N
-    rep: dict = {"drill": d.name, "scenario": sc.name, "mode": d.mode, "duration_s": d.duration,
+    rep: dict = {"drill": d.name, "scenario": sc.name, "mode": d.mode, "execution": d.execution,
+                 "duration_s": d.duration,
                  "timeline": [{"t": t, "what": w} for t, w in timeline(d)], "injector": list(injector_log),
                  "criteria": [], "faults": []}
     if sensor_noise is not None:

@@ -18,7 +18,8 @@ def write_report(rep: dict, d: Drill, out: Path) -> None:
     ser = rep.pop("_series", None)
     (out / "report.json").write_text(json.dumps(rep, indent=2, default=_jd))
     lines = [f"# drill {d.name}: {'PASS' if rep['passed'] else 'FAIL'}", "", d.description.strip(), "",
-             f"scenario `{rep['scenario']}`, {rep['mode']}, {d.duration:g} s, wall {rep.get('wall_s', 0):.1f} s, "
+             f"scenario `{rep['scenario']}`, {rep['mode']}, {rep.get('execution', 'networked')} execution, "
+             f"{d.duration:g} s, wall {rep.get('wall_s', 0):.1f} s, "
              f"sensor noise {_noise(rep.get('sensor_noise'))}; judged on the plant's `{rep.get('ticks', {}).get('stream')}` "
              "rows (the physics, not the measurements)",
              "", "| criterion | value | limit | result | note |", "|---|---|---|---|---|"]

@@ -35,7 +35,7 @@ class Injector:
             if isinstance(f, LinkFault):
                 fl.append(F.Fault(f.kind, f.dst, f.src, f.p, f.delay_ticks, f.jitter_ticks,
                                   int(round(f.t / h)), -1 if f.until is None else int(round(f.until / h)),
-                                  f.seed))
+                                  f.seed, f.stream))
         for f in fl:
             F.check(f, N)
         self.fs = F.FaultSet(F.SCHEMA_VERSION, fl, 1, "drill")

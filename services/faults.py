@@ -18,12 +18,21 @@ Kinds (i = listening DG `dst`, j = sending DG `src`; -1 = every DG):
   loss     each share j -> i is dropped with probability p
   delay    each share j -> i is delivered delay_ticks (+ a deterministic draw in
            0..jitter_ticks) plant ticks late: held until the listener's tick reaches
-           share.tick + delay
+           share.tick + delay; with p > 0 only that fraction of the shares (a
+           deterministic draw per tick), with p = 0 every one
   isolate  DG `dst`'s controller is cut from its peers: every share it receives and
            every share of it received by the others is dropped
 
 Lockstep: a dropped or held sample still counts as *seen* for tick k (`seen_tick`), so
 the controller does not wait `--peer-timeout` for a share that the fault removed.
+
+Stream ``cmd`` (``Fault.stream``; drop, loss, delay): the same filter where the plant
+receives the commands (`cmd/<j>` -> plant; j = `src`, `dst` is -1): a removed command
+counts as seen (the lockstep plant does not wait for it); a delayed one is delivered at
+the plant's tick command.tick + delay.  What the plant does with a late command is its
+policy (services/plant.py, docs/protocol.md "The control loop"): the networked
+execution holds the previous command (a late one is not applied), a converter takes the
+newest set-point whenever it arrives.
 """
 
 from __future__ import annotations
@@ -35,18 +44,20 @@ import msgspec
 
 from .protocol import SCHEMA_VERSION  # one wire schema version for every message
 KINDS = ("drop", "loss", "delay", "isolate")
+STREAMS = ("share", "cmd")  # the share path j -> i (controllers), the command path j -> plant
 
 
 class Fault(msgspec.Struct, array_like=True, forbid_unknown_fields=True):
     kind: str  # one of KINDS
     dst: int = -1  # listening DG i (-1: every DG); the isolated DG for 'isolate'
     src: int = -1  # sending DG j (-1: every DG)
-    p: float = 0.0  # loss probability [0, 1]
+    p: float = 0.0  # loss probability [0, 1]; delay: the fraction of the messages delayed (0: all)
     delay_ticks: int = 0
     jitter_ticks: int = 0
     from_tick: int = 0
     until_tick: int = -1  # -1: open ended
     seed: int = 0
+    stream: str = "share"  # one of STREAMS
 
 
 class FaultSet(msgspec.Struct, tag="faults", tag_field="kind", array_like=True,
@@ -69,6 +80,11 @@ def check(f: Fault, N: int) -> None:
     """ValueError naming the field and value of an invalid fault."""
     if f.kind not in KINDS:
         raise ValueError(f"fault kind = {f.kind!r}: expected one of {', '.join(KINDS)}")
+    if f.stream not in STREAMS:
+        raise ValueError(f"fault {f.kind}: stream = {f.stream!r}: expected one of {', '.join(STREAMS)}")
+    if f.stream == "cmd" and (f.kind == "isolate" or f.dst != -1):
+        raise ValueError(f"fault {f.kind} on stream cmd: kind and dst = {f.dst}: the command path takes drop, "
+                         "loss or delay of the commands of DG src (-1: every DG), dst = -1 (the plant)")
     for name in ("dst", "src"):
         x = getattr(f, name)
         if not -1 <= x < N:
@@ -102,11 +118,13 @@ def _u01(seed: int, i: int, j: int, tick: int, salt: int = 0) -> float:
 
 
 class FaultFilter:
-    """The receive-side filter of controller `dg` (not thread-safe: the controller's lock)."""
+    """The receive-side filter of controller `dg` (stream 'share'), or of the plant's
+    commands (dg = -1, stream 'cmd'); not thread-safe: the receiver's lock."""
 
-    def __init__(self, dg: int, N: int):
+    def __init__(self, dg: int, N: int, stream: str = "share"):
         self.dg = dg
         self.N = N
+        self.stream = stream
         self.faults: list[Fault] = []
         self.revision = -1
         self.held: list[tuple[int, int, object]] = []  # (release tick, seq, share)
@@ -118,7 +136,7 @@ class FaultFilter:
             return False
         for f in fs.faults:
             check(f, self.N)
-        self.faults = list(fs.faults)
+        self.faults = [f for f in fs.faults if f.stream == self.stream]
         self.revision = fs.revision
         return True
 
@@ -145,6 +163,8 @@ class FaultFilter:
                 self.counters["lost"] += 1
                 return []
             if f.kind == "delay":
+                if f.p > 0.0 and _u01(f.seed, self.dg, j, tick, 2) >= f.p:
+                    continue  # p > 0: only this fraction of the messages is delayed
                 d = f.delay_ticks
                 if f.jitter_ticks:
                     d += int(_u01(f.seed, self.dg, j, tick, 1) * (f.jitter_ticks + 1))

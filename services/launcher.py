@@ -476,7 +476,8 @@ def run_up(opts: UpOptions, hook=None) -> int:
     if failed:
         rc = 1
     wall = time.perf_counter() - wall0
-    run = {"scenario": sc.name, "mode": opts.mode, "duration_s": sc.duration, "wall_s": wall,
+    run = {"scenario": sc.name, "mode": opts.mode, "execution": opts.execution, "duration_s": sc.duration,
+           "wall_s": wall,
            "signal": got_signal[0] if got_signal else None,
            "children": {c.name: c.poll() for c in sup.children},
            "restarts": [{k: v for k, v in r.items() if k != "t"} for r in sup.restarts]}

@@ -55,6 +55,7 @@ import numpy as np
 
 from dcmg_model.sensors import SensorModel
 
+from . import faults as F
 from . import protocol as P
 from .options import PlantOptions
 from .plant_events import ConfigAcks, PlantEvents
@@ -158,6 +159,9 @@ class Plant(Service):
         self.fw: Firmware | None = None
         self.fw_noise = None
         self.fw_cache: dict = {}  # the lifted map of the primary periods (firmware.propagate)
+        self.sp_tick = [-1] * N  # the tick of the set-point each converter holds
+        # command-path faults (services/faults.py, stream cmd; dcmg drill, dcmg fault)
+        self.cmd_faults = F.FaultFilter(-1, N, "cmd")
 
     @property
     def pending_events(self) -> list:
@@ -176,6 +180,13 @@ class Plant(Service):
         self.subscribe(f"{k.base}/config/*", P.Config, self.on_config)
         self.subscribe(f"{k.base}/ack/*", P.ConfigAck, self.on_ack)
         self.subscribe(k.permit, P.Permit, self.on_permit)
+        self.subscribe(F.set_key(k), F.FaultSet, self.on_faults)
+        try:  # the fault set in force (a drill answers; nothing when no one injects faults)
+            for reply in self.session.get(F.state_key(k), timeout=0.3):
+                if reply.ok is not None:
+                    self.on_faults(P.decode(reply.ok.payload.to_bytes(), F.FaultSet), None)
+        except Exception as e:  # noqa: BLE001
+            log(self.name, f"fault state query: {e}", "warning")
         self.live_sub = self.session.liveliness().declare_subscriber(
             k.alive("controller", "*"), self.on_liveliness, history=True)
         self.declare_alive()
@@ -208,6 +219,17 @@ class Plant(Service):
         if self.u_avg[i] is not None:
             self.u[i] = self.u_avg[i]
             self.counters[f"held.{i}"] += 1
+
+    def missed(self, i: int) -> None:
+        """(lock held) DG i's command of this tick is not there (late, lost): the policy
+        (docs/protocol.md "The control loop") - in the networked execution the converter
+        holds the trailing mean of the commands (HOLD_TAU) for this tick, as for a silent
+        controller: the last command alone carries the sensor noise the law put into it,
+        and holding it during a constant-power ramp drove the voltages 25 % off (10 % of the
+        commands late; the trailing mean: 1.6 %, tests/services/drills/late-commands.toml);
+        a converter keeps its set-point and its local loop."""
+        if self.fw is None and self.u_avg[i] is not None:
+            self.u[i] = self.u_avg[i]
 
     def on_control(self, msg, sample):
         if msg.cmd == "start":
@@ -250,19 +272,58 @@ class Plant(Service):
             # measurement-to-command latency of every first answer (late ones included)
             self.times.answered(tick, i, now, msg.meas_stamp)
             cmd_tick[i] = tick
-            if self.fw is not None:  # the converter takes the newest set-point, late or not
-                self.fw.take(i, msg.sp)
-            if self.realtime and tick < k:
-                self.counters["late_commands"] += 1  # arrived after its deadline: not applied
+            if self.cmd_faults.faults and not self.cmd_faults.on_share(i, tick, msg):
+                # removed or held back by a command-path fault (services/faults.py, stream cmd):
+                # seen (the lockstep plant does not wait for it), not applied now
+                self.counters[f"fault.cmd.{i}"] += 1
+                self.missed(i)
+            else:
+                self._apply_command(i, msg, k)
+            if not self.realtime:
+                self.lockstep.on_command(k)  # step and publish the next tick from this callback
+
+    def _apply_command(self, i: int, msg: P.Command, k: int, released: bool = False) -> None:
+        """(lock held) DG i's command of tick msg.tick at the plant's tick k.  The policy for a
+        late command (docs/protocol.md "The control loop"): a converter takes the newest
+        set-point whenever it arrives (an older one than the set-point it holds is dropped); in
+        the networked execution a command is applied only at its own tick (a late one is
+        counted and dropped: the previous command is held, ZOH)."""
+        tick = msg.tick
+        if self.fw is not None:
+            if tick <= self.sp_tick[i]:
+                self.counters["older_setpoints"] += 1
                 return
-            self.u[i] = msg.u
-            ua = self.u_avg[i]
-            self.u_avg[i] = msg.u if ua is None else ua + self.hold_a * (msg.u - ua)
+            self.sp_tick[i] = tick
+            self.fw.take(i, msg.sp)
+        if tick < k and (self.realtime or released):
+            self.counters["late_commands"] += 1  # arrived after its deadline: not applied
+            if self.fw is None:
+                return
+        if self.fw is not None:
             self.xi[i] = msg.xi
             if self.has_delta:
                 self.delta[i] = msg.delta
-            if not self.realtime:
-                self.lockstep.on_command(k)  # step and publish the next tick from this callback
+            return
+        self.u[i] = msg.u
+        ua = self.u_avg[i]
+        self.u_avg[i] = msg.u if ua is None else ua + self.hold_a * (msg.u - ua)
+        self.xi[i] = msg.xi
+        if self.has_delta:
+            self.delta[i] = msg.delta
+
+    def release_commands(self, k: int) -> None:
+        """(lock held) The commands a delay fault held back whose tick has come (at the start
+        of tick k, before its measurements go out)."""
+        if self.cmd_faults.held:
+            for msg in self.cmd_faults.due(k):
+                self._apply_command(msg.dg, msg, k, released=True)
+
+    def on_faults(self, msg, sample):
+        with self.lock:
+            if self.cmd_faults.update(msg):
+                self.counters["fault_sets"] += 1
+                if self.cmd_faults.faults:
+                    log(self.name, f"fault set rev {msg.revision}: {len(self.cmd_faults.faults)} command-path fault(s)")
 
     def on_event(self, msg: P.EventMsg, sample):
         self.events.check_live(msg)  # raises (counted by the subscriber) for a bad event

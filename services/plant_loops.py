@@ -89,6 +89,7 @@ class Lockstep:
     def begin(self, k: int) -> None:
         """Start tick k: events, then (if a config activates at k) wait for its acks."""
         p = self.p
+        p.release_commands(k)
         self.pend_descr = p._apply_events(k)
         self.pend_tick = k
         if p.acks.missing(k, p.live):
@@ -152,8 +153,11 @@ class Realtime:
                 p.slip_ns += now - target
                 t0_ns += now - target
             with p.lock:
+                p.release_commands(k - 1)
                 missing = [j for j in p.live if p.cmd_tick[j] < k - 1]
                 p.misses += len(missing)
+                for j in missing:
+                    p.missed(j)  # the policy for a command not in by its deadline
                 p.advance(k - 1)
                 descr = p._apply_events(k)
                 p._publish(k, descr)

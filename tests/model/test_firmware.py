@@ -195,3 +195,20 @@ def test_a_saturated_command_steps_the_periods_one_by_one():
     cache = {}
     x1, u0 = propagate(z, xp, fw, 10, N, 0, None, cache)
     assert cache["stepped"] == 1 and u0[0] > z.a.V_dc[0] and np.all(np.isfinite(x1))
+
+
+def test_an_integrator_correction_is_applied_once_per_id_whatever_is_lost():
+    """SetPoint.reset: the correction dv of a bumpless start or switch is repeated in every
+    set-point after it; the converter adds it once - also when the first set-point carrying
+    it was lost, or arrives again."""
+    sp0 = SetPoint(1.0, 48.0, -3.0, -0.5, -300.0)
+    fw = Firmware(2, 1e-4, v0=[0.5, 0.5])
+    fw.take(0, sp0)
+    fw.take(1, sp0)
+    with_dv = R(sp0, dv=-0.2, reset=7)
+    fw.take(0, with_dv)  # DG 0: the first one arrives
+    fw.take(0, with_dv)  # ... and again (a repeat)
+    fw.take(1, R(with_dv, a=1.1))  # DG 1: its first one was lost, the next repeats the correction
+    assert fw.v.tolist() == pytest.approx([0.3, 0.3])
+    fw.take(0, R(sp0, dv=0.05, reset=9))  # a later correction
+    assert fw.v[0] == pytest.approx(0.35)

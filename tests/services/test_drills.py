@@ -723,3 +723,34 @@ def _failover_figures(d, rep, out):
     active = {(a.dg, a.epoch) for a in st["ack"] if a.active and a.epoch >= first_new}
     by = {(c.dg, c.epoch): c.term for c in cfgs}
     assert active and all(by[k] == t_new for k in active), sorted(active)
+
+
+# ---------------------------------------------------------------- secondary messages lost or late (issue 13)
+@pytest.mark.parametrize("name", ["lossy-setpoints", "late-commands"])
+def test_lost_or_late_secondary_messages_never_destabilise_the_grid(tmp_path, name):
+    """tests/services/drills/: the converter execution with ~20 % of the set-points and shares
+    lost or late, the networked one with 10 % of its commands late (the plant's policy: the
+    trailing mean for that tick), through the current and constant-power load steps: every
+    criterion of the drill (voltages within +/-5 % throughout), and the faults really hit
+    that share of the commands (the plant's counters)."""
+    from pathlib import Path
+
+    from services.zsession import free_port
+
+    d = D.load_drill(str(Path(__file__).parent / "drills" / f"{name}.toml"))
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    try:
+        rep = D.run_drill(d, tmp_path / name, listen=ep, wall_timeout=120)
+    finally:
+        kill_leftovers(ep)
+    failed = [c for c in rep["criteria"] if not c["pass"]]
+    assert not failed, json.dumps(failed, indent=1)
+    assert rep["execution"] == d.execution
+    run = json.loads((tmp_path / name / "run" / "run.json").read_text())
+    assert run["execution"] == d.execution
+    c = run["plant"]["counters"]
+    hit = sum(v for k, v in c.items() if k.startswith("fault.cmd."))
+    window_cmds = 4 * int(round((5.5 - 0.2) / d.period))
+    frac = hit / window_cmds
+    want = 0.2 if d.execution == "converter" else 0.1  # loss 0.1 + delay 0.11 of the rest; delay 0.1
+    assert 0.6 * want <= frac <= 1.4 * want, (frac, {k: v for k, v in c.items() if "fault" in k})
