@@ -306,7 +306,7 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
              redesign: Callable | None = None, progress: Callable | None = None,
              method: str = "LSODA", rtol: float = 1e-6, output_dt: float | None = None,
              x0: np.ndarray | None = None, zoh_substeps: int = 1, sensors=None,
-             execution: str = "networked", primary_steps: int = 1) -> SimResult:
+             execution: str = "networked", primary_steps: int = 1, setpoint_delay: int = 0) -> SimResult:
     """Simulate `scenario` under `law` (see module doc).
 
     progress(t, duration) is called as the run advances (about every 5 % of it).
@@ -318,7 +318,10 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
     execution (ZOH mode): 'networked' (the whole law per control period) or 'converter'
     (dcmg_model/firmware.py: the network part per control period h as set-points, the local
     part in the converters at the primary period h / primary_steps, on readings with the
-    converters' own noise when `sensors` has noise).
+    converters' own noise when `sensors` has noise).  setpoint_delay (converter execution):
+    the set-point of tick k is taken by the firmware this many primary periods later (a queue;
+    0: at once, as in lockstep); the converters start holding the set-points of the first tick
+    (the run starts at an equilibrium).
     """
     grid = scenario.grid
     a = grid_arrays(grid)
@@ -336,6 +339,10 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
     if isinstance(primary_steps, bool) or not isinstance(primary_steps, int) or not 1 <= primary_steps <= 10000:
         raise GridError(f"primary_steps = {primary_steps!r}: expected an integer 1..10000 (primary periods "
                         "per control period)")
+    if isinstance(setpoint_delay, bool) or not isinstance(setpoint_delay, int) or setpoint_delay < 0:
+        raise GridError(f"setpoint_delay = {setpoint_delay!r}: expected an integer >= 0 (primary periods)")
+    if setpoint_delay and execution != "converter":
+        raise GridError(f"setpoint_delay = {setpoint_delay!r} needs execution = 'converter' (got {execution!r})")
     if execution == "converter" and (control_period is None or not hasattr(law, "local")):
         raise GridError("execution = 'converter' needs the sampled controller (give control_period) and a law "
                         f"with per-DG forms (the {getattr(law, 'name', type(law).__name__)} law has none)")
@@ -398,6 +405,7 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
                 fw.v = _bumpless_v0(law, a, h, *_measured(sensors, 0, x[idx.V], x[idx.I_t]), fw.v, ctrl.delta,
                                     target=u_now)
             ctrl.v = fw.v.copy()
+            fw.delay, fw.queue = setpoint_delay, []  # [(primary tick it is taken at, set-points)]
         elif sensors is not None and sensors.enabled:  # as the services' controllers start (owner A)
             ctrl.v = _bumpless_v0(law, a, h, *_measured(sensors, 0, x[idx.V], x[idx.I_t]), ctrl.v, ctrl.delta)
         n_steps = int(round(T / h))
@@ -467,6 +475,7 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
         "primary_period": (control_period / primary_steps) if fw is not None else None,
         "primary": ({"lifted_builds": fw.cache.get("builds", 0), "stepped_periods": fw.cache.get("stepped", 0)}
                     if fw is not None else None),
+        "setpoint_delay": setpoint_delay if fw is not None else None,
         **counters, "wall_time_s": wall, "duration_s": T,
         "speed_ratio": T / wall if wall > 0 else None, "redesign": redesign is not None,
     }
@@ -564,6 +573,9 @@ def _run_zoh(a, state, law, ctrl, x, s0, s1, h, last, prog, idx, counters, subst
         if fw is None:
             u = ctrl.step(*_measured(sensors, s0 + j, V, I_t))
             xp = plant.step(xp, u)
+        elif fw.delay:  # the converter execution with the set-points taken fw.delay primary periods late
+            xp, u = _run_delayed(plant.step, xp, fw, ctrl.setpoints(*_measured(sensors, s0 + j, V, I_t)), M, N,
+                                 (s0 + j) * M)
         else:  # the converter execution: set-points of tick k, M primary periods (firmware.py)
             for i, sp in enumerate(ctrl.setpoints(*_measured(sensors, s0 + j, V, I_t))):
                 fw.take(i, sp)
@@ -578,7 +590,13 @@ def _run_zoh(a, state, law, ctrl, x, s0, s1, h, last, prog, idx, counters, subst
     if fw is not None:
         ctrl.v = fw.v.copy()
     x_end = np.concatenate([xp[:2 * N], v_end, xp[2 * N:], ctrl.delta])
-    if last and fw is not None:
+    if last and fw is not None and fw.delay:
+        from .firmware import command_now
+
+        xx[-1] = x_end
+        _take_due(fw, s1 * M)
+        uu[-1] = command_now(xp, fw, N, s1 * M, fw.noise)
+    elif last and fw is not None:
         from .firmware import command_now
 
         xx[-1] = x_end
@@ -592,6 +610,34 @@ def _run_zoh(a, state, law, ctrl, x, s0, s1, h, last, prog, idx, counters, subst
         uu[-1] = law.u(*_measured(sensors, s1, x_end[idx.V], x_end[idx.I_t]), x_end[idx.v],
                        *((x_end[idx.delta],) if idx.S else ()))
     return x_end, tt, xx, uu
+
+
+def _take_due(fw, m: int) -> None:
+    """The firmware takes the queued set-points due at or before primary tick m."""
+    while fw.queue and fw.queue[0][0] <= m:
+        for i, sp in enumerate(fw.queue.pop(0)[1]):
+            fw.take(i, sp)
+
+
+def _run_delayed(step, xp, fw, sps, M: int, N: int, m0: int):
+    """One control period of the converter execution with a set-point delay (setpoint_delay):
+    the set-points `sps` of this tick (primary tick m0) are queued to be taken at m0 + fw.delay;
+    the M primary periods run in pieces between the queued set-points' take ticks.  A firmware
+    that holds none yet takes `sps` at once.  Returns (xp, u of the first primary tick)."""
+    from .firmware import run_primary
+
+    if not fw.loaded.all():
+        for i, sp in enumerate(sps):
+            fw.take(i, sp)
+    fw.queue.append((m0 + fw.delay, sps))
+    m, end, u_first = m0, m0 + M, None
+    while m < end:
+        _take_due(fw, m)
+        nxt = min(end, fw.queue[0][0]) if fw.queue else end
+        xp, u, _ = run_primary(step, xp, fw, nxt - m, N, m, fw.noise)
+        u_first = u if u_first is None else u_first
+        m = nxt
+    return xp, u_first
 
 
 # ---------------------------------------------------------------- trace file

@@ -1,0 +1,211 @@
+"""The sampled-data closed loop of the two executions (codesign/sampled.py; issue 13 item 2):
+the lifted map checked against independent constructions (a finite difference of one step of
+the simulator's networked path; a finite difference of the nonlinear one-period map of the
+converter execution built from the firmware, the set-points and the ZOH plant; the simulator
+with its set-point queue over several periods), the margins' search, and the timing options'
+errors."""
+
+from __future__ import annotations
+
+import msgspec
+import numpy as np
+import pytest
+
+from codesign import sampled as S
+
+T_S = 1e-3
+
+
+@pytest.fixture(scope="module")
+def fx():
+    """A fixture design on the paper grid (the robust design's kind of gains, not certified) with a
+    secondary layer (kappa on the consensus links, T_p = 0.3 s), its law and equilibrium."""
+    from codesign.artifact import Secondary, fixture_design, law_from_design
+    from dcmg_model import scenarios
+    from dcmg_model.equilibrium import operating_point
+    from dcmg_model.model import PlantState, secondary_frozen, steady_state
+    from dcmg_model.network import arrays
+
+    g = scenarios.paper().grid
+    N = g.N
+    k = np.zeros((N, N))
+    for i, j in ((0, 1), (1, 2), (1, 3), (2, 3)):
+        k[i, j] = k[j, i] = -0.3
+    kap = np.where(k != 0, 1.2, 0.0)
+    K0 = [[-6.17, -6.0 + 0.2 * i, -438.5] for i in range(N)]
+    d = fixture_design(g, K0, k, operating_point(g))
+    d = msgspec.structs.replace(d, secondary=Secondary(kappa=kap.tolist(), c=1.2, T_p=0.3))
+    law = law_from_design(d)
+    st = PlantState.nominal(d.grid)
+    xE = steady_state(d.grid, st, law, frozen=secondary_frozen(d.grid, law))
+    pm = S.PointModel(arrays(d.grid), st, xE[:N].copy(), S.LawGains.of([law.local(i, T_S) for i in range(N)]))
+    return {"design": d, "law": law, "state": st, "xE": xE, "pm": pm, "N": N, "L": d.grid.L}
+
+
+def _scale(fx):
+    N, L = fx["N"], fx["L"]
+    return np.concatenate([np.full(N, 1e-3), np.full(N, 1e-3), np.full(N, 1e-6), np.full(L, 1e-3), np.full(N, 1e-4)])
+
+
+def _match(ev_a, ev_b) -> float:
+    """max over a of the distance to the nearest of b, and the other way round."""
+    D = np.abs(ev_a[:, None] - ev_b[None, :])
+    return float(max(D.min(axis=1).max(), D.min(axis=0).max()))
+
+
+def _fd(f, z0, eps):
+    cols = []
+    for i in range(z0.size):
+        e = np.zeros_like(z0)
+        e[i] = eps[i]
+        cols.append((f(z0 + e) - f(z0 - e)) / (2 * eps[i]))
+    return np.column_stack(cols)
+
+
+def test_networked_special_case_equals_finite_difference_of_one_simulated_step(fx):
+    """M = 1, D = 0 is the networked execution: F equals the finite-difference Jacobian of one
+    step of dcmg_model.simulate's networked path (DiscreteController on the per-DG laws + the
+    ZOH plant), and so do its eigenvalues; its spectral radius equals the independent
+    codesign.secondary.sampled_radius (built from the continuous error model) on the invariant
+    subspace."""
+    from dcmg_model.model import StateIndex
+    from dcmg_model.network import arrays
+    from dcmg_model.simulate import DiscreteController, ZOHPlant
+
+    N, L, law, xE = fx["N"], fx["L"], fx["law"], fx["xE"]
+    idx = StateIndex(N, L, N)
+    plant = ZOHPlant(arrays(fx["design"].grid), fx["state"], T_S, xE[:N])
+
+    def step(x):
+        c = DiscreteController(law, T_S, v0=x[idx.v], delta0=x[idx.delta])
+        u = c.step(x[idx.V], x[idx.I_t])
+        xp = plant.step(idx.plant(x), u)
+        return np.concatenate([xp[:2 * N], c.v, xp[2 * N:], c.delta])
+
+    J = _fd(step, xE, _scale(fx))
+    lf = S.lifted(fx["pm"], S.Timing(T_S, 1, 0))
+    assert lf.F.shape == J.shape
+    assert np.abs(lf.F - J).max() <= 1e-6 * np.abs(J).max()
+    ev = np.linalg.eigvals(lf.F)
+    assert _match(ev, np.linalg.eigvals(J)) < 1e-6
+    # the conserved sum: one eigenvalue 1 (one component) removed by the restriction
+    assert lf.F_r.shape[0] == lf.F.shape[0] - 1
+    assert _match(np.append(np.linalg.eigvals(lf.F_r), 1.0), ev) < 1e-9
+    assert np.allclose(lf.F @ lf.T, lf.T @ lf.F_r, atol=1e-9 * np.abs(lf.F).max())
+
+    from codesign.errormodel import NetworkedModel
+    from codesign.secondary import ExtendedModel, sampled_radius
+
+    d = fx["design"]
+    m = ExtendedModel(NetworkedModel.of(d.grid, np.zeros(N)), d.K0, d.k, np.array(d.secondary.kappa), 0.3)
+    assert abs(sampled_radius(m, _slope(fx), T_S) - lf.rho) < 1e-9
+
+
+def _slope(fx):
+    """The CPL slope phi'/V~ of codesign's error model at the equilibrium: -(Y - Y_A) + P / V^2 (Y_A = 0)."""
+    ld, V = fx["state"].loads, fx["xE"][:fx["N"]]
+    return -ld.Y + ld.P / V ** 2
+
+
+def _setpoint_vec(law, x, N, L):
+    """[a; r] of the per-DG laws' set-points at state x (LocalLaw.setpoint) and delta next."""
+    sp, dn = [], []
+    shares = (x[N:2 * N] / law.P_n).tolist()
+    for i in range(N):
+        s, d1 = law.local(i, T_S).setpoint(float(x[N + i]), shares, (), 0, float(x[3 * N + L + i]))
+        sp.append(s)
+        dn.append(d1)
+    return sp, np.array(dn)
+
+
+@pytest.mark.parametrize("M,D", [(10, 13), (4, 4), (5, 2)])
+def test_converter_lifted_map_equals_finite_difference_of_nonlinear_period_map(fx, M, D):
+    """The lifted F of the converter execution (M primary periods, delay D) equals the finite
+    difference of the nonlinear one-period map built here from the executed pieces: the
+    per-DG LocalLaw.setpoint, the Firmware (dcmg_model/firmware.py) and the ZOH plant over
+    h_p, with the queue written out: the set-point of tick k taken at primary tick kM + D."""
+    from dcmg_model.firmware import Firmware
+    from dcmg_model.network import arrays
+    from dcmg_model.simulate import ZOHPlant
+
+    N, L, law, xE = fx["N"], fx["L"], fx["law"], fx["xE"]
+    tm = S.Timing(T_S, M, D)
+    q = tm.queue
+    ny = 3 * N + L
+    plant = ZOHPlant(arrays(fx["design"].grid), fx["state"], tm.h_p, xE[:N])
+    spE, _ = _setpoint_vec(law, xE, N, L)
+    aE = np.array([s.a for s in spE])
+    rE = np.array([s.r for s in spE])
+
+    def period(z):
+        x = np.concatenate([z[:ny], z[ny:ny + N]])  # [V, I_t, v, I_l, delta]
+        sps_k, dnext = _setpoint_vec(law, x, N, L)
+        past = {}  # tick offset -l -> set-points
+        for l in range(1, q + 1):
+            o = ny + N + 2 * N * (l - 1)
+            a, r = aE + z[o:o + N], rE + z[o + N:o + 2 * N]
+            past[-l] = [msgspec.structs.replace(spE[i], a=float(a[i]), r=float(r[i])) for i in range(N)]
+        past[0] = sps_k
+        fw = Firmware(N, tm.h_p, v0=x[2 * N:3 * N])
+        xp = np.concatenate([x[:2 * N], x[3 * N:3 * N + L]])
+        for m in range(M):  # the newest set-point taken by primary tick m: tick floor((m - D) / M)
+            for i, sp in enumerate(past[(m - D) // M]):
+                fw.take(i, sp)
+            V, I = xp[:N], xp[N:2 * N]
+            u = fw.u(V, I)
+            fw.integrate(V)
+            xp = plant.step(xp, u)
+        y = np.concatenate([xp[:2 * N], fw.v, xp[2 * N:]])
+        Q = [np.concatenate([[s.a for s in sps_k], [s.r for s in sps_k]]) - np.concatenate([aE, rE])]
+        Q += [z[ny + N + 2 * N * (l - 1): ny + N + 2 * N * l] for l in range(1, q)]
+        return np.concatenate([y, dnext] + Q)
+
+    z0 = np.concatenate([xE[:ny], xE[ny:], np.zeros(2 * N * q)])
+    eps = np.concatenate([_scale(fx), np.full(2 * N * q, 1e-4)])
+    J = _fd(period, z0, eps)
+    lf = S.lifted(fx["pm"], tm)
+    assert lf.F.shape == J.shape == (ny + N + 2 * N * q,) * 2
+    err = np.abs(lf.F - J).max()
+    assert err <= 1e-6 * np.abs(J).max()
+    # a delay one primary period off is seen (the comparison can fail)
+    other = S.lifted(fx["pm"], S.Timing(T_S, M, D + 1))
+    if other.F.shape == J.shape:
+        assert np.abs(other.F - J).max() > 100 * err
+
+
+def test_simulate_setpoint_queue_follows_the_lifted_map(fx):
+    """simulate(execution='converter', setpoint_delay=D) from a perturbed equilibrium follows
+    F^K over K secondary periods (the queue starts with the first tick's set-points, as the
+    simulation's converters hold them); with D + 1 it does not."""
+    from dcmg_model.schema import Scenario
+    from dcmg_model.simulate import simulate
+
+    N, L, law, xE = fx["N"], fx["L"], fx["law"], fx["xE"]
+    M, D, K = 10, 13, 40
+    sc = Scenario(name="q", grid=fx["design"].grid, duration=K * T_S, events=[], description="")
+    rng = np.random.default_rng(3)
+    dx = _scale(fx) * rng.standard_normal(xE.size) * 5
+    ny = 3 * N + L
+
+    def predicted(Dq):
+        tm = S.Timing(T_S, M, Dq)
+        lf = S.lifted(fx["pm"], tm)
+        Sy, Sd, _ = fx["pm"].network()
+        sp0 = Sy @ dx[:ny] + Sd @ dx[ny:]
+        z = np.concatenate([dx[:ny], dx[ny:], np.tile(sp0, tm.queue)])
+        for _ in range(K):
+            z = lf.F @ z
+        return z[:ny + N]
+
+    res = simulate(sc, law, control_period=T_S, execution="converter", primary_steps=M, setpoint_delay=D,
+                   x0=xE + dx)
+    got = res.x[-1] - xE
+    err = np.abs(got - predicted(D)) / _scale(fx)
+    off = np.abs(got - predicted(D + 1)) / _scale(fx)
+    assert res.meta["setpoint_delay"] == D
+    assert err.max() < 1e-3 * np.abs(got / _scale(fx)).max()
+    assert off.max() > 10 * err.max()
+    # no delay: exactly the committed converter path (the queue is not used)
+    r0 = simulate(sc, law, control_period=T_S, execution="converter", primary_steps=M, x0=xE + dx)
+    r00 = simulate(sc, law, control_period=T_S, execution="converter", primary_steps=M, setpoint_delay=0, x0=xE + dx)
+    assert np.array_equal(r0.x, r00.x)
