@@ -3,6 +3,7 @@
     dcmg design --scenario NAME|FILE [--n N --seed S] [--formulation paper|robust]
                 [--graph soft|hard] [--structure full|pi] --out design.json [--figure topo.png]
     dcmg verify design.json [--scenario NAME|FILE] [--no-sim] [--report report.json]
+                [--execution networked|converter --secondary-period T --primary-steps M --latency-ms X]
 
 `design` prints a summary table and writes design.json and a topology figure (physical lines
 and communication links); an infeasible design prints the stage that failed and the nearest
@@ -55,6 +56,21 @@ def add_verify_parser(subparsers) -> argparse.ArgumentParser:
                    help="scenario whose load sequence is simulated (default: the paper sequence on the design's grid)")
     p.add_argument("--no-sim", action="store_true", help="skip the nonlinear simulation")
     p.add_argument("--report", default=None, help="write the full report (JSON)")
+    p.add_argument("--execution", choices=("networked", "converter"), default="networked",
+                   help="networked (default): the checks of the whole law per control period; converter: also "
+                        "the sampled-data loop of the converter execution (network part per secondary period, "
+                        "delayed one period plus --latency-ms; the local law in the firmware at the primary "
+                        "rate): spectral radius, margins of the secondary period and of the delay, a nonlinear "
+                        "run (docs/theory.md \"Two executions\")")
+    p.add_argument("--secondary-period", type=float, default=None, metavar="SECONDS",
+                   help="converter execution: the secondary period T_s (default 0.001)")
+    p.add_argument("--primary-steps", type=int, default=None, metavar="M",
+                   help="converter execution: primary periods per secondary period (default 10: h_p = T_s / M)")
+    p.add_argument("--latency-ms", type=float, default=None, metavar="MS",
+                   help="converter execution: the transport latency added to one period of set-point delay "
+                        "(default 0; rounded up to primary periods)")
+    p.add_argument("--margin-scan-ms", type=float, default=None, metavar="MS",
+                   help="converter execution: how far the margins are scanned (default 100 ms)")
     p.set_defaults(func=cmd_verify)
     return p
 
@@ -216,14 +232,77 @@ def cmd_design(args) -> int:
     return 0 if d.certificate.valid else 1
 
 
+def _converter_timing(args):
+    """(Timing, latency [s], scan [s]) of verify's converter options, or None for the networked
+    execution (which takes none of them).  SampledError / GridError name the option."""
+    from dcmg_model.schema import GridError
+    from .sampled import timing
+
+    opts = {"--secondary-period": getattr(args, "secondary_period", None),
+            "--primary-steps": getattr(args, "primary_steps", None),
+            "--latency-ms": getattr(args, "latency_ms", None), "--margin-scan-ms": getattr(args, "margin_scan_ms", None)}
+    if getattr(args, "execution", "networked") != "converter":
+        given = [k for k, v in opts.items() if v is not None]
+        if given:
+            raise GridError(f"{given[0]} needs --execution converter")
+        return None
+    lat_ms = 0.0 if args.latency_ms is None else args.latency_ms
+    if not (np.isfinite(lat_ms) and lat_ms >= 0):
+        raise GridError(f"--latency-ms = {lat_ms!r} must be finite and >= 0")
+    scan_ms = 100.0 if args.margin_scan_ms is None else args.margin_scan_ms
+    if not (np.isfinite(scan_ms) and scan_ms > 0):
+        raise GridError(f"--margin-scan-ms = {scan_ms!r} must be positive")
+    T = 1e-3 if args.secondary_period is None else args.secondary_period
+    if not (np.isfinite(T) and T > 0):
+        raise GridError(f"--secondary-period = {T!r} s must be positive")
+    M = 10 if args.primary_steps is None else args.primary_steps
+    if M < 1:
+        raise GridError(f"--primary-steps = {M!r} must be >= 1")
+    return timing(T, M, latency=lat_ms * 1e-3), lat_ms * 1e-3, scan_ms * 1e-3
+
+
+def converter_lines(cv: dict) -> list[str]:
+    """The converter execution's figures of a verify report, printed."""
+    tm, ln, lo, mg = cv["timing"], cv["linear"], cv["local"], cv["margins"]
+    ms = lambda x: "-" if x is None else f"{1e3 * x:.4g} ms"  # noqa: E731
+
+    def lim(m, key):
+        if m[key] is None:
+            return "unstable at the chosen point"
+        return (f"{ms(m[key])} (stable up to the scanned limit {ms(m['scan_max_s'])})" if m["limited_by_scan"]
+                else ms(m[key]))
+
+    rows = [f"converter execution: T_s = {ms(tm['secondary_period_s'])}, M = {tm['primary_steps']} "
+            f"(h_p = {ms(tm['primary_period_s'])}), set-point delay {tm['delay_primary_periods']} primary periods = "
+            f"{ms(tm['delay_s'])} (one period + latency {ms(tm['latency_s'])})",
+            f"  sampled loop (lifted, exact): spectral radius {ln['rho']:.7g} at the worst of {len(ln['points'])} "
+            f"points (slowest mode {ln['decay_1_s']:.4g} 1/s); networked at h = T_s: {ln['rho_networked']:.7g}",
+            f"  local law alone at h_p (network part held): spectral radius {lo['rho']:.7g} "
+            f"({lo['decay_1_s']:.4g} 1/s); stable up to h_p = {lim(lo, 'primary_period_max_s')}",
+            f"  margins: secondary period up to {lim(mg['secondary_period'], 'secondary_period_max_s')} "
+            f"(h_p fixed, delay one period + latency); delay up to {lim(mg['delay'], 'delay_max_s')} at T_s"
+            + (f" ({ms(mg['delay']['spare_s'])} beyond the expected delay)" if mg["delay"]["delay_max_s"] is not None
+               else "")]
+    sm = cv.get("sim")
+    if sm:
+        rows.append(f"  nonlinear run (scenario, delay as above): V in [{sm['V_min']:.4g}, {sm['V_max']:.4g}] V, "
+                    f"back in the window {ms(sm['max_last_outside_window_s'])} after an event at the latest, stage "
+                    f"ends within {100 * sm['max_end_error_rel']:.3g} % of V_r; networked at T_s: V in "
+                    f"[{sm['networked_V_min']:.4g}, {sm['networked_V_max']:.4g}] V, back in "
+                    f"{ms(sm['networked_max_last_outside_window_s'])}")
+    return rows
+
+
 def cmd_verify(args) -> int:
     from dcmg_model import scenarios
     from dcmg_model.schema import GridError, Scenario
     from .artifact import load_design
+    from .sampled import SampledError
     from .solve import blas_threads
     from .verify import verify
     warnings.filterwarnings("ignore", module="cvxpy")
     try:
+        conv = _converter_timing(args)
         d = load_design(args.design)
         if args.scenario:
             sc = scenarios.get(args.scenario)
@@ -234,9 +313,11 @@ def cmd_verify(args) -> int:
         else:
             sc = Scenario(name=d.grid.name, grid=d.grid, duration=10.0,
                           events=scenarios.paper_load_sequence(), description="paper load sequence")
+        kw = {} if conv is None else {"execution": "converter", "timing": conv[0], "latency": conv[1],
+                                      "scan_s": conv[2]}
         with blas_threads(1):  # small matrices: OpenBLAS threads only contend (codesign.solve)
-            v, rep = verify(d, sc, simulate=not args.no_sim)
-    except GridError as e:
+            v, rep = verify(d, sc, simulate=not args.no_sim, **kw)
+    except (GridError, SampledError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     for name, ok in rep["checks"].items():
@@ -257,6 +338,8 @@ def cmd_verify(args) -> int:
         print(line)
     elif sec.get("present"):
         print(f"secondary layer: none (kappa = 0): {sec.get('reason')}")
+    if rep.get("converter"):
+        print("\n".join(converter_lines(rep["converter"])))
     if args.report:
         Path(args.report).write_text(json.dumps(rep, indent=1, default=float))
     return 0 if rep["ok"] else 1

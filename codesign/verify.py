@@ -13,6 +13,11 @@
 4. Nonlinear simulation of the scenario (dcmg_model.simulate.simulate) with the design and
    V_r re-chosen at every load event (as the manager will), beside the same design with
    k = 0 and the droop baseline; the acceptance figures of issue 3 per stage.
+5. With ``execution='converter'`` (:func:`converter_checks`, codesign/sampled.py): the
+   sampled-data closed loop of the converter execution - the network part sampled at the
+   secondary period and its set-points delayed - exact at every declared state: spectral
+   radius, the local law alone at the primary rate, the margins (largest secondary period,
+   largest delay), and a nonlinear run of the scenario in that execution with the delay.
 """
 
 from __future__ import annotations
@@ -335,14 +340,110 @@ def secondary_checks(design: Design, scenario: Scenario | None, simulate: bool, 
     return out
 
 
+WINDOW_RECOVERY_S = 0.05  # [s] the converter run is back in [V_min, V_max] this long after every event
+
+
+def window_figures(res, grid: Grid) -> list[dict]:
+    """Per stage of a run: V range, the time spent outside [V_min, V_max] and the last time
+    outside after the stage's start [s] (None: never), the end error relative to V_r."""
+    out_ = (res.V < grid.V_min - 1e-9) | (res.V > grid.V_max + 1e-9)
+    bad = out_.any(axis=1)
+    dt = float(np.median(np.diff(res.t))) if res.t.size > 1 else 0.0
+    m = sim_metrics(res)
+    rows = []
+    for st, ms in zip(res.stages, m["stages"]):
+        sel = _sel(res, st)
+        tb = res.t[sel][bad[sel]]
+        rows.append({"t0": st["t0"], "event": st.get("label", ""), "V_min": ms["V_min"], "V_max": ms["V_max"],
+                     "max_dev_V": ms["max_dev_V"], "end_error_rel": ms["end_error_rel"],
+                     "time_outside_window_s": float(bad[sel].sum() * dt),
+                     "last_outside_window_s": float(tb.max() - st["t0"]) if tb.size else None})
+    return rows
+
+
+def converter_checks(design: Design, scenario: Scenario | None, tm, latency: float = 0.0, simulate: bool = True,
+                     scan_s: float = 0.1, rep: dict | None = None) -> dict:
+    """The converter execution's part of verify (codesign/sampled.py): at timing `tm`
+    (codesign.sampled.Timing: T_s, M, the set-point delay D) the lifted loop's spectral
+    radius at every declared state (and held equilibrium), the networked execution at the
+    same period for comparison, the local law alone at the primary rate, the margins - the
+    largest T_s (h_p fixed, delay one period + `latency` [s]) and the largest delay at T_s,
+    scanned up to `scan_s` [s] - and, if `simulate`, the scenario in the converter execution
+    with the delay (V_r re-chosen at every event) beside the networked execution sampled at
+    T_s: back within [V_min, V_max] WINDOW_RECOVERY_S after every event, every stage ending
+    within 1 % of V_r.  Figures into rep["converter"], checks into rep["checks"]."""
+    from . import sampled as S
+
+    t0 = time.perf_counter()
+    lat = S.latency_steps(latency, tm.h_p)
+    pts = S.point_models(design, scenario, tm.T_s)
+    rows = []
+    for pm in pts:
+        lf = S.lifted(pm, tm)
+        rows.append({"point": pm.label, "rho": lf.rho, "decay_1_s": lf.decay_1_s, "dim": int(lf.F_r.shape[0]),
+                     "rho_networked": S.lifted(pm, S.Timing(tm.T_s, 1, 0)).rho,
+                     "rho_local": S.local_radius(pm, tm.h_p)})
+    rho = max(r["rho"] for r in rows)
+    rho_loc = max(r["rho_local"] for r in rows)
+    out = {"timing": {**tm.describe(), "latency_s": float(latency), "latency_primary_periods": lat},
+           "linear": {"points": rows, "rho": rho, "decay_1_s": S.decay_rate(rho, tm.T_s),
+                      "rho_networked": max(r["rho_networked"] for r in rows)},
+           "local": {"rho": rho_loc, "decay_1_s": S.decay_rate(rho_loc, tm.h_p),
+                     **S.primary_margin(pts, tm.h_p, max(1, int(round(scan_s / tm.h_p))))}}
+    n_scan = max(tm.M, int(round(scan_s / tm.h_p)))
+    out["margins"] = {"secondary_period": S.period_margin(pts, tm.h_p, tm.M, lat, n_scan),
+                      "delay": S.delay_margin(pts, tm, max(tm.D, n_scan))}
+    out["linear_wall_s"] = time.perf_counter() - t0
+    rep = {"checks": {}} if rep is None else rep
+    ch = rep["checks"]
+    ch["converter_stable_every_state"] = bool(rho < 1.0)
+    ch["converter_local_stable_every_state"] = bool(rho_loc < 1.0)
+    if simulate and scenario is not None:
+        from dcmg_model.simulate import simulate as run
+
+        t1 = time.perf_counter()
+        law = law_from_design(design)
+        res = run(scenario, law, control_period=tm.T_s, execution="converter", primary_steps=tm.M,
+                  setpoint_delay=tm.D, redesign=_redesign)
+        conv = window_figures(res, design.grid)
+        net = window_figures(run(scenario, law_from_design(design), control_period=tm.T_s, redesign=_redesign),
+                             design.grid)
+        ev = conv[1:]
+        sm = {"stages": conv, "networked_stages": net, "window_recovery_s": WINDOW_RECOVERY_S,
+              "V_min": min(r["V_min"] for r in conv), "V_max": max(r["V_max"] for r in conv),
+              "max_end_error_rel": max(r["end_error_rel"] for r in conv),
+              "max_last_outside_window_s": max((r["last_outside_window_s"] or 0.0) for r in conv),
+              "networked_V_min": min(r["V_min"] for r in net), "networked_V_max": max(r["V_max"] for r in net),
+              "networked_max_last_outside_window_s": max((r["last_outside_window_s"] or 0.0) for r in net),
+              "wall_s": time.perf_counter() - t1}
+        out["sim"] = sm
+        ch["converter_sim_in_window_50ms_after_every_event"] = bool(
+            all((r["last_outside_window_s"] or 0.0) <= WINDOW_RECOVERY_S for r in ev)
+            and conv[0]["last_outside_window_s"] is None)
+        ch["converter_sim_within_1pct_end_of_every_stage"] = bool(sm["max_end_error_rel"] <= 0.01)
+    rep["converter"] = out
+    return out
+
+
 def verify(design: Design, scenario: Scenario | None = None, simulate: bool = True,
-           decay_rate: float | None = None) -> tuple[Verification, dict]:
+           decay_rate: float | None = None, execution: str = "networked", timing=None,
+           latency: float = 0.0, scan_s: float = 0.1) -> tuple[Verification, dict]:
     """Run every check; returns (Verification for the artifact, report with pass/fail per check).
 
     decay_rate [1/s]: if given (> 0), also check that the linearised physical closed loop decays
     at least this fast at every declared state (max Re eig <= -decay_rate; the requirement of
     codesign.formulations.Options.decay_rate).  The achieved decay is reported in any case
-    (report["linear"]["decay_1_s"], beside the lines' bound "line_limit_1_s")."""
+    (report["linear"]["decay_1_s"], beside the lines' bound "line_limit_1_s").
+
+    execution: 'networked' (the default: the checks above) or 'converter': also
+    :func:`converter_checks` at `timing` (codesign.sampled.Timing; default T_s = 1 ms, M = 10,
+    the delay one period plus `latency` [s]; the margins scanned up to `scan_s` [s])."""
+    if execution not in ("networked", "converter"):
+        raise ValueError(f"execution = {execution!r}: expected 'networked' or 'converter'")
+    if execution == "converter" and timing is None:
+        from .sampled import timing as _timing
+
+        timing = _timing(1e-3, 10, latency=latency)
     rep = {"checks": {}}
     lin = linear_checks(design, scenario)
     rep["linear"] = lin
@@ -362,6 +463,8 @@ def verify(design: Design, scenario: Scenario | None = None, simulate: bool = Tr
         rep["checks"].update(s["checks"])
         sim = {"checks": s["checks"], "stages": s["stages"], "wall_s": s["wall_s"]}
     so = secondary_checks(design, scenario, simulate, rep)
+    if execution == "converter":
+        converter_checks(design, scenario, timing, latency, simulate, scan_s, rep=rep)
     sv = {}
     if so.get("linear"):
         sv = {"max_real_eig": so["linear"]["max_real_eig"], "hinf_norm": so["linear"]["hinf_norm"],

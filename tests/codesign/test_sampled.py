@@ -209,3 +209,97 @@ def test_simulate_setpoint_queue_follows_the_lifted_map(fx):
     r0 = simulate(sc, law, control_period=T_S, execution="converter", primary_steps=M, x0=xE + dx)
     r00 = simulate(sc, law, control_period=T_S, execution="converter", primary_steps=M, setpoint_delay=0, x0=xE + dx)
     assert np.array_equal(r0.x, r00.x)
+
+
+def test_margins_bracket_the_crossing(fx):
+    """The secondary-period and delay margins sit on the crossing of rho = 1: stable at the
+    margin, unstable one primary period beyond (a scan that found nothing says so)."""
+    pm = fx["pm"]
+    h_p = 1e-4
+    pmg = S.period_margin([pm], h_p, 10, 3, 400)
+    M = pmg["primary_steps_max"]
+    assert M is not None and not pmg["limited_by_scan"] and 10 <= M < 400
+    assert S.lifted(pm, S.Timing(M * h_p, M, M + 3)).rho < 1.0 <= S.lifted(pm, S.Timing((M + 1) * h_p, M + 1, M + 4)).rho
+    assert pmg["secondary_period_max_s"] == pytest.approx(M * h_p)
+    tm = S.Timing(1e-3, 10, 13)
+    dmg = S.delay_margin([pm], tm, 600)
+    D = dmg["delay_max_primary_periods"]
+    assert D is not None and not dmg["limited_by_scan"]
+    assert S.lifted(pm, S.Timing(1e-3, 10, D)).rho < 1.0 <= S.lifted(pm, S.Timing(1e-3, 10, D + 1)).rho
+    assert dmg["delay_max_s"] == pytest.approx(D * 1e-4) and dmg["spare_s"] == pytest.approx((D - 13) * 1e-4)
+    # a scan limit below the crossing: reported as the limit, not as a margin
+    lim = S.delay_margin([pm], tm, D - 5)
+    assert lim["limited_by_scan"] and lim["delay_max_primary_periods"] == D - 5
+    # the local law alone at the primary rate
+    assert S.local_radius(pm, h_p) < 1.0
+    pr = S.primary_margin([pm], h_p, 100)
+    n = int(round(pr["primary_period_max_s"] / h_p))
+    assert S.local_radius(pm, n * h_p) < 1.0 <= S.local_radius(pm, (n + 1) * h_p)
+
+
+def test_largest_stable_bisection():
+    for edge in (1, 2, 7, 64, 65, 999):
+        n, lim = S.largest_stable(lambda k: k <= edge, 1, 1000)
+        assert (n, lim) == (edge, False)
+    assert S.largest_stable(lambda k: True, 3, 50) == (50, True)
+    assert S.largest_stable(lambda k: False, 3, 50) == (None, False)
+
+
+def test_lag_runs():
+    assert S.lag_runs(10, 0) == [(0, 10)]
+    assert S.lag_runs(10, 10) == [(1, 10)]
+    assert S.lag_runs(10, 13) == [(2, 3), (1, 7)]  # tick k - 1 taken at primary tick 10 k + 3
+    assert S.lag_runs(4, 2) == [(1, 2), (0, 2)]
+    assert S.Timing(1e-3, 10, 13).queue == 2 and S.Timing(1e-3, 10, 0).queue == 0
+
+
+def test_timing_options_and_their_errors():
+    tm = S.timing(1e-3, 10, latency=0.25e-3)
+    assert (tm.M, tm.D) == (10, 13) and tm.h_p == pytest.approx(1e-4)
+    assert S.timing(1e-3, primary_period=1e-4).M == 10
+    assert S.timing(2e-3, 4, delay=0).D == 0
+    bad = [
+        (dict(secondary_period=1e-3, primary_period=3e-4), "not a whole multiple of primary_period"),
+        (dict(secondary_period=1e-3, primary_steps=10, latency=-1e-3), "latency = -0.001 s"),
+        (dict(secondary_period=1e-3, primary_steps=10, latency=float("nan")), "latency = nan"),
+        (dict(secondary_period=0.0), "secondary_period = 0.0"),
+        (dict(secondary_period=-1e-3), "secondary_period = -0.001"),
+        (dict(secondary_period=1e-3, primary_steps=0), "primary_steps = 0"),
+        (dict(secondary_period=1e-3, primary_steps=2.5), "primary_steps = 2.5"),
+        (dict(secondary_period=1e-3, primary_period=0.0), "primary_period = 0.0"),
+        (dict(secondary_period=1e-3, primary_steps=5, primary_period=1e-4), "primary_steps = 5 disagrees"),
+        (dict(secondary_period=1e-3, delay=-1), "delay = -1"),
+        (dict(secondary_period=1e-3, delay=3, latency=1e-3), "the delay is one or the other"),
+    ]
+    for kw, msg in bad:
+        with pytest.raises(S.SampledError, match=msg.replace("(", r"\(").replace(".", r"\.")):
+            S.timing(**kw)
+
+
+def test_simulate_setpoint_delay_errors(fx):
+    from dcmg_model.schema import GridError, Scenario
+    from dcmg_model.simulate import simulate
+
+    sc = Scenario(name="q", grid=fx["design"].grid, duration=2e-3, events=[], description="")
+    with pytest.raises(GridError, match=r"setpoint_delay = -1: expected an integer >= 0"):
+        simulate(sc, fx["law"], control_period=T_S, execution="converter", primary_steps=10, setpoint_delay=-1)
+    with pytest.raises(GridError, match=r"setpoint_delay = 2\.5"):
+        simulate(sc, fx["law"], control_period=T_S, execution="converter", primary_steps=10, setpoint_delay=2.5)
+    with pytest.raises(GridError, match=r"setpoint_delay = 3 needs execution = 'converter'"):
+        simulate(sc, fx["law"], control_period=T_S, setpoint_delay=3)
+
+
+def test_converter_checks_of_a_design(fx):
+    """verify's converter part on the fixture design (no simulation): figures and checks."""
+    from codesign.verify import converter_checks
+
+    rep = {"checks": {}}
+    tm = S.timing(1e-3, 10, latency=0.2e-3)
+    out = converter_checks(fx["design"], None, tm, 0.2e-3, simulate=False, scan_s=0.03, rep=rep)
+    assert rep["checks"]["converter_stable_every_state"] is True
+    assert rep["checks"]["converter_local_stable_every_state"] is True
+    assert out["timing"]["delay_primary_periods"] == 12 and out["timing"]["latency_primary_periods"] == 2
+    assert out["linear"]["rho"] == pytest.approx(S.lifted(fx["pm"], tm).rho, abs=1e-9)
+    mg = out["margins"]
+    assert mg["delay"]["delay_max_s"] >= tm.D * tm.h_p
+    assert mg["secondary_period"]["secondary_period_max_s"] >= tm.T_s
