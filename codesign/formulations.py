@@ -58,6 +58,38 @@ def _headroom_inputs(p: Problem):
     return u_s.min(axis=0), u_s.max(axis=0), a.V_dc, dV, dI
 
 
+def sampled_check(p: Problem, period: float):
+    """K0 -> (ok, radius): the local loop alone (k = 0, network part held) sampled at `period`
+    [s] at every declared load state of p (codesign.sampled.local_radius), ok iff radius < 1."""
+    from dcmg_model.model import PlantState
+
+    from .sampled import LawGains, PointModel, local_radius
+
+    if isinstance(period, bool) or not (isinstance(period, (int, float)) and np.isfinite(period) and period > 0):
+        raise ValueError(f"Options.sampled_period = {period!r} s: expected a positive number or None")
+    a = arrays(p.grid)
+    N = p.grid.N
+    pts = []  # one point per declared state; its plant ZOH is computed once (PointModel's cache)
+    for s in p.states:
+        st = PlantState.nominal(p.grid)
+        st.loads = s.loads.copy()
+        pts.append(PointModel(a, st, np.asarray(s.op.V_r, float), None))
+
+    def ok(K0):
+        K0 = np.asarray(K0, float)
+        g = LawGains(K0[:, 0].copy(), K0[:, 1].copy(), K0[:, 2].copy(), np.ones(N, bool), np.zeros((N, N)),
+                     np.zeros((N, N)), np.zeros(N), a.P_n)
+        rad = 0.0
+        for pm in pts:
+            pm.gains = g
+            rad = max(rad, local_radius(pm, float(period)))
+            if not rad < 1.0:
+                break
+        return bool(rad < 1.0), float(rad)
+
+    return ok
+
+
 def _c0(m: NetworkedModel) -> np.ndarray:
     return np.column_stack([np.zeros(m.N), m.L_t / 2, np.zeros(m.N)])  # P_i[I,I] = p_i L_t/2
 
@@ -252,8 +284,13 @@ class Robust(Formulation):
         def bound_ok(K0):
             return gain_ok(K0, us_lo, V_dc, dV, dI, share=1.0) & gain_ok(K0, V_dc - us_hi, V_dc, dV, dI, share=1.0)
 
+        sampled_ok = None
+        if o.sampled_period is not None:
+            sampled_ok = sampled_check(p, o.sampled_period)
+
         t0 = time.perf_counter()
-        r = choose_gains(m, G, p.states, p.sector, pats, structure, bound_ok, o.decay_rate, self._lmi, o.gain_family)
+        r = choose_gains(m, G, p.states, p.sector, pats, structure, bound_ok, o.decay_rate, self._lmi, o.gain_family,
+                         sampled_ok)
         r["time_s"] = time.perf_counter() - t0
         return r
 

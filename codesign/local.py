@@ -268,7 +268,8 @@ def _local_hinf_lower(m: NetworkedModel, i: int, K0_i, slope: float) -> float:
 
 
 def choose_gains(m: NetworkedModel, G: np.ndarray, states, sector: Sector, patterns, structure: str,
-                 bound_ok, decay_rate: float | None, lmi: LocalLMI, family: str = "matched") -> dict:
+                 bound_ok, decay_rate: float | None, lmi: LocalLMI, family: str = "matched",
+                 sampled_ok=None) -> dict:
     """Choose K0 among pole-placement candidates by a network-aware criterion.
 
     patterns: (omega [rad/s], zeta, alpha) triples; family 'matched' (:func:`matched_placement`,
@@ -277,7 +278,8 @@ def choose_gains(m: NetworkedModel, G: np.ndarray, states, sector: Sector, patte
     (states[0] the nominal one); decay_rate [1/s] the required decay of the networked closed
     loop with the local gains alone (None or 0: no requirement).
 
-    1. every candidate must pass the gain bound;
+    1. every candidate must pass the gain bound (and, with `sampled_ok` (K0 -> (bool, radius)),
+       keep the local loop stable sampled at the period it is executed at);
     2. its decay sigma (:func:`network_decay`, k = 0) is computed at the nominal state (one
        eigenvalue computation per candidate);
     3. among those with sigma >= decay_rate the one with the smallest max_i gamma_i of the
@@ -303,6 +305,11 @@ def choose_gains(m: NetworkedModel, G: np.ndarray, states, sector: Sector, patte
         if not np.all(bound_ok(K0)):
             tried.append({**ent, "reason": "gain bound"})
             continue
+        if sampled_ok is not None:
+            ok, ent["sampled_radius"] = sampled_ok(K0)
+            if not ok:
+                tried.append({**ent, "reason": "sampled local loop unstable"})
+                continue
         sig = float(network_decay(m, K0, states[:1], sector.Y_A)[0])
         if not sig > 0:
             tried.append({**ent, "reason": "networked loop unstable (k = 0)", "decay": sig})

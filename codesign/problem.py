@@ -51,6 +51,12 @@ class Options:
     # (robust; None or 0: no requirement).  Bounded by the lines: no gains of this law beat
     # min_l R_l/L_l (about 1.7 1/s on the benchmark), see codesign.local.network_decay.
     decay_rate: float | None = 0.25
+    # [s] the period the local law is executed at (robust, codesign.local.choose_gains): a
+    # candidate must keep the local loop alone stable sampled at it (plant under ZOH, the
+    # integrator by forward Euler: codesign.sampled.local_radius < 1 at every declared state) --
+    # the networked execution's control period h, or the converter firmware's primary period
+    # h_p (docs/theory.md "Two executions").  None: no sampling check (the designs made before).
+    sampled_period: float | None = None
     p_dg: float = 0.1  # paper: p_i
     p_line: float = 0.01  # paper: p-bar_l
 

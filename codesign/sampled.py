@@ -183,7 +183,7 @@ class PointModel:
     arrays: object
     state: object  # dcmg_model.model.PlantState
     V_eq: np.ndarray
-    gains: LawGains
+    gains: LawGains | None  # None until set (a point whose ZOH is shared by many gains)
     label: str = ""
     _zoh: dict = field(default_factory=dict, repr=False)
 

@@ -303,3 +303,32 @@ def test_converter_checks_of_a_design(fx):
     mg = out["margins"]
     assert mg["delay"]["delay_max_s"] >= tm.D * tm.h_p
     assert mg["secondary_period"]["secondary_period_max_s"] >= tm.T_s
+
+
+def test_local_stage_sampled_admissibility_the_faster_loop_runs_faster_gains():
+    """Options.sampled_period: a local candidate must keep the local loop stable sampled at the
+    period it runs at.  On paper at decay_rate = 1 1/s the unchecked choice (zeta 0.2) is unstable
+    sampled at the networked 1 ms; checked at 1 ms the fastest admissible is kept (requirement
+    reported not met); at the firmware's 0.1 ms the fast candidate is admissible and certified."""
+    from codesign.pipeline import Designer
+    from codesign.problem import Options
+    from dcmg_model import scenarios
+
+    sc = scenarios.paper()
+    out = {}
+    for sp in (None, 1e-3, 1e-4):
+        D = Designer("robust", "soft", Options(decay_rate=1.0, sampled_period=sp))
+        p = D.problem(sc)
+        out[sp] = (D.form.local(p), p)
+    from codesign.formulations import sampled_check
+
+    p = out[None][1]
+    at_h, at_hp = sampled_check(p, 1e-3), sampled_check(p, 1e-4)
+    free, net, fw = out[None][0], out[1e-3][0], out[1e-4][0]
+    assert free["decay_met"] and not at_h(free["K0"])[0]  # the unchecked choice cannot run at 1 ms
+    assert at_h(net["K0"])[0] and not net["decay_met"] and net["decay"] < free["decay"]
+    assert fw["decay_met"] and at_hp(fw["K0"])[0] and fw["decay"] > net["decay"]
+    assert all(r["max_eig_F"] < 0 for r in fw["local"])  # certified
+    assert any(t.get("reason") == "sampled local loop unstable" for t in net["tried"])
+    with pytest.raises(ValueError, match=r"Options.sampled_period = -0.001 s"):
+        sampled_check(p, -1e-3)
