@@ -35,8 +35,8 @@ radius of F is < 1.  The conserved sum of delta~ on every component of the secon
 an eigenvalue 1 of F (its left eigenvector is the sum's indicator on the delta block, whatever
 the queue), a line of equilibria: F is restricted to the invariant subspace of zero sums
 (``T = blkdiag(I, U, I)``, ``F T = T F_r``, U an orthonormal basis of the zero-sum vectors of
-every component: :func:`zero_sum_basis`), as the continuous checks of the extended loop are.  The slowest mode's equivalent continuous decay
-is ``-ln(rho) / T_s`` [1/s].
+every component: :func:`zero_sum_basis`), as the continuous checks of the extended loop are.
+The slowest mode's equivalent continuous decay is ``-ln(rho) / T_s`` [1/s].
 
 **The networked execution** is the special case M = 1, D = 0 (the whole law per period h):
 the lifted map is then the loop ``LocalLaw.step`` + ZOH plant over h, tested equal to a finite
