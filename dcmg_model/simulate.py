@@ -320,8 +320,8 @@ def simulate(scenario: Scenario, law, *, control_period: float | None = None,
     part in the converters at the primary period h / primary_steps, on readings with the
     converters' own noise when `sensors` has noise).  setpoint_delay (converter execution):
     the set-point of tick k is taken by the firmware this many primary periods later (a queue;
-    0: at once, as in lockstep); the converters start holding the set-points of the first tick
-    (the run starts at an equilibrium).
+    0: at once, as in lockstep); until the first arrives the converters hold the set-points
+    they are configured with (firmware.configure).
     """
     grid = scenario.grid
     a = grid_arrays(grid)

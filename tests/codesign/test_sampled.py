@@ -175,8 +175,9 @@ def test_converter_lifted_map_equals_finite_difference_of_nonlinear_period_map(f
 
 def test_simulate_setpoint_queue_follows_the_lifted_map(fx):
     """simulate(execution='converter', setpoint_delay=D) from a perturbed equilibrium follows
-    F^K over K secondary periods (the queue starts with the first tick's set-points, as the
-    simulation's converters hold them); with D + 1 it does not."""
+    F^K over K secondary periods (the queue starts with the set-points the simulation's
+    converters are configured with: firmware.configure at x0's currents, delta = 0); with D + 1
+    it does not."""
     from dcmg_model.schema import Scenario
     from dcmg_model.simulate import simulate
 
@@ -190,8 +191,8 @@ def test_simulate_setpoint_queue_follows_the_lifted_map(fx):
     def predicted(Dq):
         tm = S.Timing(T_S, M, Dq)
         lf = S.lifted(fx["pm"], tm)
-        Sy, Sd, _ = fx["pm"].network()
-        sp0 = Sy @ dx[:ny] + Sd @ dx[ny:]
+        Sy, _, _ = fx["pm"].network()
+        sp0 = Sy @ dx[:ny]  # configure: the set-points at x0's currents with delta = 0
         z = np.concatenate([dx[:ny], dx[ny:], np.tile(sp0, tm.queue)])
         for _ in range(K):
             z = lf.F @ z
