@@ -603,19 +603,27 @@ def test_drill_up_options(tmp_path):
 KNOWN: dict[str, str] = {}
 
 
+# the built-in drills that CI also runs in the converter execution (issue 13; every one of them
+# in both executions: benchmarks/drills.py): a controller's crash and rejoin (its converter
+# keeps its set-point), a split into islands, a lost link
+CONVERTER = ("controller-crash", "islanding", "link-drop")
+
+
 def _params():
     out = []
     for n in D.builtin_names():
         marks = [pytest.mark.xfail(strict=True, reason=KNOWN[n])] if n in KNOWN else []
-        out.append(pytest.param(n, marks=marks, id=n))
+        out.append(pytest.param(n, "networked", marks=marks, id=n))
+    out += [pytest.param(n, "converter", id=f"{n}-converter") for n in CONVERTER]
     return out
 
 
-@pytest.mark.parametrize("name", _params())
-def test_builtin_drill(tmp_path, name):
+@pytest.mark.parametrize("name, execution", _params())
+def test_builtin_drill(tmp_path, name, execution):
     from services.zsession import free_port
 
     d = D.load_drill(name)
+    d.execution = execution
     ep = f"tcp/127.0.0.1:{free_port()}"
     try:
         rep = D.run_drill(d, tmp_path / name, listen=ep, wall_timeout=120)
