@@ -52,11 +52,11 @@ def env() -> dict:
 
 
 def run_one(name: str, mode: str, out: Path, limit_s: float, period: float | None = None,
-            rt_priority: int = 0) -> dict:
+            rt_priority: int = 0, execution: str | None = None) -> dict:
     """One drill in its own process; its report's figures, or what went wrong."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     opts = DrillOptions(drill=name, mode=mode, out=str(out), listen=ep, period=period,
-                        rt_priority=rt_priority if mode == "realtime" else 0)
+                        rt_priority=rt_priority if mode == "realtime" else 0, execution=execution)
     cmd = [sys.executable, "-m", "services.cli", "drill", *to_argv(opts)]
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
@@ -147,7 +147,7 @@ def _max(v):
 
 
 def table(results: list[dict]) -> str:
-    hdr = ["drill", "result", "noise", "band during", "band after", "sharing", "det. ticks", "max re-design s",
+    hdr = ["drill", "execution", "result", "noise", "band during", "band after", "sharing", "det. ticks", "max re-design s",
            "certified", "deadline misses (of commands)", "wall s"]
     rows = [hdr]
     for r in results:
@@ -157,7 +157,7 @@ def table(results: list[dict]) -> str:
         ncmd = (pl.get("ticks") or 0) * (pl.get("N") or 1)  # one command per DG and tick
         ms = "-" if miss is None else (f"{miss} ({100 * miss / ncmd:.1f}%)" if ncmd else str(miss))
         cert = f.get("certified")
-        rows.append([r["drill"], r["status"], _f(f.get("sensor_noise")), _f(f.get("band_during"), True),
+        rows.append([r["drill"], r.get("execution", "networked"), r["status"], _f(f.get("sensor_noise")), _f(f.get("band_during"), True),
                      _f(f.get("band_after"), True),
                      _f(f.get("sharing_after"), True), _f(f.get("detection_ticks")),
                      _f(_max(f.get("redesign_s")), nd=2), f"{sum(cert)}/{len(cert)}" if cert is not None else "-",
@@ -171,6 +171,8 @@ def main(argv=None) -> int:
     ap.add_argument("--mode", choices=["realtime", "lockstep"], default="realtime")
     ap.add_argument("--period", type=float, default=None,
                     help="control period [s] (default: each drill's own, 1e-3)")
+    ap.add_argument("--execution", default="networked",
+                    help="networked, converter, or both (each drill in each; docs/theory.md §14)")
     ap.add_argument("--only", default=None, help="comma-separated drill names (default: every built-in)")
     ap.add_argument("--keep", default=None, help="keep each drill's output under this directory")
     ap.add_argument("--limit", type=float, default=150.0,
@@ -184,20 +186,23 @@ def main(argv=None) -> int:
     la0 = os.getloadavg()
     t0 = time.monotonic()
     results = []
+    execs = ["networked", "converter"] if ns.execution == "both" else [ns.execution]
     for n in names:
-        d = D.load_drill(n)
-        limit = ns.limit + (d.duration if ns.mode == "realtime" else 3.0 * d.duration)
-        print(f"drill {n} ({ns.mode}, {d.duration:g} s plant time, limit {limit:.0f} s wall) ...", flush=True)
-        try:
-            r = run_one(n, ns.mode, base / n, limit, ns.period, ns.rt_priority)
-        except Exception as e:  # noqa: BLE001 - record it and go on with the next drill
-            r = {"drill": n, "mode": ns.mode, "status": f"benchmark error: {type(e).__name__}: {e}",
-                 "passed": False, "wall_s": 0.0}
-        results.append(r)
-        print(f"  {r['status']} ({r['wall_s']:.0f} s wall)", flush=True)
+        for ex in execs:
+            d = D.load_drill(n)
+            limit = ns.limit + (d.duration if ns.mode == "realtime" else 3.0 * d.duration)
+            print(f"drill {n} ({ns.mode}, {ex}, {d.duration:g} s plant time, limit {limit:.0f} s wall) ...", flush=True)
+            try:
+                r = run_one(n, ns.mode, base / f"{n}-{ex}", limit, ns.period, ns.rt_priority, ex)
+            except Exception as e:  # noqa: BLE001 - record it and go on with the next drill
+                r = {"drill": n, "mode": ns.mode, "status": f"benchmark error: {type(e).__name__}: {e}",
+                     "passed": False, "wall_s": 0.0}
+            r["execution"] = ex
+            results.append(r)
+            print(f"  {r['status']} ({r['wall_s']:.0f} s wall)", flush=True)
     res = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                        "loadavg_start": la0, "loadavg_end": os.getloadavg()},
-           "started": time.strftime("%Y-%m-%d %H:%M:%S"), "mode": ns.mode, "period_s": ns.period,
+           "started": time.strftime("%Y-%m-%d %H:%M:%S"), "mode": ns.mode, "execution": ns.execution, "period_s": ns.period,
            "rt_priority": ns.rt_priority if ns.mode == "realtime" else 0,
            "wall_s": time.monotonic() - t0,
            "passed": sum(r["passed"] for r in results), "drills": results}
