@@ -63,7 +63,11 @@ class PeerLinks:
     """The peers' shares: one ring-buffer subscriber per peer (declared and undeclared on
     the I/O worker), the newest delivered share s_j and its tick, the newest tick seen at
     all (a share a fault removed still counts, services/faults.py), the peers whose
-    liveliness token is gone, and the lockstep wait for the shares of tick k.
+    liveliness token is present (`alive`), and the lockstep wait for the shares of tick k:
+    it waits only for a peer whose token this session sees.  A dcmg session sees a peer's
+    token over the same link as its shares (a direct mesh link, or the router of every
+    client: docs/protocol.md "Sessions"), so a peer with no live session is never waited
+    for, whether its token went away or never came (a peer still starting, restarted).
 
     `pending()` (the tick of the measurement awaiting its command, or None) and
     `compute(final)` (that command's compute) are the owner's; every method but declare,
@@ -79,7 +83,7 @@ class PeerLinks:
         self.shares: list[float] = [math.nan] * N
         self.share_tick: list[int] = [-1] * N
         self.seen_tick: list[int] = [-1] * N
-        self.dead: set[int] = set()  # peers whose liveliness token went away
+        self.alive: set[int] = set()  # peers whose liveliness token this session sees
         self.faults = F.FaultFilter(svc.dg, N)  # the receive-side filter of the share path
         self.peers: list[int] = []  # the peers of the config in force (tripped ones included)
         self.tmask = 0  # tripped DGs (bit j): not waited for
@@ -180,9 +184,9 @@ class PeerLinks:
         blocked = None
         with self.lock:
             if sample.kind == zenoh.SampleKind.PUT:
-                self.dead.discard(j)
+                self.alive.add(j)
             else:
-                self.dead.add(j)  # lockstep: do not wait for a peer that is gone
+                self.alive.discard(j)  # lockstep: do not wait for a peer that is gone
                 self.counters["peer_left"] += 1
                 blocked = self.blocked_on
         if blocked == j:
@@ -191,10 +195,10 @@ class PeerLinks:
     # ------------------------------------------------------------ lockstep wait
     def awaited(self, k: int):
         """The first peer whose share of tick k lockstep still waits for (lock held): not
-        in, not removed by a fault, not tripped, not gone; None when none is."""
-        share_tick, seen, tmask, dead = self.share_tick, self.seen_tick, self.tmask, self.dead
+        in, not removed by a fault, not tripped, its liveliness token seen; None when none is."""
+        share_tick, seen, tmask, alive = self.share_tick, self.seen_tick, self.tmask, self.alive
         for j in self.peers:
-            if share_tick[j] < k and seen[j] < k and not (tmask >> j) & 1 and j not in dead:
+            if share_tick[j] < k and seen[j] < k and not (tmask >> j) & 1 and j in alive:
                 return j
         return None
 
@@ -308,7 +312,7 @@ class Controller(Service):
     are only called under it; re-entrant: a share taken under it is delivered through
     PeerLinks.on_share, which takes it again), protects all the state of the control path: the configs and the law in force, the integrator
     state, the tripped mask (ConfigIntake); the peer subscribers and rings, shares, share
-    and seen ticks, gone peers, the blocked peer and wait start, the fault filter
+    and seen ticks, the live peers, the blocked peer and wait start, the fault filter
     (PeerLinks); the held measurement, last command and share, done tick, stale set and
     the log buffers (here).  Commands and shares are published under it (in tick order).
     zenoh declarations, undeclarations and a blocking ``recv`` run without it.  The

@@ -32,8 +32,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
+import tempfile
 import sys
 import threading
 import time
@@ -138,10 +140,10 @@ class Supervisor:
         return c
 
     def _endpoint(self, c: Child) -> str | None:
-        """The --listen endpoint of child `c`."""
+        """The --listen endpoint of child `c` (None: not a mesh member)."""
         z = getattr(c.opts, "zenoh", None)
         if z is not None:
-            return z.listen
+            return None if z.client else z.listen
         return c.argv[c.argv.index("--listen") + 1] if "--listen" in c.argv else None
 
     def get(self, name: str) -> Child:
@@ -168,29 +170,34 @@ class Supervisor:
 
     def restart(self, name: str, extra: list[str] = ()) -> Child:
         """(Re)start child `name` with its original arguments (killing it first if it still
-        runs).  Its --mesh becomes every other child's endpoint: the children that had
-        connected to it lost that link when it died, so the new process links to all.  A
-        service started by spawn_service is restarted from its options (`extra`, e.g.
-        ["--resume"], parsed as more of its flags); any other child from its argv."""
+        runs): the same endpoint (`--listen`, a unix socket or loopback port the launcher keeps
+        for the run) and the same `--mesh` (the children before it in the start order).  Each
+        pair of mesh children is linked by the later one, which zenoh keeps reconnecting to
+        the earlier one's endpoint whenever the link is lost, so the children after it link
+        to the new process by themselves and no pair is ever opened from both ends (any set
+        of children may restart at once).  Its `--mesh-size` becomes the number of other mesh
+        children running now (one killed for good is not waited for).  A service started by
+        spawn_service is restarted from its options (`extra`, e.g. ["--resume"], parsed as
+        more of its flags); any other child from its argv."""
         try:
             old = self.get(name)
             self.kill(name)
         except KeyError:
             old = next(c for c in reversed(self.retired) if c.name == name)
-        eps = [e for e in map(self._endpoint, self.children) if e]
+        peers = sum(1 for c in self.children if c.poll() is None and self._endpoint(c))
         opts = old.opts
         if opts is not None:  # a service: its options, `extra` parsed as more of its flags
-            if getattr(opts, "zenoh", None) is not None and opts.zenoh.mesh:
-                opts = msgspec.structs.replace(
-                    opts, zenoh=msgspec.structs.replace(opts.zenoh, mesh=",".join(eps)))
+            z = getattr(opts, "zenoh", None)
+            if z is not None and z.listen and not z.client:
+                opts = msgspec.structs.replace(opts, zenoh=msgspec.structs.replace(z, mesh_size=peers))
             if extra:
                 cls = type(opts)
                 opts = from_namespace(cls, parser_for(cls).parse_args([*to_argv(opts), *extra]))
             argv = [*self.wrap.get(name, ()), *child_argv(old.module, to_argv(opts))]
         else:
             argv = list(old.argv)  # (its --wrap prefix included)
-            if "--mesh" in argv:
-                argv[argv.index("--mesh") + 1] = ",".join(eps)
+            if "--mesh-size" in argv:
+                argv[argv.index("--mesh-size") + 1] = str(peers)
             argv += [a for a in extra if a not in argv]
         n = sum(1 for c in self.retired if c.name == name)
         c = Child(name, argv, self.log_dir / f"{name.replace('/', '-')}.restart{n}.log", self.env,
@@ -229,6 +236,24 @@ class Supervisor:
                 c.proc.wait(5)
         for c in kids:
             c.close()
+
+
+def mesh_endpoints(names: list[str], links: str, sock_dir: str | None) -> dict[str, str] | None:
+    """The listen endpoint of each child for the run (kept across its restarts): --links unix,
+    a unix socket `sock_dir/<name>.sock`; tcp, a distinct free loopback port; router: None
+    (every child a client of the launcher's router)."""
+    if links == "router":
+        return None
+    if links == "unix":
+        return {n: f"unixsock-stream/{sock_dir}/{n.replace('/', '-')}.sock" for n in names}
+    if links != "tcp":
+        raise ValueError(f"--links {links!r}: expected unix, tcp or router")
+    from .zsession import free_port
+
+    ports: set[int] = set()
+    while len(ports) < len(names):  # distinct: two children never get the same port
+        ports.add(free_port())
+    return {n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, sorted(ports))}
 
 
 def child_argv(module: str, args: list[str]) -> list[str]:
@@ -337,6 +362,9 @@ def run_up(opts: UpOptions, hook=None) -> int:
 
         env = {**os.environ, "DCMG_MANAGER_ID": ",".join(manager_identity(m) for m in range(opts.managers))}
     sup = Supervisor(out / "logs", env, wrap=wrap)
+    # the children's unix sockets (--links unix): a directory of this launcher's, short enough
+    # for a socket's name (108 bytes), removed at the end
+    sock_dir = tempfile.mkdtemp(prefix="dcmg-mesh-", dir="/tmp") if opts.links == "unix" and not clients else None
     alive: set[str] = set()
     plant_status = {}
     wall0 = time.perf_counter()
@@ -364,20 +392,19 @@ def run_up(opts: UpOptions, hook=None) -> int:
             pub_ctl = s.declare_publisher(keys.ctl, **P.qos("ctl"))  # start / stop (protocol.QOS)
             mode = opts.mode
             stats_path = out / "plant_stats.json"
-            from .zsession import free_port
-
-            ports: set[int] = set()
-            while len(ports) < len(names):  # distinct: two children never get the same port
-                ports.add(free_port())
-            eps = {n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, sorted(ports))}
+            eps = mesh_endpoints(names, opts.links, sock_dir)
 
             def base(name) -> dict:
-                """The scenario and zenoh options of child `name`: its own endpoint; it connects
-                to the children before it in `names` (each pair linked once, by the later one:
-                no simultaneous-open race) and waits for links to all the others."""
+                """The scenario and zenoh options of child `name`: its own endpoint (kept for the
+                run: a restart gets it again); it connects to the children before it in `names`
+                (each pair linked by the later one, which zenoh keeps reconnecting: no
+                simultaneous-open race, a restarted peer is linked again) and waits for links
+                to all the others.  --links router: a client of the launcher's router."""
                 before = names[:names.index(name)]
                 if clients:  # every child a client of the deployment's router (its own config file)
                     return {"scenario": scen, "zenoh": ZenohOptions(connect=endpoint)}
+                if eps is None:
+                    return {"scenario": scen, "zenoh": ZenohOptions(connect=endpoint, client=True)}
                 return {"scenario": scen, "zenoh": ZenohOptions(
                     connect=endpoint, listen=eps[name], mesh=",".join(eps[n] for n in before),
                     mesh_size=len(names) - 1)}
@@ -469,6 +496,8 @@ def run_up(opts: UpOptions, hook=None) -> int:
         sup.stop_all(grace=5.0)
         for sgn, h in old.items():
             signal.signal(sgn, h)
+        if sock_dir is not None:
+            shutil.rmtree(sock_dir, ignore_errors=True)
     failed = sup.failed()
     for c in failed:
         log(ROLE, f"{c.name} failed with exit code {c.poll()}:\n{c.tail()}", "error")

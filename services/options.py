@@ -83,6 +83,12 @@ WRAP_HELP = ("run child ROLE (recorder, manager, plant, monitor, controller/<i>)
              "shell words that exec the child's own command line, e.g. 'ip netns exec host-b env "
              "DCMG_ZENOH_CONFIG=/etc/b/client.json5' (repeatable; docs/deploy.md, \"Several hosts on one "
              "machine\")")
+Links = Literal["unix", "tcp", "router"]
+LINKS_HELP = ("how the children reach each other: 'unix' = direct peer links over unix sockets with "
+              "stable names in a directory the launcher owns, 'tcp' = direct peer links over loopback "
+              "ports the launcher keeps for the run, 'router' = every child a zenoh client of the "
+              "launcher's router (two hops; benchmarks/mesh.py).  Any child may die and restart: it gets "
+              "the same endpoint and links again to every live child (docs/protocol.md, \"Sessions\")")
 CONTINGENCY_KINDS = ("splits", "links", "dgs", "lines", "loads")
 _KINDS_EXPECT = "a comma list of splits, links, dgs, lines, loads; or none"
 _KINDS_RE = r"^\s*((none|splits|links|dgs|lines|loads)\s*(,\s*(none|splits|links|dgs|lines|loads)\s*)*)?$"
@@ -110,6 +116,8 @@ class ZenohOptions(Options, kw_only=True):
     mesh_size: opt(int | None, "wait for direct links to N peers before declaring liveliness "
                                "(default: the number of --mesh endpoints)",
                    metavar="N", hidden=True, ge=0) = None
+    client: opt(bool, "a zenoh client of --connect (the launcher's router) instead of a peer "
+                      "(set by `dcmg up --links router`)", hidden=True) = False
 
 
 class ScenarioOptions(Options, kw_only=True):
@@ -270,6 +278,7 @@ class UpOptions(Options, kw_only=True):
                              "$DCMG_ZENOH_CONFIG: a deployment's router; every child is then its "
                              "client, see docs/deploy.md)", metavar="ENDPOINT") = None
     wrap: opt(tuple[str, ...], WRAP_HELP, metavar="ROLE=COMMAND") = ()
+    links: opt(Links, LINKS_HELP) = "unix"
     monitor: opt(bool, "also start `dcmg monitor`") = False
     dashboard: opt(str | None, "also start `dcmg dashboard` (the live web page) serving on HOST:PORT, "
                                f"e.g. {DASHBOARD_LISTEN} (default: no dashboard)",

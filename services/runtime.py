@@ -17,7 +17,7 @@ import time
 import traceback
 
 from . import protocol as P
-from .zsession import peer_config
+from .zsession import client_config, peer_config
 
 
 import faulthandler
@@ -163,13 +163,16 @@ class Service:
 
     def __init__(self, grid_name: str, dg: int | None = None, connect: str | None = None,
                  status_period: float = 0.5, listen: str | None = None, mesh=(),
-                 mesh_size: int | None = None):
+                 mesh_size: int | None = None, client: bool = False):
         self.keys = P.Keys(grid_name)
         self.dg = dg
         self.connect = connect
         self.listen = listen
         self.mesh = [m for m in (mesh.split(",") if isinstance(mesh, str) else mesh) if m]
         self.mesh_size = len(self.mesh) if mesh_size is None else int(mesh_size)
+        self.client = bool(client)  # a client of `connect` (dcmg up --links router), no mesh
+        if self.client:
+            self.mesh, self.mesh_size = [], 0
         self.counters: collections.Counter = collections.Counter()
         self.stop = threading.Event()
         self.status_period = status_period
@@ -185,7 +188,8 @@ class Service:
         import zenoh
 
         zenoh.try_init_log_from_env()  # zenoh's own log (TLS, ACL, transport) from RUST_LOG, as the router's
-        self.session = zenoh.open(peer_config(self.connect, self.listen, self.mesh))
+        cfg = client_config(self.connect) if self.client else peer_config(self.connect, self.listen, self.mesh)
+        self.session = zenoh.open(cfg)
         self._pub_status = self.session.declare_publisher(self.keys.status(self.role, self.dg),
                                                           **P.qos("status"))  # protocol.QOS
         self._io_thread = threading.Thread(target=self._io_loop, name="io", daemon=True)
@@ -431,7 +435,8 @@ def zenoh_kw(ns) -> dict:
     """Service(...) keyword arguments from options.ZenohOptions, a Struct holding one
     (.zenoh) or an argparse Namespace."""
     z = getattr(ns, "zenoh", ns)
-    return {"connect": z.connect, "listen": z.listen, "mesh": z.mesh, "mesh_size": z.mesh_size}
+    return {"connect": z.connect, "listen": z.listen, "mesh": z.mesh, "mesh_size": z.mesh_size,
+            "client": bool(getattr(z, "client", False))}
 
 
 def scenario_from_args(ns):

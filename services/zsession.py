@@ -6,14 +6,19 @@ Topology (no multicast scouting, nothing to install):
   (``--listen``), or joins an existing router with ``--connect``;
 * every other process opens a **peer** session that connects to that endpoint
   explicitly.  Data goes peer to peer (one hop), so the peers need direct links:
-  the launcher gives each child its own loopback listen endpoint (``--listen``) and
-  the endpoints of the children started before it (``--mesh``), which it connects to
-  explicitly (retried in the background until they are up; each pair is linked once,
-  by the later child); a process declares its liveliness token only once it is
-  linked to every other child (``--mesh-size``).  (Zenoh >= 1.9 routers do not relay between peers, and gossip
-  autoconnect alone is best effort: measured here, a link was missing in about one
-  start in five.)  A peer started by hand (no ``--mesh``) listens on an ephemeral
-  loopback port and relies on gossip.
+  the launcher gives each child its own endpoint for the run (``--listen``: a unix socket
+  in a directory of the launcher's, or a loopback port; `dcmg up --links`) and the
+  endpoints of the children started before it (``--mesh``), which it connects to
+  explicitly (retried in the background until they are up, and again whenever a link is
+  lost: each pair is linked by the later child only, so a restarted child - same endpoint,
+  same --mesh - is linked again by the children after it, and no pair is opened from both
+  ends); a process declares its liveliness token only once it is linked to ``--mesh-size``
+  other children.  (Zenoh >= 1.9 routers relay neither samples nor liveliness tokens
+  between peers, and gossip autoconnect alone is best effort: measured here, a link was
+  missing in about one start in five.)  A peer started by hand (no ``--mesh``) listens on
+  an ephemeral loopback port and relies on gossip.
+* ``dcmg up --links router``: every child a **client** of the launcher's router instead
+  (``client_config``; two hops per sample, nothing to re-link after a restart).
 
 Multicast scouting is always off.  Sessions are context managers: a zenoh session
 left open at interpreter exit can hang the process, so always close it.

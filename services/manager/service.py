@@ -72,7 +72,7 @@ class Manager(Service):
         z = opts.zenoh
         mid = opts.manager_id
         super().__init__(scenario.grid.name, None if mid == 0 else mid, z.connect, listen=z.listen, mesh=z.mesh,
-                         mesh_size=z.mesh_size)
+                         mesh_size=z.mesh_size, client=z.client)
         self.core = ManagerCore(scenario, design, opts, self.counters, self.name, redesign_fn)
         self.mid = mid
         # the configs' manager field: the deployment's identity (its certificate CN) or manager[-<id>]

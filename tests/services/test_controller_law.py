@@ -40,6 +40,7 @@ def _ctrl(mode: str = "realtime", **kw) -> Controller:
     c.deferred = []
     c.defer = lambda f, *a: c.deferred.append((getattr(f, "__name__", str(f)), a))
     c.pub_share, c.pub_cmd, c.pub_log, c.pub_ack = _Pub(), _Pub(), _Pub(), _Pub()
+    c.links.alive.update(range(1, 4))  # the peers' liveliness tokens (PeerLinks.on_liveliness)
     return c
 
 
@@ -201,6 +202,40 @@ def test_lockstep_waits_for_the_peers_then_drops_a_missing_one():
     assert m.tick == 5 and m.stale == []  # share 4 of peer 2 used (not stale yet)
     sh = [math.nan, 17.3 + 0.05, 17.6 + 0.04, 0.0]
     assert m.u == pytest.approx(law.u(*_state(5), m.xi, sh, (), 5), abs=1e-12)
+
+
+class _Token:
+    def __init__(self, j: int, put: bool):
+        import zenoh
+
+        self.key_expr = f"dcmg/paper/alive/controller/{j}"
+        self.kind = zenoh.SampleKind.PUT if put else zenoh.SampleKind.DELETE
+
+
+def test_lockstep_waits_only_for_peers_with_a_token():
+    """Lockstep (issue 17): a peer whose liveliness token this session does not see - gone,
+    or not come yet (restarting) - is not waited for at all; once its token comes it is."""
+    c = _ctrl(mode="lockstep", peer_timeout=0.3)
+    c.links.alive.clear()
+    law = _law(peers=((1, 0.8), (2, -0.6)))
+    c.on_config(_cfg(1, law, 0), None)
+    c.links.on_liveliness(_Token(1, True))
+    for k in range(0, 3):  # peer 2 has no token: never waited for
+        _shares(c, k, peers=(1,))
+        t0 = time.monotonic()
+        _meas(c, k, *_state(k))
+        assert time.monotonic() - t0 < 0.2, k
+    assert len(_cmds(c)) == 3 and c.counters["peer_timeouts"] == 0
+    c.links.on_liveliness(_Token(2, True))  # peer 2 back: its share of tick 3 is waited for
+    _shares(c, 3, peers=(1,))
+    t0 = time.monotonic()
+    _meas(c, 3, *_state(3))
+    assert time.monotonic() - t0 >= 0.3 and c.counters["peer_timeouts"] == 1
+    c.links.on_liveliness(_Token(2, False))  # gone again
+    _shares(c, 4, peers=(1,))
+    t0 = time.monotonic()
+    _meas(c, 4, *_state(4))
+    assert time.monotonic() - t0 < 0.2 and c.counters["peer_timeouts"] == 1 and c.counters["peer_left"] == 1
 
 
 class _Sample:

@@ -16,7 +16,7 @@ ALL = [O.PlantOptions, O.ControllerOptions, O.ManagerOptions, O.RecorderOptions,
        O.MonitorOptions, O.DashboardOptions, O.RouterOptions, O.UpOptions, O.DrillOptions]
 
 ZEN = O.ZenohOptions(connect="tcp/127.0.0.1:7999", listen="tcp/127.0.0.1:7998",
-                     mesh="tcp/127.0.0.1:7997,tcp/127.0.0.1:7996", mesh_size=5)
+                     mesh="tcp/127.0.0.1:7997,tcp/127.0.0.1:7996", mesh_size=5, client=True)
 SCEN = O.ScenarioOptions(name="random", n=6, seed=-3)  # a negative value: --seed=-3
 
 # one instance per Struct with (nearly) every option away from its default
@@ -47,7 +47,7 @@ CHANGED = {
         record="essential",
         redesign=False, redesign_initial=True, margin=0, timeout=1.0, start_timeout=5.0,
         wall_timeout=9.0, rt_priority=1, sensor_noise="off", sensor_seed=5, managers=2,
-        wrap=("plant=ip netns exec h1", "controller/0=env A='x y' nice")),
+        wrap=("plant=ip netns exec h1", "controller/0=env A='x y' nice"), links="router"),
     O.DrillOptions: O.DrillOptions(drill="link-drop", out="/tmp/d", mode="realtime", period=2e-3,
                                    listen="tcp/127.0.0.1:3", timeout=1.0, rt_priority=2, list=True,
                                    sensor_noise="off", all=True, connect="tls/10.0.0.1:7447",
@@ -190,25 +190,32 @@ def test_launcher_up_args_are_up_options():
 
 
 def test_restart_works_on_options(tmp_path):
-    """Supervisor.restart of a service started from options: --mesh becomes the other
-    children's endpoints, the extra flags are parsed as its options."""
+    """Supervisor.restart of a service started from options: the same endpoint and --mesh
+    (the children before it: each pair is linked by the later child, which zenoh keeps
+    reconnecting), --mesh-size = the mesh children running now (one that has exited is not
+    waited for), the extra flags parsed as its options."""
     from services.launcher import Supervisor
 
+    sleep = [sys.executable, "-c", "import time; time.sleep(30)"]
     sup = Supervisor(tmp_path / "logs", env=ENV)
     try:
         # `python -m services.options` exits at once: only the command lines matter here
         m = O.ManagerOptions(zenoh=O.ZenohOptions(listen="tcp/127.0.0.1:1", mesh="tcp/127.0.0.1:2",
-                                                   mesh_size=2))
-        sup.spawn_service("plant", "options", O.PlantOptions(zenoh=O.ZenohOptions(
-            listen="tcp/127.0.0.1:2")))
-        sup.spawn_service("monitor", "options", O.MonitorOptions(zenoh=O.ZenohOptions(
-            listen="tcp/127.0.0.1:3")))
+                                                   mesh_size=3))
+        sup.spawn("plant", [*sleep, "--listen", "tcp/127.0.0.1:2"])
+        sup.spawn("monitor", [*sleep, "--listen", "tcp/127.0.0.1:3"])
+        gone = sup.spawn("recorder", [sys.executable, "-c", "pass", "--listen", "tcp/127.0.0.1:4"])
+        sup.spawn("dashboard", [*sleep])  # not a mesh member (no --listen)
+        gone.proc.wait(20)
         c = sup.spawn_service("manager", "options", m)
         assert c.argv == [sys.executable, "-m", "services.options", *O.to_argv(m)]
         c2 = sup.restart("manager", ["--resume"])
         assert c2.opts == msgspec.structs.replace(
-            m, resume=True, zenoh=msgspec.structs.replace(
-                m.zenoh, mesh="tcp/127.0.0.1:2,tcp/127.0.0.1:3"))
+            m, resume=True, zenoh=msgspec.structs.replace(m.zenoh, mesh_size=2))
         assert c2.argv[3:] == O.to_argv(c2.opts) and c2.module == "options"
+        # a client of the router (--links router) keeps its options as they are
+        cl = O.ManagerOptions(zenoh=O.ZenohOptions(connect="tcp/127.0.0.1:9", client=True))
+        sup.spawn_service("manager/1", "options", cl)
+        assert sup.restart("manager/1").opts == cl
     finally:
         sup.stop_all(grace=5.0)
