@@ -63,11 +63,18 @@ class PeerLinks:
     """The peers' shares: one ring-buffer subscriber per peer (declared and undeclared on
     the I/O worker), the newest delivered share s_j and its tick, the newest tick seen at
     all (a share a fault removed still counts, services/faults.py), the peers whose
-    liveliness token is present (`alive`), and the lockstep wait for the shares of tick k:
-    it waits only for a peer whose token this session sees.  A dcmg session sees a peer's
-    token over the same link as its shares (a direct mesh link, or the router of every
-    client: docs/protocol.md "Sessions"), so a peer with no live session is never waited
-    for, whether its token went away or never came (a peer still starting, restarted).
+    liveliness token is present (`alive`), those of them whose shares have reached this
+    session since their token came (`proven`), and the lockstep wait for the shares of tick
+    k: it waits only for a peer whose token this session sees (a dcmg session sees a peer's
+    token over the same link as its shares, a direct mesh link or the router of every
+    client: docs/protocol.md "Sessions"), so a peer with no live session is never waited for,
+    whether its token went away or never came (a peer still starting, restarted); and after
+    the run's first tick only for a proven one: a peer that comes (back) mid-run is waited for
+    from its first share here on, so that a share it published before its route to this
+    session was complete (the declarations of two processes restarted at once cross their
+    tokens) never holds up a tick for the peer timeout.  Tick 0 waits for every live peer (the
+    launcher starts the run once every process is linked and alive: lockstep stays
+    deterministic).
 
     `pending()` (the tick of the measurement awaiting its command, or None) and
     `compute(final)` (that command's compute) are the owner's; every method but declare,
@@ -84,6 +91,7 @@ class PeerLinks:
         self.share_tick: list[int] = [-1] * N
         self.seen_tick: list[int] = [-1] * N
         self.alive: set[int] = set()  # peers whose liveliness token this session sees
+        self.proven: set[int] = set()  # alive peers whose shares reached us since their token came
         self.faults = F.FaultFilter(svc.dg, N)  # the receive-side filter of the share path
         self.peers: list[int] = []  # the peers of the config in force (tripped ones included)
         self.tmask = 0  # tripped DGs (bit j): not waited for
@@ -111,6 +119,8 @@ class PeerLinks:
                 return
             counters[rx_key] += 1
             with self.lock:  # one hold: a compute must not see seen_tick before the share
+                if j in self.alive:
+                    self.proven.add(j)  # its session's shares reach us: waited for from now on
                 if msg.tick > seen[j]:
                     seen[j] = msg.tick
                 deliver = faults.on_share(j, msg.tick, msg)
@@ -184,9 +194,12 @@ class PeerLinks:
         blocked = None
         with self.lock:
             if sample.kind == zenoh.SampleKind.PUT:
+                if j not in self.alive:  # a new session of peer j: waited for once a share of it came
+                    self.proven.discard(j)
                 self.alive.add(j)
             else:
                 self.alive.discard(j)  # lockstep: do not wait for a peer that is gone
+                self.proven.discard(j)
                 self.counters["peer_left"] += 1
                 blocked = self.blocked_on
         if blocked == j:
@@ -195,10 +208,12 @@ class PeerLinks:
     # ------------------------------------------------------------ lockstep wait
     def awaited(self, k: int):
         """The first peer whose share of tick k lockstep still waits for (lock held): not
-        in, not removed by a fault, not tripped, its liveliness token seen; None when none is."""
-        share_tick, seen, tmask, alive = self.share_tick, self.seen_tick, self.tmask, self.alive
+        in, not removed by a fault, not tripped, its liveliness token seen and (after tick 0) its
+        shares reaching us; None when none is."""
+        share_tick, seen, tmask = self.share_tick, self.seen_tick, self.tmask
+        live = self.alive if k == 0 else self.proven
         for j in self.peers:
-            if share_tick[j] < k and seen[j] < k and not (tmask >> j) & 1 and j in alive:
+            if share_tick[j] < k and seen[j] < k and not (tmask >> j) & 1 and j in live:
                 return j
         return None
 
@@ -377,7 +392,7 @@ class Controller(Service):
             log(self.name, f"fault state query: {e}", "warning")
         # the current config from the manager (also after a restart)
         t0 = time.monotonic()
-        while not self.stop.is_set() and self.config is None and not self.pending:
+        while not self.stopping() and self.config is None and not self.pending:
             try:
                 for reply in self.session.get(k.config(i), timeout=1.0):
                     if reply.ok is not None:
@@ -396,7 +411,7 @@ class Controller(Service):
         if self.mode == "lockstep":
             threading.Thread(target=self.links.watchdog, name="watchdog", daemon=True).start()
         while not self.prepared.wait(0.05):
-            if self.stop.is_set():
+            if self.stopping():
                 return
         self.declare_alive()
         # warm-up of the log's route (see Plant.setup): an empty log with seq -1

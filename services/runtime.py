@@ -234,8 +234,14 @@ class Service:
                 return
             if time.monotonic() > t_end:
                 raise RuntimeError(f"linked to {n} of {self.mesh_size} mesh peers after {timeout} s")
-            if self.stop.wait(0.01):
+            if self.stop.wait(0.01) or self.stopping():
                 return
+
+    def stopping(self) -> bool:
+        """The stop is asked for: `stop` set, or SIGTERM/SIGINT received (run's flag; a setup
+        that waits, e.g. a restarted controller for its config while the manager is away,
+        must end on it too, not only on the launcher's stop message)."""
+        return self.stop.is_set() or getattr(self, "_signalled", False)
 
     def declare_alive(self):
         self.wait_mesh()

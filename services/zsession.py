@@ -106,8 +106,10 @@ def config_dict(mode: str = "peer", listen: list[str] | None = None,
         # keep retrying the explicit endpoints quickly (peers of the mesh start in turn)
         # timeout -1: open() returns at once and the connector keeps retrying in the
         # background (timeout 0 would try once and never again - measured)
+        # period_max 100 ms: a restarted peer is linked again within ~0.1 s of listening by
+        # the children after it (a failed connect to a loopback endpoint costs next to nothing)
         cfg["connect"].update({"timeout_ms": -1, "exit_on_failure": False,
-                               "retry": {"period_init_ms": 50, "period_max_ms": 500,
+                               "retry": {"period_init_ms": 50, "period_max_ms": 100,
                                          "period_increase_factor": 2}})
     if os.environ.get(ENV_LOWLATENCY, "1") == "1":
         # one-message-at-a-time transport without QoS lanes: lower CPU and latency per

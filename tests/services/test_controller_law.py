@@ -41,6 +41,7 @@ def _ctrl(mode: str = "realtime", **kw) -> Controller:
     c.defer = lambda f, *a: c.deferred.append((getattr(f, "__name__", str(f)), a))
     c.pub_share, c.pub_cmd, c.pub_log, c.pub_ack = _Pub(), _Pub(), _Pub(), _Pub()
     c.links.alive.update(range(1, 4))  # the peers' liveliness tokens (PeerLinks.on_liveliness)
+    c.links.proven.update(range(1, 4))  # ... and their shares reaching it
     return c
 
 
@@ -214,28 +215,34 @@ class _Token:
 
 def test_lockstep_waits_only_for_peers_with_a_token():
     """Lockstep (issue 17): a peer whose liveliness token this session does not see - gone,
-    or not come yet (restarting) - is not waited for at all; once its token comes it is."""
+    or not come yet (restarting) - is not waited for at all; one whose token comes mid-run is
+    waited for from its first share on (a share it sent before its route here was complete
+    must not hold a tick up for the peer timeout); tick 0 waits for every live peer."""
     c = _ctrl(mode="lockstep", peer_timeout=0.3)
     c.links.alive.clear()
+    c.links.proven.clear()
     law = _law(peers=((1, 0.8), (2, -0.6)))
     c.on_config(_cfg(1, law, 0), None)
     c.links.on_liveliness(_Token(1, True))
-    for k in range(0, 3):  # peer 2 has no token: never waited for
-        _shares(c, k, peers=(1,))
+
+    def timed(k, peers):
+        _shares(c, k, peers=peers)
         t0 = time.monotonic()
         _meas(c, k, *_state(k))
-        assert time.monotonic() - t0 < 0.2, k
-    assert len(_cmds(c)) == 3 and c.counters["peer_timeouts"] == 0
-    c.links.on_liveliness(_Token(2, True))  # peer 2 back: its share of tick 3 is waited for
-    _shares(c, 3, peers=(1,))
-    t0 = time.monotonic()
-    _meas(c, 3, *_state(3))
-    assert time.monotonic() - t0 >= 0.3 and c.counters["peer_timeouts"] == 1
+        return time.monotonic() - t0
+
+    assert timed(0, ()) >= 0.3 and c.counters["peer_timeouts"] == 1  # tick 0: peer 1 (live) waited for
+    for k in range(1, 3):  # peer 2 has no token: never waited for; peer 1 not proven yet either
+        assert timed(k, (1,)) < 0.2, k
+    c.links.on_liveliness(_Token(2, True))  # peer 2 comes (back) mid-run
+    assert timed(3, ()) < 0.2 and c.counters["peer_timeouts"] == 1  # no share of it yet: not waited for
+    for j in (1, 2):  # a share of each through its ring's handler: their sessions reach us
+        c.links.handler(j)(_Sample(P.encode(P.Share(V, 3, j, 17.0, 1))))
+    assert c.links.proven == {1, 2}
+    assert timed(4, (1,)) >= 0.3 and c.counters["peer_timeouts"] == 2  # now peer 2 is waited for
     c.links.on_liveliness(_Token(2, False))  # gone again
-    _shares(c, 4, peers=(1,))
-    t0 = time.monotonic()
-    _meas(c, 4, *_state(4))
-    assert time.monotonic() - t0 < 0.2 and c.counters["peer_timeouts"] == 1 and c.counters["peer_left"] == 1
+    assert timed(5, (1,)) < 0.2 and c.counters["peer_timeouts"] == 2 and c.counters["peer_left"] == 1
+    assert c.links.proven == {1} and len(_cmds(c)) == 6
 
 
 class _Sample:

@@ -1,9 +1,10 @@
 """Simultaneous restarts (issue 17 item 1): processes killed at the same tick and started again
 at the same tick, in lockstep, over real zenoh sessions between real processes on loopback.
 
-* two controllers, ten runs in a row (DCMG_RESTART_RUNS, default 10; short drills): every run
-  completes, every tick is recorded, both processes are back (their commands reach the plant
-  again), and no tick after their return is as slow as the controllers' peer timeout;
+* two controllers, ten kill-restart-return cycles in a row in one run (DCMG_RESTART_RUNS,
+  default 10; `Cycles` waits for their return instead of a timeline): the run completes,
+  every tick is recorded, both processes are back each time (their commands reach the plant
+  again), and no tick after a return is as slow as the controllers' peer timeout;
 * the manager and two controllers together (the manager with --resume): the same checks.
 
 What makes it hold by construction (docs/protocol.md "Sessions"): every child keeps its
@@ -28,9 +29,12 @@ PEER_TIMEOUT = 0.5  # [s] the controllers' default (ControllerOptions.peer_timeo
 NO_CRITERIA = Criteria(band_during=None, band_after=None, sharing_after=None, redesign_s=None)
 
 
-def _drill(name: str, procs: list[str], duration: float = 2.5, kill: float = 0.3,
-           back: float = 0.6) -> Drill:
-    """`procs` killed at `kill` and started again at `back` [s], a load step while they are away."""
+def _drill(name: str, procs: list[str], duration: float = 5.0, kill: float = 0.3,
+           back: float = 0.5) -> Drill:
+    """`procs` killed at `kill` and started again at `back` [s], a load step while they are away.
+    Lockstep does not wait for a process that is away: the 4.5 s after the restart are what a
+    restarted process has to come back in (a controller's start: 1-2 s of wall time on a quiet
+    2-core machine, 3-4 s under load, while the plant runs on at ~1000 ticks/s)."""
     return Drill(name=name, scenario="paper", duration=duration, keep_scenario_events=False,
                  faults=[ProcessFault(t=kill, process=p, restart_at=back) for p in procs],
                  events=[LoadEvent(t=0.5 * (kill + back), dg="DG2", part="I", scale=0.5)],
@@ -76,17 +80,130 @@ def _run_and_check(d: Drill, out, procs: list[str]) -> dict:
             "slowest_tick_after_s": slowest, "ticks": n_ticks, "wall_s": rep["wall_s"]}
 
 
+class Cycles:
+    """A launcher hook (launcher.run_up's hook, as the drill Injector): kills `procs` at the same
+    plant tick, starts them again at the same tick `away` ticks later, waits until every one of
+    them has declared its liveliness token again, lets the run go on `gap` ticks, and again,
+    until the run ends: as many cycles as the run holds, each timed on what it waited for (not
+    on a timeline: a restart under load takes 1.5-4 s of wall time, thousands of lockstep ticks)."""
+
+    def __init__(self, procs: list[str], last_kill: int, away: int = 100, gap: int = 300):
+        import threading
+
+        self.procs, self.away, self.gap, self.last_kill = list(procs), away, gap, last_kill
+        self.lock = threading.Lock()
+        self.tick = -1
+        self.cycles: list[dict] = []
+        self.state, self.at = "run", 300  # the first kill at tick 300
+        self.waiting: set[str] = set()
+
+    def started(self, s, sup, keys):
+        import zenoh
+
+        from services import protocol as P
+
+        def on_tel(sample):
+            try:
+                m = P.decode(sample.payload.to_bytes(), P.Telemetry)
+            except P.ProtocolError:
+                return
+            with self.lock:
+                self.tick = max(self.tick, m.tick)
+
+        def on_alive(sample):
+            if sample.kind == zenoh.SampleKind.PUT:
+                with self.lock:
+                    self.waiting.discard(str(sample.key_expr).split("/alive/", 1)[-1])
+
+        self.subs = [s.declare_subscriber(keys.telemetry, on_tel),
+                     s.liveliness().declare_subscriber(f"{keys.base}/alive/**", on_alive)]
+
+    def poll(self, s, sup):
+        with self.lock:
+            tick, waiting = self.tick, set(self.waiting)
+        if self.state == "run" and self.at <= tick <= self.last_kill:
+            for p in self.procs:
+                sup.kill(p)
+            self.cycles.append({"kill_tick": tick})
+            self.state, self.at = "away", tick + self.away
+        elif self.state == "away" and tick >= self.at:
+            with self.lock:
+                self.waiting = set(self.procs)
+            for p in self.procs:
+                sup.restart(p, ["--resume"] if p.startswith("manager") else [])
+            self.cycles[-1]["restart_tick"] = tick
+            self.state = "back?"
+        elif self.state == "back?" and not waiting:
+            self.cycles[-1]["back_tick"] = tick  # every one's token came back by this tick
+            self.state, self.at = "run", tick + self.gap
+
+
+def _cycling_run(tmp_path, procs: list[str], duration: float, want: int) -> dict:
+    """A lockstep run of the paper grid of `duration` s (a load step now and then) under Cycles;
+    asserts what the issue's acceptance asks, for every cycle; returns the figures."""
+    from services import launcher as L
+    from services.drill_run import scenario_for, up_options
+    from services.zsession import free_port
+
+    steps = [LoadEvent(t=t, dg="DG2", part="I", scale=1.5 if n % 2 == 0 else 1 / 1.5)
+             for n, t in enumerate(float(x) for x in np.arange(1.0, duration, 2.5))]
+    d = Drill(name="restart-cycles", scenario="paper", duration=duration, keep_scenario_events=False,
+              events=steps, criteria=NO_CRITERIA)
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    sc, path = scenario_for(d, tmp_path)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    n_ticks = int(round(duration / d.period)) + 1
+    hook = Cycles(procs, last_kill=n_ticks - 5000)  # the last cycle has 5000 ticks to come back in
+    try:
+        rc = L.run_up(up_options(d, path, tmp_path, listen=ep, wall_timeout=300), hook=hook)
+    finally:
+        kill_leftovers(ep)
+    run = tmp_path / "run"
+    rec = json.loads((run / "raw" / "recorder.json").read_text())
+    plant = json.loads((run / "plant_stats.json").read_text())
+    stamps = np.load(run / "plant_stats.stamp_ns.npy")
+    done = [c for c in hook.cycles if "back_tick" in c]
+    figures = []
+    for n, c in enumerate(done):  # the ticks from their return to the next kill (or the end)
+        end = hook.cycles[n + 1]["kill_tick"] if n + 1 < len(hook.cycles) else n_ticks - 1
+        after = np.diff(stamps[c["back_tick"]:end + 1]) * 1e-9
+        figures.append({**c, "slowest_tick_after_s": float(after.max()) if after.size else None,
+                        "ticks_after": int(after.size)})
+    out = {"cycles": figures, "rc": rc, "ticks": rec["ticks"], "plant_timeouts": plant["timeouts"],
+           "ticks_per_s": plant["ticks_per_s"]}
+    (tmp_path / "restarts.json").write_text(json.dumps(out, indent=1))
+    print(json.dumps(out))
+    assert rc == 0, out
+    # every tick recorded (the plant's truth rows 0 .. duration/period, contiguous)
+    assert rec["ticks"] == n_ticks and rec["truth"]["contiguous"] and rec["truth"]["missing_batches"] == 0, rec
+    assert len(done) == len(hook.cycles) >= want, (len(done), want, hook.cycles)  # every cycle back
+    for f in figures:
+        assert f["ticks_after"] >= 100, f  # the run went on after their return
+        assert f["slowest_tick_after_s"] < PEER_TIMEOUT, f  # no wait for a peer that cannot answer
+    assert plant["timeouts"] == 0, plant["counters"]  # the plant waited for no one in vain
+    # the restarted controllers answered every tick but those they were away for (and the up to
+    # 49 of their last unsent log batch that each SIGKILL loses)
+    away = sum(c["back_tick"] - c["kill_tick"] + 50 for c in done)
+    for p in procs:
+        if p.startswith("controller/"):
+            got = rec["logs"][p.split("/")[1]]["command_ticks"]
+            assert got >= n_ticks - away, (p, got, n_ticks - away)
+    return out
+
+
 def test_two_controllers_killed_and_restarted_at_once(tmp_path):
-    runs = int(os.environ.get("DCMG_RESTART_RUNS", "10"))
-    procs = ["controller/0", "controller/2"]
-    d = _drill("two-kill", procs)
-    figures = [{"run": n, **_run_and_check(d, tmp_path / f"run{n}", procs)} for n in range(runs)]
-    (tmp_path / "restarts.json").write_text(json.dumps(figures, indent=1))
-    print(json.dumps(figures))
+    """Ten (DCMG_RESTART_RUNS) cycles in a row in one lockstep run: controller/0 and
+    controller/2 killed at the same tick, started again at the same tick, back, the run goes
+    on; every tick recorded, no tick after a return slower than the peer timeout."""
+    want = int(os.environ.get("DCMG_RESTART_RUNS", "10"))
+    _cycling_run(tmp_path, ["controller/0", "controller/2"], duration=4.5 * want, want=want)
 
 
 def test_manager_and_controllers_restarted_together(tmp_path):
     procs = ["manager", "controller/1", "controller/3"]
-    d = _drill("manager-and-two", procs, duration=3.0)
+    # the restarted controllers wait for their configs from the restarted manager (its start:
+    # 5-9 s of wall time on this loaded 2-core machine, measured), while the plant runs on at
+    # ~1000 ticks/s: more plant time for them to come back
+    d = _drill("manager-and-two", procs, duration=15.0)
     fig = _run_and_check(d, tmp_path / "run", procs)
     print(json.dumps(fig))
