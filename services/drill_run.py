@@ -169,10 +169,13 @@ def sensor_noise(on: bool) -> tuple[dict, dict]:
 
 
 def wall_limit(d: Drill) -> float:
-    """The default wall-clock limit of a drill's run [s]: 90 s plus three times its plant
-    time (a loaded machine runs lockstep below real time; a 30-minute realtime soak then
-    gets 5490 s, a 4-second drill 102 s)."""
-    return 90.0 + 3.0 * float(d.duration)
+    """The default wall-clock limit of a drill's run [s] after its start: the launcher's
+    lockstep limit, 90 s plus three times its plant time (a loaded machine runs lockstep below
+    real time; a 4-second drill gets 102 s).  A realtime drill ends sooner: the launcher's
+    run_limit caps a realtime run at its duration + 30 s, stop included (issue 13 item 3)."""
+    from .launcher import lockstep_wall_limit
+
+    return lockstep_wall_limit(d.duration)
 
 
 def up_options(d: Drill, sc_path: Path, out: Path, listen: str | None = None, timeout: float = 2.0,

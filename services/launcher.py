@@ -283,6 +283,98 @@ def parse_wrap(items, names) -> dict[str, list[str]]:
     return out
 
 
+# honest overload (issue 13 item 3): how long a run may last, when a realtime run is behind
+OVERRUN_S = 30.0  # [s] a realtime run ends within start-up + duration + this, its stop included
+STOP_RESERVE_S = 12.0  # [s] of OVERRUN_S kept for the stop (the graces shrink to fit) and the trace
+BEHIND_SLIP_S = 0.5  # [s] realtime: the plant's schedule slipped by more than this: behind
+BEHIND_MISS_RATE = 0.05  # realtime: more than this share of the commands missed their deadline: behind
+BEHIND_EVERY_S = 2.0  # [s] between two "falling behind" lines while it is
+
+
+def lockstep_wall_limit(duration: float) -> float:
+    """[s] the default wall-clock limit of a lockstep run after its start: 90 s plus three
+    times its plant time (a loaded machine runs lockstep below real time; a 4-second drill
+    gets 102 s).  drill_run.wall_limit is this."""
+    return 90.0 + 3.0 * float(duration)
+
+
+def run_limit(mode: str, duration: float, wall_timeout: float | None) -> tuple[float, float]:
+    """(the run loop's limit, the hard end of the stop) [s] after the start of a run: realtime,
+    duration + OVERRUN_S - STOP_RESERVE_S and duration + OVERRUN_S - 3 (3 s left for the trace);
+    lockstep, lockstep_wall_limit(duration) and 30 s more; `wall_timeout` (--wall-timeout, a
+    drill's limit) shortens the loop, never lengthens it."""
+    if mode == "realtime":
+        loop, hard = duration + OVERRUN_S - STOP_RESERVE_S, duration + OVERRUN_S - 3.0
+    else:
+        loop = lockstep_wall_limit(duration)
+        hard = loop + 30.0
+    if wall_timeout:
+        hard -= max(0.0, loop - wall_timeout)
+        loop = min(loop, wall_timeout)
+    return loop, hard
+
+
+class Behind:
+    """Realtime: whether the run keeps up with the wall clock, judged on the plant's status
+    (its schedule slip so far, the commands that missed their deadline of those expected) and,
+    at the end, on its statistics; `behind` is set at the first report that is, and stays."""
+
+    def __init__(self):
+        self.behind = False
+        self.next_line = 0.0
+        self.figures: dict = {}
+
+    @staticmethod
+    def judge(slip_s: float, misses: float, expected: float) -> tuple[bool, dict]:
+        rate = misses / expected if expected > 0 else 0.0
+        fig = {"slip_s": float(slip_s), "deadline_misses": int(misses), "commands_expected": int(expected),
+               "deadline_miss_rate": float(rate)}
+        return (slip_s > BEHIND_SLIP_S or (expected >= 1000 and rate > BEHIND_MISS_RATE)), fig
+
+    def update(self, values: dict, now: float, t_wall: float) -> str | None:
+        """A "falling behind" line to log now (at most every BEHIND_EVERY_S), or None."""
+        if not values:
+            return None
+        bad, fig = self.judge(values.get("slip_s", 0.0), values.get("deadline_misses", 0.0),
+                              values.get("commands_expected", 0.0))
+        if not bad:
+            return None
+        self.behind, self.figures = True, {**fig, "t": float(values.get("t", 0.0))}
+        if now < self.next_line:
+            return None
+        self.next_line = now + BEHIND_EVERY_S
+        return (f"realtime run falling behind: plant t = {fig_t(values)} s at wall {t_wall:.1f} s, schedule "
+                f"slipped {fig['slip_s']:.2f} s, deadline misses {fig['deadline_misses']} of "
+                f"{fig['commands_expected']} commands ({100 * fig['deadline_miss_rate']:.1f} %), step overruns "
+                f"{int(values.get('step_overruns', 0))}")
+
+
+def fig_t(values: dict) -> str:
+    return f"{float(values.get('t', 0.0)):.2f}"
+
+
+def trace_gaps(ticks, n_expected: int) -> list[tuple[int, int]]:
+    """The ranges [a, b] of the ticks 0..n_expected-1 missing from `ticks` (sorted, distinct)."""
+    have = np.zeros(n_expected, bool)
+    k = np.asarray(ticks, np.int64)
+    have[k[(k >= 0) & (k < n_expected)]] = True
+    miss = np.flatnonzero(~have)
+    if miss.size == 0:
+        return []
+    cut = np.flatnonzero(np.diff(miss) > 1)
+    starts = np.concatenate([[miss[0]], miss[cut + 1]])
+    ends = np.concatenate([miss[cut], [miss[-1]]])
+    return [(int(a), int(b)) for a, b in zip(starts, ends)]
+
+
+def gaps_text(gaps: list[tuple[int, int]], h: float, limit: int = 3) -> str:
+    """ "ticks 4000..10000 (t = 4.000..10.000 s), ..." naming the first `limit` gaps."""
+    parts = [f"ticks {a}..{b} (t = {a * h:.3f}..{b * h:.3f} s)" if a != b else f"tick {a} (t = {a * h:.3f} s)"
+             for a, b in gaps[:limit]]
+    more = f" and {len(gaps) - limit} more gaps" if len(gaps) > limit else ""
+    return ", ".join(parts) + more
+
+
 def run_up(opts: UpOptions, hook=None) -> int:
     """`dcmg up` with its options (an argparse Namespace of the same flags is accepted).
     hook (drills): an object with .started(session, sup, keys) called once the run has
@@ -362,6 +454,9 @@ def run_up(opts: UpOptions, hook=None) -> int:
 
         env = {**os.environ, "DCMG_MANAGER_ID": ",".join(manager_identity(m) for m in range(opts.managers))}
     sup = Supervisor(out / "logs", env, wrap=wrap)
+    behind = Behind()
+    cut_short = False  # the run loop ended at its wall-clock limit
+    startup_s = None
     # the children's unix sockets (--links unix): a directory of this launcher's, short enough
     # for a socket's name (108 bytes), removed at the end
     sock_dir = tempfile.mkdtemp(prefix="dcmg-mesh-", dir="/tmp") if opts.links == "unix" and not clients else None
@@ -383,7 +478,7 @@ def run_up(opts: UpOptions, hook=None) -> int:
             def on_plant_status(sample):
                 try:
                     m = P.decode(sample.payload.to_bytes(), P.Status)
-                    plant_status.update({"text": m.text, "tick": m.tick})
+                    plant_status.update({"text": m.text, "tick": m.tick, "values": dict(m.values)})
                 except P.ProtocolError:
                     pass
 
@@ -449,6 +544,8 @@ def run_up(opts: UpOptions, hook=None) -> int:
                           f"of {sc.name} ({sc.duration:g} s)")
             time.sleep(0.1)  # let the last declarations settle
             t_start = time.monotonic()
+            startup_s = time.perf_counter() - wall0
+            loop_limit, hard_limit = run_limit(mode, sc.duration, opts.wall_timeout)
             nxt = 0.0
             reported: set[str] = set()
             if hook is not None:
@@ -474,19 +571,28 @@ def run_up(opts: UpOptions, hook=None) -> int:
                     if c.name not in reported:
                         reported.add(c.name)
                         log(ROLE, f"{c.name} exited with code {c.poll()}; the run goes on", "warning")
-                if opts.wall_timeout and now - t_start > opts.wall_timeout:
-                    log(ROLE, f"wall-clock timeout {opts.wall_timeout} s", "warning")
+                if mode == "realtime":
+                    line = behind.update(plant_status.get("values") or {}, now, now - t_start)
+                    if line:
+                        log(ROLE, line, "warning")
+                if now - t_start > loop_limit:
+                    log(ROLE, f"wall-clock limit: the run was stopped {loop_limit:.1f} s after its start "
+                              f"(plant t = {max(plant_status.get('tick') or 0, 0) * opts.period:.2f} of "
+                              f"{sc.duration:g} s; {mode}: run_limit)", "warning")
                     rc = 1
+                    cut_short = True
                     break
                 stop.wait(0.02)
             progress.done()
-            # stop: recorder last so that it holds every sample
+            # stop: recorder last so that it holds every sample; the graces shrink so that the
+            # stop ends by the run's hard limit (run_limit)
             pub_ctl.put(P.encode(P.Control(P.SCHEMA_VERSION, "stop")))
             others = [c for c in sup.children if c.name != "recorder"]
             rec = [c for c in sup.children if c.name == "recorder"]
-            sup.stop_all(grace=10.0, order=others)
+            left = t_start + hard_limit - time.monotonic()
+            sup.stop_all(grace=min(10.0, max(1.0, 0.5 * left)), order=others)
             time.sleep(0.05)
-            sup.stop_all(grace=20.0, order=rec)
+            sup.stop_all(grace=min(20.0, max(1.0, t_start + hard_limit - time.monotonic())), order=rec)
             lsub.undeclare()
             ssub.undeclare()
     except RuntimeError as e:
@@ -515,6 +621,7 @@ def run_up(opts: UpOptions, hook=None) -> int:
     if (out / "manager.json").exists():
         run["manager"] = json.loads((out / "manager.json").read_text())
     streams = out / "raw" / "streams.parquet"
+    trace_ticks = None  # the plant ticks of the trace built below
     if not streams.exists() and (out / "raw" / "streams.parts").is_dir():
         from .recorder import combine_parts
 
@@ -536,12 +643,53 @@ def run_up(opts: UpOptions, hook=None) -> int:
             (out / "metrics.json").write_text(json.dumps(m, indent=2, default=_jd))
             write_figures(res, out)
             run["trace_ticks"] = int(res.t.size)
+            trace_ticks = np.rint(res.t / opts.period).astype(np.int64)
             print(f"dcmg up {sc.name} ({opts.mode}): {res.t.size} ticks, wall {wall:.1f} s; wrote "
                   f"{out / 'trace.parquet'}, {out / 'metrics.json'}, figures")
         except Exception as e:  # noqa: BLE001
             log(ROLE, f"could not build the trace: {type(e).__name__}: {e}", "error")
             rc = rc or 1
+    rc = max(rc, _honest_figures(run, opts, sc, trace_ticks, behind, cut_short, startup_s, got_signal))
     (out / "run.json").write_text(json.dumps(run, indent=2, default=_jd))
+    return rc
+
+
+def _honest_figures(run: dict, opts, sc, trace_ticks, behind: Behind, cut_short: bool, startup_s,
+                    got_signal) -> int:
+    """run.json's figures of every run (issue 13 item 3) - execution, N, deadline_miss_rate,
+    primary_overruns, trace_complete, trace_ticks_missing - and the verdicts that make the exit
+    non-zero, each logged with its figures: a realtime run behind the wall clock (Behind), a
+    trace that misses ticks (the gaps named).  Returns the exit code they call for (0 or 1)."""
+    rc = 0
+    plant = run.get("plant") or {}
+    expected = float(plant.get("commands_expected") or 0)
+    misses = float(plant.get("deadline_misses") or 0)
+    n_expected = int(round(sc.duration / opts.period)) + 1
+    run.update({"execution": "networked", "N": int(sc.grid.N),
+                "deadline_miss_rate": misses / expected if expected else 0.0,
+                "primary_overruns": 0, "startup_s": startup_s})
+    if opts.mode == "realtime" and not got_signal:
+        if plant:
+            bad, fig = Behind.judge(float(plant.get("slip_s") or 0.0), misses, expected)
+            fig["step_overruns"] = int(plant.get("step_overruns") or 0)
+        else:
+            bad, fig = True, dict(behind.figures)
+        bad = bad or cut_short
+        run["behind"] = {"behind": bool(bad), "cut_short": bool(cut_short), **fig}
+        if bad:
+            log(ROLE, f"realtime run fell behind: {plant.get('ticks', 0)} of {n_expected} ticks"
+                      f"{' (stopped at its wall-clock limit)' if cut_short else ''}, schedule slipped "
+                      f"{fig.get('slip_s', float('nan')):.2f} s, deadline misses {fig.get('deadline_misses', 0)} of "
+                      f"{fig.get('commands_expected', 0)} commands ({100 * fig.get('deadline_miss_rate', 0.0):.1f} %), "
+                      f"step overruns {fig.get('step_overruns', 0)}, primary overruns 0", "error")
+            rc = 1
+    gaps = trace_gaps(np.unique(trace_ticks) if trace_ticks is not None else [], n_expected)
+    missing = sum(b - a + 1 for a, b in gaps)
+    run.update({"trace_complete": not gaps, "trace_ticks_missing": int(missing),
+                "trace_gaps": [list(g) for g in gaps[:20]]})
+    if gaps and not got_signal:
+        log(ROLE, f"the trace misses {missing} of {n_expected} ticks: {gaps_text(gaps, opts.period)}", "error")
+        rc = 1
     return rc
 
 

@@ -376,8 +376,13 @@ class Plant(Service):
 
     def loop_once(self):
         lat = self.times.latest_us(self.tick - 1)
+        # realtime: how far behind its schedule the run is, so far (the launcher says so while
+        # it runs: launcher.Behind); read without the lock (statistics)
+        k = max(self.tick, 0)
         self.publish_status(self.status_msg(self.tick, text=self.phase, values={
-            "t": max(self.tick, 0) * self.h, "latency_us": lat}))
+            "t": k * self.h, "latency_us": lat, "deadline_misses": float(self.misses),
+            "commands_expected": float(k * self.N), "slip_s": self.slip_ns / 1e9,
+            "step_overruns": float(self.step_overruns)}))
 
     def exit_code(self) -> int:
         return 1 if self.errors else 0
