@@ -4,7 +4,10 @@ Processes (each its own OS process, `python -m services.<name>`): recorder,
 manager, one controller per DG, plant (and `--monitor`, `--dashboard HOST:PORT`: the live
 web page, a zenoh client of the router, outside the mesh).  The launcher's own
 Zenoh session is a router listening on `--listen` (default tcp/127.0.0.1:7447);
-the children connect to it explicitly (no multicast).  With `--connect` the
+the children connect to it explicitly (no multicast) and to each other (`--links`: unix
+sockets in a directory of the launcher's, the default, or loopback ports, each child's kept
+for the run so that any set of children may restart at once; or `router`: every child a
+client of this router; docs/protocol.md "Sessions").  With `--connect` the
 launcher joins an existing router instead and the children connect there.
 
 A deployment (docs/deploy.md, "Several hosts on one machine"): with `--connect` and
@@ -24,7 +27,14 @@ SIGKILL after a grace period); build the trace from the recorder's streams (the 
 write trace.parquet, metrics.json, figures (as `dcmg simulate`), run.json.
 SIGINT/SIGTERM on the launcher stops every child the same way.  Children also get
 PR_SET_PDEATHSIG so that they die if the launcher is killed outright.  Exit code
-0 when every child ended cleanly, 1 if one failed, 2 on bad input.
+0 when every child ended cleanly, 1 if one failed, the run hit its wall-clock limit
+(run_limit: a realtime run ends within start-up + duration + 30 s), a realtime run fell
+behind the wall clock (Behind: said while it runs, the figures at the end) or the trace
+misses ticks (the gaps named), 2 on bad input.
+
+Threads: the main thread runs the sequence and polls (every 20 ms) the children, the hook,
+the limits and the plant's status; zenoh's callback threads only update `alive` and
+`plant_status` (a set and a dict: single operations under the GIL).
 """
 
 from __future__ import annotations

@@ -87,10 +87,12 @@ class Cycles:
     until the run ends: as many cycles as the run holds, each timed on what it waited for (not
     on a timeline: a restart under load takes 1.5-4 s of wall time, thousands of lockstep ticks)."""
 
-    def __init__(self, procs: list[str], last_kill: int, away: int = 100, gap: int = 300):
+    def __init__(self, procs: list[str], last_kill: int, away=(100, 1000), gap: int = 300):
         import threading
 
-        self.procs, self.away, self.gap, self.last_kill = list(procs), away, gap, last_kill
+        # away: ticks between the kill and the restart, in turn (a long one lets the others'
+        # connectors back off, the case of the issue: 6.5 s away)
+        self.procs, self.away, self.gap, self.last_kill = list(procs), tuple(away), gap, last_kill
         self.lock = threading.Lock()
         self.tick = -1
         self.cycles: list[dict] = []
@@ -125,7 +127,7 @@ class Cycles:
             for p in self.procs:
                 sup.kill(p)
             self.cycles.append({"kill_tick": tick})
-            self.state, self.at = "away", tick + self.away
+            self.state, self.at = "away", tick + self.away[(len(self.cycles) - 1) % len(self.away)]
         elif self.state == "away" and tick >= self.at:
             with self.lock:
                 self.waiting = set(self.procs)
@@ -196,7 +198,7 @@ def test_two_controllers_killed_and_restarted_at_once(tmp_path):
     controller/2 killed at the same tick, started again at the same tick, back, the run goes
     on; every tick recorded, no tick after a return slower than the peer timeout."""
     want = int(os.environ.get("DCMG_RESTART_RUNS", "10"))
-    _cycling_run(tmp_path, ["controller/0", "controller/2"], duration=4.5 * want, want=want)
+    _cycling_run(tmp_path, ["controller/0", "controller/2"], duration=5.0 * want, want=want)
 
 
 def test_manager_and_controllers_restarted_together(tmp_path):
