@@ -204,8 +204,8 @@ def test_two_controllers_killed_and_restarted_at_once(tmp_path):
 def test_manager_and_controllers_restarted_together(tmp_path):
     procs = ["manager", "controller/1", "controller/3"]
     # the restarted controllers wait for their configs from the restarted manager (its start:
-    # 5-9 s of wall time on this loaded 2-core machine, measured), while the plant runs on at
-    # ~1000 ticks/s: more plant time for them to come back
-    d = _drill("manager-and-two", procs, duration=15.0)
+    # 5-10 s of wall time on this loaded 2-core machine, measured: back 3000-13000 ticks after
+    # the restart), while the plant runs on at ~1000-1400 ticks/s: more plant time for them
+    d = _drill("manager-and-two", procs, duration=20.0)
     fig = _run_and_check(d, tmp_path / "run", procs)
     print(json.dumps(fig))
