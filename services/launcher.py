@@ -4,7 +4,10 @@ Processes (each its own OS process, `python -m services.<name>`): recorder,
 manager, one controller per DG, plant (and `--monitor`, `--dashboard HOST:PORT`: the live
 web page, a zenoh client of the router, outside the mesh).  The launcher's own
 Zenoh session is a router listening on `--listen` (default tcp/127.0.0.1:7447);
-the children connect to it explicitly (no multicast).  With `--connect` the
+the children connect to it explicitly (no multicast) and to each other (`--links`: unix
+sockets in a directory of the launcher's, the default, or loopback ports, each child's kept
+for the run so that any set of children may restart at once; or `router`: every child a
+client of this router; docs/protocol.md "Sessions").  With `--connect` the
 launcher joins an existing router instead and the children connect there.
 
 A deployment (docs/deploy.md, "Several hosts on one machine"): with `--connect` and
@@ -24,7 +27,14 @@ SIGKILL after a grace period); build the trace from the recorder's streams (the 
 write trace.parquet, metrics.json, figures (as `dcmg simulate`), run.json.
 SIGINT/SIGTERM on the launcher stops every child the same way.  Children also get
 PR_SET_PDEATHSIG so that they die if the launcher is killed outright.  Exit code
-0 when every child ended cleanly, 1 if one failed, 2 on bad input.
+0 when every child ended cleanly, 1 if one failed, the run hit its wall-clock limit
+(run_limit: a realtime run ends within start-up + duration + 30 s), a realtime run fell
+behind the wall clock (Behind: said while it runs, the figures at the end) or the trace
+misses ticks (the gaps named), 2 on bad input.
+
+Threads: the main thread runs the sequence and polls (every 20 ms) the children, the hook,
+the limits and the plant's status; zenoh's callback threads only update `alive` and
+`plant_status` (a set and a dict: single operations under the GIL).
 """
 
 from __future__ import annotations
@@ -32,8 +42,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
+import tempfile
 import sys
 import threading
 import time
@@ -138,10 +150,10 @@ class Supervisor:
         return c
 
     def _endpoint(self, c: Child) -> str | None:
-        """The --listen endpoint of child `c`."""
+        """The --listen endpoint of child `c` (None: not a mesh member)."""
         z = getattr(c.opts, "zenoh", None)
         if z is not None:
-            return z.listen
+            return None if z.client else z.listen
         return c.argv[c.argv.index("--listen") + 1] if "--listen" in c.argv else None
 
     def get(self, name: str) -> Child:
@@ -168,29 +180,34 @@ class Supervisor:
 
     def restart(self, name: str, extra: list[str] = ()) -> Child:
         """(Re)start child `name` with its original arguments (killing it first if it still
-        runs).  Its --mesh becomes every other child's endpoint: the children that had
-        connected to it lost that link when it died, so the new process links to all.  A
-        service started by spawn_service is restarted from its options (`extra`, e.g.
-        ["--resume"], parsed as more of its flags); any other child from its argv."""
+        runs): the same endpoint (`--listen`, a unix socket or loopback port the launcher keeps
+        for the run) and the same `--mesh` (the children before it in the start order).  Each
+        pair of mesh children is linked by the later one, which zenoh keeps reconnecting to
+        the earlier one's endpoint whenever the link is lost, so the children after it link
+        to the new process by themselves and no pair is ever opened from both ends (any set
+        of children may restart at once).  Its `--mesh-size` becomes the number of other mesh
+        children running now (one killed for good is not waited for).  A service started by
+        spawn_service is restarted from its options (`extra`, e.g. ["--resume"], parsed as
+        more of its flags); any other child from its argv."""
         try:
             old = self.get(name)
             self.kill(name)
         except KeyError:
             old = next(c for c in reversed(self.retired) if c.name == name)
-        eps = [e for e in map(self._endpoint, self.children) if e]
+        peers = sum(1 for c in self.children if c.poll() is None and self._endpoint(c))
         opts = old.opts
         if opts is not None:  # a service: its options, `extra` parsed as more of its flags
-            if getattr(opts, "zenoh", None) is not None and opts.zenoh.mesh:
-                opts = msgspec.structs.replace(
-                    opts, zenoh=msgspec.structs.replace(opts.zenoh, mesh=",".join(eps)))
+            z = getattr(opts, "zenoh", None)
+            if z is not None and z.listen and not z.client:
+                opts = msgspec.structs.replace(opts, zenoh=msgspec.structs.replace(z, mesh_size=peers))
             if extra:
                 cls = type(opts)
                 opts = from_namespace(cls, parser_for(cls).parse_args([*to_argv(opts), *extra]))
             argv = [*self.wrap.get(name, ()), *child_argv(old.module, to_argv(opts))]
         else:
             argv = list(old.argv)  # (its --wrap prefix included)
-            if "--mesh" in argv:
-                argv[argv.index("--mesh") + 1] = ",".join(eps)
+            if "--mesh-size" in argv:
+                argv[argv.index("--mesh-size") + 1] = str(peers)
             argv += [a for a in extra if a not in argv]
         n = sum(1 for c in self.retired if c.name == name)
         c = Child(name, argv, self.log_dir / f"{name.replace('/', '-')}.restart{n}.log", self.env,
@@ -231,6 +248,24 @@ class Supervisor:
             c.close()
 
 
+def mesh_endpoints(names: list[str], links: str, sock_dir: str | None) -> dict[str, str] | None:
+    """The listen endpoint of each child for the run (kept across its restarts): --links unix,
+    a unix socket `sock_dir/<name>.sock`; tcp, a distinct free loopback port; router: None
+    (every child a client of the launcher's router)."""
+    if links == "router":
+        return None
+    if links == "unix":
+        return {n: f"unixsock-stream/{sock_dir}/{n.replace('/', '-')}.sock" for n in names}
+    if links != "tcp":
+        raise ValueError(f"--links {links!r}: expected unix, tcp or router")
+    from .zsession import free_port
+
+    ports: set[int] = set()
+    while len(ports) < len(names):  # distinct: two children never get the same port
+        ports.add(free_port())
+    return {n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, sorted(ports))}
+
+
 def child_argv(module: str, args: list[str]) -> list[str]:
     return [sys.executable, "-m", f"services.{module}", *args]
 
@@ -256,6 +291,98 @@ def parse_wrap(items, names) -> dict[str, list[str]]:
             raise ValueError(f"--wrap {item!r}: empty command")
         out[role] = words
     return out
+
+
+# honest overload (issue 13 item 3): how long a run may last, when a realtime run is behind
+OVERRUN_S = 30.0  # [s] a realtime run ends within start-up + duration + this, its stop included
+STOP_RESERVE_S = 12.0  # [s] of OVERRUN_S kept for the stop (the graces shrink to fit) and the trace
+BEHIND_SLIP_S = 0.5  # [s] realtime: the plant's schedule slipped by more than this: behind
+BEHIND_MISS_RATE = 0.05  # realtime: more than this share of the commands missed their deadline: behind
+BEHIND_EVERY_S = 2.0  # [s] between two "falling behind" lines while it is
+
+
+def lockstep_wall_limit(duration: float) -> float:
+    """[s] the default wall-clock limit of a lockstep run after its start: 90 s plus three
+    times its plant time (a loaded machine runs lockstep below real time; a 4-second drill
+    gets 102 s).  drill_run.wall_limit is this."""
+    return 90.0 + 3.0 * float(duration)
+
+
+def run_limit(mode: str, duration: float, wall_timeout: float | None) -> tuple[float, float]:
+    """(the run loop's limit, the hard end of the stop) [s] after the start of a run: realtime,
+    duration + OVERRUN_S - STOP_RESERVE_S and duration + OVERRUN_S - 3 (3 s left for the trace);
+    lockstep, lockstep_wall_limit(duration) and 30 s more; `wall_timeout` (--wall-timeout, a
+    drill's limit) shortens the loop, never lengthens it."""
+    if mode == "realtime":
+        loop, hard = duration + OVERRUN_S - STOP_RESERVE_S, duration + OVERRUN_S - 3.0
+    else:
+        loop = lockstep_wall_limit(duration)
+        hard = loop + 30.0
+    if wall_timeout:
+        hard -= max(0.0, loop - wall_timeout)
+        loop = min(loop, wall_timeout)
+    return loop, hard
+
+
+class Behind:
+    """Realtime: whether the run keeps up with the wall clock, judged on the plant's status
+    (its schedule slip so far, the commands that missed their deadline of those expected) and,
+    at the end, on its statistics; `behind` is set at the first report that is, and stays."""
+
+    def __init__(self):
+        self.behind = False
+        self.next_line = 0.0
+        self.figures: dict = {}
+
+    @staticmethod
+    def judge(slip_s: float, misses: float, expected: float) -> tuple[bool, dict]:
+        rate = misses / expected if expected > 0 else 0.0
+        fig = {"slip_s": float(slip_s), "deadline_misses": int(misses), "commands_expected": int(expected),
+               "deadline_miss_rate": float(rate)}
+        return (slip_s > BEHIND_SLIP_S or (expected >= 1000 and rate > BEHIND_MISS_RATE)), fig
+
+    def update(self, values: dict, now: float, t_wall: float) -> str | None:
+        """A "falling behind" line to log now (at most every BEHIND_EVERY_S), or None."""
+        if not values:
+            return None
+        bad, fig = self.judge(values.get("slip_s", 0.0), values.get("deadline_misses", 0.0),
+                              values.get("commands_expected", 0.0))
+        if not bad:
+            return None
+        self.behind, self.figures = True, {**fig, "t": float(values.get("t", 0.0))}
+        if now < self.next_line:
+            return None
+        self.next_line = now + BEHIND_EVERY_S
+        return (f"realtime run falling behind: plant t = {fig_t(values)} s at wall {t_wall:.1f} s, schedule "
+                f"slipped {fig['slip_s']:.2f} s, deadline misses {fig['deadline_misses']} of "
+                f"{fig['commands_expected']} commands ({100 * fig['deadline_miss_rate']:.1f} %), step overruns "
+                f"{int(values.get('step_overruns', 0))}")
+
+
+def fig_t(values: dict) -> str:
+    return f"{float(values.get('t', 0.0)):.2f}"
+
+
+def trace_gaps(ticks, n_expected: int) -> list[tuple[int, int]]:
+    """The ranges [a, b] of the ticks 0..n_expected-1 missing from `ticks` (sorted, distinct)."""
+    have = np.zeros(n_expected, bool)
+    k = np.asarray(ticks, np.int64)
+    have[k[(k >= 0) & (k < n_expected)]] = True
+    miss = np.flatnonzero(~have)
+    if miss.size == 0:
+        return []
+    cut = np.flatnonzero(np.diff(miss) > 1)
+    starts = np.concatenate([[miss[0]], miss[cut + 1]])
+    ends = np.concatenate([miss[cut], [miss[-1]]])
+    return [(int(a), int(b)) for a, b in zip(starts, ends)]
+
+
+def gaps_text(gaps: list[tuple[int, int]], h: float, limit: int = 3) -> str:
+    """ "ticks 4000..10000 (t = 4.000..10.000 s), ..." naming the first `limit` gaps."""
+    parts = [f"ticks {a}..{b} (t = {a * h:.3f}..{b * h:.3f} s)" if a != b else f"tick {a} (t = {a * h:.3f} s)"
+             for a, b in gaps[:limit]]
+    more = f" and {len(gaps) - limit} more gaps" if len(gaps) > limit else ""
+    return ", ".join(parts) + more
 
 
 def run_up(opts: UpOptions, hook=None) -> int:
@@ -337,6 +464,12 @@ def run_up(opts: UpOptions, hook=None) -> int:
 
         env = {**os.environ, "DCMG_MANAGER_ID": ",".join(manager_identity(m) for m in range(opts.managers))}
     sup = Supervisor(out / "logs", env, wrap=wrap)
+    behind = Behind()
+    cut_short = False  # the run loop ended at its wall-clock limit
+    startup_s = None
+    # the children's unix sockets (--links unix): a directory of this launcher's, short enough
+    # for a socket's name (108 bytes), removed at the end
+    sock_dir = tempfile.mkdtemp(prefix="dcmg-mesh-", dir="/tmp") if opts.links == "unix" and not clients else None
     alive: set[str] = set()
     plant_status = {}
     wall0 = time.perf_counter()
@@ -355,7 +488,7 @@ def run_up(opts: UpOptions, hook=None) -> int:
             def on_plant_status(sample):
                 try:
                     m = P.decode(sample.payload.to_bytes(), P.Status)
-                    plant_status.update({"text": m.text, "tick": m.tick})
+                    plant_status.update({"text": m.text, "tick": m.tick, "values": dict(m.values)})
                 except P.ProtocolError:
                     pass
 
@@ -364,20 +497,19 @@ def run_up(opts: UpOptions, hook=None) -> int:
             pub_ctl = s.declare_publisher(keys.ctl, **P.qos("ctl"))  # start / stop (protocol.QOS)
             mode = opts.mode
             stats_path = out / "plant_stats.json"
-            from .zsession import free_port
-
-            ports: set[int] = set()
-            while len(ports) < len(names):  # distinct: two children never get the same port
-                ports.add(free_port())
-            eps = {n: f"tcp/127.0.0.1:{p}" for n, p in zip(names, sorted(ports))}
+            eps = mesh_endpoints(names, opts.links, sock_dir)
 
             def base(name) -> dict:
-                """The scenario and zenoh options of child `name`: its own endpoint; it connects
-                to the children before it in `names` (each pair linked once, by the later one:
-                no simultaneous-open race) and waits for links to all the others."""
+                """The scenario and zenoh options of child `name`: its own endpoint (kept for the
+                run: a restart gets it again); it connects to the children before it in `names`
+                (each pair linked by the later one, which zenoh keeps reconnecting: no
+                simultaneous-open race, a restarted peer is linked again) and waits for links
+                to all the others.  --links router: a client of the launcher's router."""
                 before = names[:names.index(name)]
                 if clients:  # every child a client of the deployment's router (its own config file)
                     return {"scenario": scen, "zenoh": ZenohOptions(connect=endpoint)}
+                if eps is None:
+                    return {"scenario": scen, "zenoh": ZenohOptions(connect=endpoint, client=True)}
                 return {"scenario": scen, "zenoh": ZenohOptions(
                     connect=endpoint, listen=eps[name], mesh=",".join(eps[n] for n in before),
                     mesh_size=len(names) - 1)}
@@ -423,6 +555,8 @@ def run_up(opts: UpOptions, hook=None) -> int:
                           f"of {sc.name} ({sc.duration:g} s)")
             time.sleep(0.1)  # let the last declarations settle
             t_start = time.monotonic()
+            startup_s = time.perf_counter() - wall0
+            loop_limit, hard_limit = run_limit(mode, sc.duration, opts.wall_timeout)
             nxt = 0.0
             reported: set[str] = set()
             if hook is not None:
@@ -448,19 +582,28 @@ def run_up(opts: UpOptions, hook=None) -> int:
                     if c.name not in reported:
                         reported.add(c.name)
                         log(ROLE, f"{c.name} exited with code {c.poll()}; the run goes on", "warning")
-                if opts.wall_timeout and now - t_start > opts.wall_timeout:
-                    log(ROLE, f"wall-clock timeout {opts.wall_timeout} s", "warning")
+                if mode == "realtime":
+                    line = behind.update(plant_status.get("values") or {}, now, now - t_start)
+                    if line:
+                        log(ROLE, line, "warning")
+                if now - t_start > loop_limit:
+                    log(ROLE, f"wall-clock limit: the run was stopped {loop_limit:.1f} s after its start "
+                              f"(plant t = {max(plant_status.get('tick') or 0, 0) * opts.period:.2f} of "
+                              f"{sc.duration:g} s; {mode}: run_limit)", "warning")
                     rc = 1
+                    cut_short = True
                     break
                 stop.wait(0.02)
             progress.done()
-            # stop: recorder last so that it holds every sample
+            # stop: recorder last so that it holds every sample; the graces shrink so that the
+            # stop ends by the run's hard limit (run_limit)
             pub_ctl.put(P.encode(P.Control(P.SCHEMA_VERSION, "stop")))
             others = [c for c in sup.children if c.name != "recorder"]
             rec = [c for c in sup.children if c.name == "recorder"]
-            sup.stop_all(grace=10.0, order=others)
+            left = t_start + hard_limit - time.monotonic()
+            sup.stop_all(grace=min(10.0, max(1.0, 0.5 * left)), order=others)
             time.sleep(0.05)
-            sup.stop_all(grace=20.0, order=rec)
+            sup.stop_all(grace=min(20.0, max(1.0, t_start + hard_limit - time.monotonic())), order=rec)
             lsub.undeclare()
             ssub.undeclare()
     except RuntimeError as e:
@@ -470,6 +613,8 @@ def run_up(opts: UpOptions, hook=None) -> int:
         sup.stop_all(grace=5.0)
         for sgn, h in old.items():
             signal.signal(sgn, h)
+        if sock_dir is not None:
+            shutil.rmtree(sock_dir, ignore_errors=True)
     failed = sup.failed()
     for c in failed:
         log(ROLE, f"{c.name} failed with exit code {c.poll()}:\n{c.tail()}", "error")
@@ -488,6 +633,7 @@ def run_up(opts: UpOptions, hook=None) -> int:
     if (out / "manager.json").exists():
         run["manager"] = json.loads((out / "manager.json").read_text())
     streams = out / "raw" / "streams.parquet"
+    trace_ticks = None  # the plant ticks of the trace built below
     if not streams.exists() and (out / "raw" / "streams.parts").is_dir():
         from .recorder import combine_parts
 
@@ -509,12 +655,53 @@ def run_up(opts: UpOptions, hook=None) -> int:
             (out / "metrics.json").write_text(json.dumps(m, indent=2, default=_jd))
             write_figures(res, out)
             run["trace_ticks"] = int(res.t.size)
+            trace_ticks = np.rint(res.t / opts.period).astype(np.int64)
             print(f"dcmg up {sc.name} ({opts.mode}): {res.t.size} ticks, wall {wall:.1f} s; wrote "
                   f"{out / 'trace.parquet'}, {out / 'metrics.json'}, figures")
         except Exception as e:  # noqa: BLE001
             log(ROLE, f"could not build the trace: {type(e).__name__}: {e}", "error")
             rc = rc or 1
+    rc = max(rc, _honest_figures(run, opts, sc, trace_ticks, behind, cut_short, startup_s, got_signal))
     (out / "run.json").write_text(json.dumps(run, indent=2, default=_jd))
+    return rc
+
+
+def _honest_figures(run: dict, opts, sc, trace_ticks, behind: Behind, cut_short: bool, startup_s,
+                    got_signal) -> int:
+    """run.json's figures of every run (issue 13 item 3) - execution, N, deadline_miss_rate,
+    primary_overruns, trace_complete, trace_ticks_missing - and the verdicts that make the exit
+    non-zero, each logged with its figures: a realtime run behind the wall clock (Behind), a
+    trace that misses ticks (the gaps named).  Returns the exit code they call for (0 or 1)."""
+    rc = 0
+    plant = run.get("plant") or {}
+    expected = float(plant.get("commands_expected") or 0)
+    misses = float(plant.get("deadline_misses") or 0)
+    n_expected = int(round(sc.duration / opts.period)) + 1
+    run.update({"execution": "networked", "N": int(sc.grid.N),
+                "deadline_miss_rate": misses / expected if expected else 0.0,
+                "primary_overruns": 0, "startup_s": startup_s})
+    if opts.mode == "realtime" and not got_signal:
+        if plant:
+            bad, fig = Behind.judge(float(plant.get("slip_s") or 0.0), misses, expected)
+            fig["step_overruns"] = int(plant.get("step_overruns") or 0)
+        else:
+            bad, fig = True, dict(behind.figures)
+        bad = bad or cut_short
+        run["behind"] = {"behind": bool(bad), "cut_short": bool(cut_short), **fig}
+        if bad:
+            log(ROLE, f"realtime run fell behind: {plant.get('ticks', 0)} of {n_expected} ticks"
+                      f"{' (stopped at its wall-clock limit)' if cut_short else ''}, schedule slipped "
+                      f"{fig.get('slip_s', float('nan')):.2f} s, deadline misses {fig.get('deadline_misses', 0)} of "
+                      f"{fig.get('commands_expected', 0)} commands ({100 * fig.get('deadline_miss_rate', 0.0):.1f} %), "
+                      f"step overruns {fig.get('step_overruns', 0)}, primary overruns 0", "error")
+            rc = 1
+    gaps = trace_gaps(np.unique(trace_ticks) if trace_ticks is not None else [], n_expected)
+    missing = sum(b - a + 1 for a, b in gaps)
+    run.update({"trace_complete": not gaps, "trace_ticks_missing": int(missing),
+                "trace_gaps": [list(g) for g in gaps[:20]]})
+    if gaps and not got_signal:
+        log(ROLE, f"the trace misses {missing} of {n_expected} ticks: {gaps_text(gaps, opts.period)}", "error")
+        rc = 1
     return rc
 
 

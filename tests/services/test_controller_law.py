@@ -40,6 +40,8 @@ def _ctrl(mode: str = "realtime", **kw) -> Controller:
     c.deferred = []
     c.defer = lambda f, *a: c.deferred.append((getattr(f, "__name__", str(f)), a))
     c.pub_share, c.pub_cmd, c.pub_log, c.pub_ack = _Pub(), _Pub(), _Pub(), _Pub()
+    c.links.alive.update(range(1, 4))  # the peers' liveliness tokens (PeerLinks.on_liveliness)
+    c.links.proven.update(range(1, 4))  # ... and their shares reaching it
     return c
 
 
@@ -201,6 +203,46 @@ def test_lockstep_waits_for_the_peers_then_drops_a_missing_one():
     assert m.tick == 5 and m.stale == []  # share 4 of peer 2 used (not stale yet)
     sh = [math.nan, 17.3 + 0.05, 17.6 + 0.04, 0.0]
     assert m.u == pytest.approx(law.u(*_state(5), m.xi, sh, (), 5), abs=1e-12)
+
+
+class _Token:
+    def __init__(self, j: int, put: bool):
+        import zenoh
+
+        self.key_expr = f"dcmg/paper/alive/controller/{j}"
+        self.kind = zenoh.SampleKind.PUT if put else zenoh.SampleKind.DELETE
+
+
+def test_lockstep_waits_only_for_peers_with_a_token():
+    """Lockstep (issue 17): a peer whose liveliness token this session does not see - gone,
+    or not come yet (restarting) - is not waited for at all; one whose token comes mid-run is
+    waited for from its first share on (a share it sent before its route here was complete
+    must not hold a tick up for the peer timeout); tick 0 waits for every live peer."""
+    c = _ctrl(mode="lockstep", peer_timeout=0.3)
+    c.links.alive.clear()
+    c.links.proven.clear()
+    law = _law(peers=((1, 0.8), (2, -0.6)))
+    c.on_config(_cfg(1, law, 0), None)
+    c.links.on_liveliness(_Token(1, True))
+
+    def timed(k, peers):
+        _shares(c, k, peers=peers)
+        t0 = time.monotonic()
+        _meas(c, k, *_state(k))
+        return time.monotonic() - t0
+
+    assert timed(0, ()) >= 0.3 and c.counters["peer_timeouts"] == 1  # tick 0: peer 1 (live) waited for
+    for k in range(1, 3):  # peer 2 has no token: never waited for; peer 1 not proven yet either
+        assert timed(k, (1,)) < 0.2, k
+    c.links.on_liveliness(_Token(2, True))  # peer 2 comes (back) mid-run
+    assert timed(3, ()) < 0.2 and c.counters["peer_timeouts"] == 1  # no share of it yet: not waited for
+    for j in (1, 2):  # a share of each through its ring's handler: their sessions reach us
+        c.links.handler(j)(_Sample(P.encode(P.Share(V, 3, j, 17.0, 1))))
+    assert c.links.proven == {1, 2}
+    assert timed(4, (1,)) >= 0.3 and c.counters["peer_timeouts"] == 2  # now peer 2 is waited for
+    c.links.on_liveliness(_Token(2, False))  # gone again
+    assert timed(5, (1,)) < 0.2 and c.counters["peer_timeouts"] == 2 and c.counters["peer_left"] == 1
+    assert c.links.proven == {1} and len(_cmds(c)) == 6
 
 
 class _Sample:
