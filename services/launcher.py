@@ -677,9 +677,12 @@ def _honest_figures(run: dict, opts, sc, trace_ticks, behind: Behind, cut_short:
     expected = float(plant.get("commands_expected") or 0)
     misses = float(plant.get("deadline_misses") or 0)
     n_expected = int(round(sc.duration / opts.period)) + 1
-    run.update({"execution": "networked", "N": int(sc.grid.N),
+    # primary_overruns: the secondary periods whose primary periods the emulated converters
+    # computed late (the plant's step overruns, converter execution); none in the networked one
+    conv = opts.execution == "converter"
+    run.update({"execution": opts.execution, "N": int(sc.grid.N),
                 "deadline_miss_rate": misses / expected if expected else 0.0,
-                "primary_overruns": 0, "startup_s": startup_s})
+                "primary_overruns": int(plant.get("step_overruns") or 0) if conv else 0, "startup_s": startup_s})
     if opts.mode == "realtime" and not got_signal:
         if plant:
             bad, fig = Behind.judge(float(plant.get("slip_s") or 0.0), misses, expected)
@@ -693,7 +696,7 @@ def _honest_figures(run: dict, opts, sc, trace_ticks, behind: Behind, cut_short:
                       f"{' (stopped at its wall-clock limit)' if cut_short else ''}, schedule slipped "
                       f"{fig.get('slip_s', float('nan')):.2f} s, deadline misses {fig.get('deadline_misses', 0)} of "
                       f"{fig.get('commands_expected', 0)} commands ({100 * fig.get('deadline_miss_rate', 0.0):.1f} %), "
-                      f"step overruns {fig.get('step_overruns', 0)}, primary overruns 0", "error")
+                      f"step overruns {fig.get('step_overruns', 0)}, primary overruns {run['primary_overruns']}", "error")
             rc = 1
     gaps = trace_gaps(np.unique(trace_ticks) if trace_ticks is not None else [], n_expected)
     missing = sum(b - a + 1 for a, b in gaps)
