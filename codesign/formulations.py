@@ -38,7 +38,7 @@ from .global_ import (IfofpDPP, RobustData, RobustGlobal, ShapeSDP, allowed_pair
                       storage_terms, transient_costs)
 from .lines import line_indices
 from .lmi import min_eig
-from .local import LocalLMI, choose_gains, gain_ok, network_decay
+from .local import LocalLMI, choose_gains, gain_ok, network_decay, synthesize_gains
 from .paper import Paper
 from .problem import Formulation, Options, Problem, Solution, link_list
 from .solve import FAST
@@ -252,8 +252,31 @@ class Robust(Formulation):
         def bound_ok(K0):
             return gain_ok(K0, us_lo, V_dc, dV, dI, share=1.0) & gain_ok(K0, V_dc - us_hi, V_dc, dV, dI, share=1.0)
 
+        method = o.local_method
+        if method not in ("auto", "scan", "synthesis"):
+            raise ValueError(f"Options.local_method = {method!r}: expected 'auto', 'scan' or 'synthesis'")
+        if method == "synthesis" and structure != "full":
+            raise DesignError("local (synthesis)", f"the local synthesis LMI gives K0 = [k_V, k_I, k_v] (structure "
+                              f"'full'); structure {structure!r} has only the scan (local_method 'scan')")
         t0 = time.perf_counter()
-        r = choose_gains(m, G, p.states, p.sector, pats, structure, bound_ok, o.decay_rate, self._lmi, o.gain_family)
+        scan_err = None
+        if method in ("auto", "scan"):
+            try:
+                r = choose_gains(m, G, p.states, p.sector, pats, structure, bound_ok, o.decay_rate, self._lmi,
+                                 o.gain_family)
+                r["method"] = "scan"
+                r["time_s"] = time.perf_counter() - t0
+                return r
+            except DesignError as e:
+                if method == "scan" or structure != "full":
+                    raise
+                scan_err = e
+        # the synthesis LMI (codesign.local.synthesize_gains): every DG's K0 and local gain together
+        heads = np.minimum(np.minimum(us_lo, V_dc - us_lo), np.minimum(V_dc - us_hi, us_hi))
+        r = synthesize_gains(m, p.states, p.sector, heads, dV, dI, self._lmi, [d.name for d in p.grid.dgs],
+                             o.decay_rate)
+        if scan_err is not None:
+            r["scan_failed"] = scan_err.reason
         r["time_s"] = time.perf_counter() - t0
         return r
 
@@ -381,7 +404,7 @@ class Robust(Formulation):
                                "nonzero_only": p.shared, "forbidden": [list(f) for f in fb],
                                "local": {"omega": loc["omega"], "zeta": loc["zeta"], "tried": loc["tried"],
                                          "gamma_local": [r["gamma"] for r in loc["local"]],
-                                         **{f: loc[f] for f in ("alpha", "family", "decay", "decay_states",
+                                         **{f: loc[f] for f in ("alpha", "family", "method", "scan_failed", "decay", "decay_states",
                                                                 "decay_required", "decay_met", "line_limit")
                                             if f in loc}},
                                "structure": self.structure(o)})

@@ -363,3 +363,200 @@ def choose_gains(m: NetworkedModel, G: np.ndarray, states, sector: Sector, patte
     return {"K0": K0, "local": res, "omega": ent["omega"], "zeta": ent["zeta"], "alpha": ent["alpha"],
             "family": family, "tried": tried, "decay": float(sig.min()), "decay_states": sig.tolist(), "decay_required": req,
             "decay_met": bool(sig.min() >= req), "line_limit": line_limit(m)}
+
+
+# ------------------------------------------------------------------ local synthesis by LMI (issue 14)
+# Th:Local_CPL as a synthesis: the same dissipation inequality as LocalLMI (storage x~^T P x~,
+# sector S-procedure on phi, L2 gain from (w_v, w_c) to x~), with K0 a decision variable through
+# the change of variables Q = P^-1, Y = K Q (docs/theory.md §3.1b).
+SYNTH_BANDWIDTH = 4.0  # closed-loop poles (mid-sector) in |s| <= 4 w0, w0 = 1/sqrt(L_t C_t) [-]
+SYNTH_EPS = 1e-6  # strictness margin of the scaled LMIs
+
+
+@dataclass
+class LocalScaling:
+    """Energy/time scaling of one DG (errata 10 applied to the synthesis): states
+    x^ = T x~, T = diag(sqrt C_t, sqrt L_t, sqrt C_t w0), time t^ = w0 t, w0 = 1/sqrt(L_t C_t)
+    [rad/s]; input u^ = sqrt(C_t) u [V sqrt(F)]; phi^ = sqrt(L_t) phi, w^ = [sqrt L_t w_v,
+    sqrt C_t w_c]; sector slopes in units of Z0 = sqrt(L_t / C_t) [ohm].  In these units the
+    open loop is [[-Y_A Z0, 1, 0], [-1, -R_t/Z0, 0], [1, 0, 0]], input e2, phi^ and w^ enter
+    as e1 and [e1, e2]: every entry O(1) for any C_t, L_t (1e-4..1 F, 1e-5..1e-1 H)."""
+
+    C: float
+    L: float
+    R: float
+    Y_A: float
+
+    @property
+    def w0(self):
+        return 1.0 / np.sqrt(self.L * self.C)
+
+    @property
+    def Z0(self):
+        return np.sqrt(self.L / self.C)
+
+    @property
+    def T(self):
+        return np.array([np.sqrt(self.C), np.sqrt(self.L), np.sqrt(self.C) * self.w0])
+
+    def A(self) -> np.ndarray:
+        return np.array([[-self.Y_A * self.Z0, 1.0, 0.0], [-1.0, -self.R / self.Z0, 0.0], [1.0, 0.0, 0.0]])
+
+    def gain(self, Ks: np.ndarray) -> np.ndarray:
+        """K0 [k_V, k_I, k_v] (V/V, V/A, V/(V s)) from the scaled gain K^ (u^ = K^ x^)."""
+        return np.asarray(Ks, float).ravel() * self.T / np.sqrt(self.C)
+
+
+def _synth_problem(sc: LocalScaling, a: float, b: float, s_vecs, bound: bool = True, disk: float | None = SYNTH_BANDWIDTH,
+                   eps: float = SYNTH_EPS):
+    """The scaled synthesis LMIs of one DG; returns (problem, Q, Yv, g2, ts).
+
+    Robust L2 (bounded-real lemma with the sector as a norm-bounded uncertainty): phi^ =
+    c^ V^ + p, |p| <= r^ |V^|, c^ = Z0 (a+b)/2, r^ = Z0 (b-a)/2, A_c = A^ + c^ e1 e1^T,
+
+        [[He(A_c Q + e2 Y) + lam e1 e1^T, E, r^ Q e1, Q],
+         [E^T, -g2 I_2, 0, 0], [r^ e1^T Q, 0, -lam, 0], [Q, 0, 0, -I_3]]  <=  -eps I
+
+    (congruence diag(Q, 1, I) and two Schur complements of the analysis LMI of LocalLMI with
+    lam = 1/tau: exactly the same condition).  Gain bound (converter headroom h, window dV, dI):
+    |K s_j| <= 1 for s_j = (dV, +-Z0 dI, 0)/h by [[t_j, Y], [Y^T, Q]] >= 0, Q >= t_j s_j s_j^T
+    (Cauchy-Schwarz: (Y Q^-1 s)^2 <= (Y Q^-1 Y^T)(s^T Q^-1 s) <= t_j / t_j).  Bandwidth: the
+    poles of A_c + e2 K^ in the disk |s^| <= disk: [[-disk Q, A_c Q + e2 Y], [*, -disk Q]] <= 0.
+    Objective: minimise g2 (the scaled local L2 gain)."""
+    Q = cp.Variable((3, 3), symmetric=True)
+    Yv = cp.Variable((1, 3))
+    g2 = cp.Variable()
+    A = sc.A()
+    c, r = sc.Z0 * 0.5 * (a + b), sc.Z0 * 0.5 * (b - a)
+    Ac = A + c * np.outer([1, 0, 0], [1, 0, 0])
+    e1 = np.array([[1.0], [0.0], [0.0]])
+    e2 = np.array([[0.0], [1.0], [0.0]])
+    E = np.hstack([e1, e2])
+    AQ = Ac @ Q + e2 @ Yv
+    He = AQ + AQ.T
+    rob = r > 1e-12
+    lam = cp.Variable() if rob else None
+    top = He + (lam * (e1 @ e1.T) if rob else 0)
+    rows = [[top, E] + ([r * (Q @ e1)] if rob else []) + [Q],
+            [E.T, -g2 * np.eye(2)] + ([np.zeros((2, 1))] if rob else []) + [np.zeros((2, 3))]]
+    if rob:
+        rows.append([r * (e1.T @ Q), np.zeros((1, 2)), cp.reshape(-lam, (1, 1)), np.zeros((1, 3))])
+    rows.append([Q, np.zeros((3, 2))] + ([np.zeros((3, 1))] if rob else []) + [-np.eye(3)])
+    M = cp.bmat(rows)
+    n = M.shape[0]
+    cons = [0.5 * (M + M.T) << -eps * np.eye(n), Q >> eps * np.eye(3)]
+    if rob:
+        cons.append(lam >= eps)
+    ts = []
+    if bound:
+        for s in s_vecs:
+            t = cp.Variable(nonneg=True)
+            s = np.asarray(s, float).reshape(3, 1)
+            G = cp.bmat([[cp.reshape(t, (1, 1)), Yv], [Yv.T, Q]])
+            cons += [0.5 * (G + G.T) >> 0, Q - t * (s @ s.T) >> 0]
+            ts.append(t)
+    if disk is not None:
+        D = cp.bmat([[-disk * Q, AQ], [AQ.T, -disk * Q]])
+        cons.append(0.5 * (D + D.T) << 0)
+    return cp.Problem(cp.Minimize(g2), cons), Q, Yv, g2, ts
+
+
+def _synth_solve(sc, a, b, s_vecs, **kw):
+    prob, Q, Yv, g2, _ = _synth_problem(sc, a, b, s_vecs, **kw)
+    st = solve(prob)
+    if st.startswith("solver_error") or prob.status not in ("optimal", "optimal_inaccurate") or Q.value is None:
+        return None, prob.status
+    Qv = 0.5 * (Q.value + Q.value.T)
+    if min_eig(Qv) <= 0:
+        return None, "Q not positive definite"
+    Ks = np.linalg.solve(Qv, Yv.value.ravel())  # K^ = Y Q^-1 (Q symmetric)
+    return {"K0": sc.gain(Ks), "gamma_scaled": float(np.sqrt(max(g2.value, 0.0))), "status": prob.status}, prob.status
+
+
+def synthesize_dg(m: NetworkedModel, i: int, a: float, b: float, head: float, dV: float, dI: float,
+                  lmi: "LocalLMI", name: str | None = None, disk: float = SYNTH_BANDWIDTH) -> dict:
+    """K0 of DG i by the local synthesis LMI (:func:`_synth_problem`), re-checked independently:
+    the exact gain bound |k_V| dV + |k_I| dI <= head [V] and the analysis certificate
+    (:class:`LocalLMI`: its matrix re-evaluated in numpy, max eig < 0) of the recovered gains.
+
+    a, b [S]: the sector of phi_i; head [V]: the converter headroom; dV [V], dI [A]: the
+    window of the gain bound.  Returns {K0, local (the LocalLMI result), gamma_scaled, status};
+    raises DesignError (stage 'local (synthesis)') naming the DG, the binding constraint and
+    the nearest figures when no local controller exists (:func:`_no_local_controller`)."""
+    sc = LocalScaling(float(m.C_t[i]), float(m.L_t[i]), float(m.R_t[i]), float(m.Y_A[i]))
+    name = name or f"DG{i + 1}"
+    if not head > 0:
+        from .errormodel import DesignError
+        raise DesignError("local (synthesis)", f"DG {name}: no converter headroom (min(u_s, V_dc - u_s) = {head:.4g} V)",
+                          {"dg": name, "binding": "gain bound", "headroom_V": head})
+    s_vecs = [np.array([dV, sgn * sc.Z0 * dI, 0.0]) / head for sgn in (1.0, -1.0)]
+    r, status = _synth_solve(sc, a, b, s_vecs, disk=disk)
+    if r is not None:
+        K = r["K0"]
+        used = abs(K[0]) * dV + abs(K[1]) * dI
+        cert = lmi.solve(m.A_hat_i(i, K), m.C_t[i], m.L_t[i], a, b)
+        if used <= head * (1 + 1e-9) and cert is not None and cert["max_eig_F"] < 0:
+            return {"K0": K, "local": cert, "gamma_scaled": r["gamma_scaled"], "status": r["status"],
+                    "gain_used_V": float(used), "headroom_V": float(head)}
+        status = (f"recovered gains fail the re-check (gain bound {used:.4g} of {head:.4g} V, certificate "
+                  f"{'none' if cert is None else format(cert['max_eig_F'], '.3e')})")
+    raise _no_local_controller(sc, a, b, s_vecs, head, dV, dI, name, status, disk)
+
+
+def _no_local_controller(sc, a, b, s_vecs, head, dV, dI, name, status, disk):
+    """The DesignError of a DG without a local controller: which constraint binds and the
+    nearest figures.  Drop the gain bound: if then feasible, the gain bound binds (figures: the
+    headroom the unbounded synthesis uses); else drop the bandwidth disk too: if feasible, the
+    bandwidth binds; else the sector binds (figures: the largest certifiable fraction theta of
+    the sector's half-width about its centre, by bisection)."""
+    from .errormodel import DesignError
+    near = {"dg": name, "synthesis_status": status, "sector_S": [float(a), float(b)], "headroom_V": float(head),
+            "window_dV_V": float(dV), "window_dI_A": float(dI), "w0_rad_s": float(sc.w0), "Z0_ohm": float(sc.Z0)}
+    r, _ = _synth_solve(sc, a, b, s_vecs, bound=False, disk=disk)
+    if r is not None:
+        K = r["K0"]
+        need = float(abs(K[0]) * dV + abs(K[1]) * dI)
+        near.update(binding="gain bound", K0_without_bound=K.tolist(), headroom_needed_V=need)
+        return DesignError("local (synthesis)", f"DG {name}: no local controller within the gain bound: the "
+                           f"synthesis without it needs |k_V| dV + |k_I| dI = {need:.4g} V of a headroom of "
+                           f"{head:.4g} V (binding: gain bound)", near)
+    r, _ = _synth_solve(sc, a, b, s_vecs, bound=False, disk=None)
+    if r is not None:
+        near.update(binding="bandwidth", K0_without_bandwidth=r["K0"].tolist(), disk_rad_s=float(disk * sc.w0))
+        return DesignError("local (synthesis)", f"DG {name}: no local controller with its poles in |s| <= "
+                           f"{disk * sc.w0:.4g} rad/s ({disk:g} w0) (binding: bandwidth)", near)
+    c, h = 0.5 * (a + b), 0.5 * (b - a)
+    lo, hi = 0.0, 1.0
+    if _synth_solve(sc, c, c, s_vecs, bound=False, disk=None)[0] is None:
+        lo = None
+    else:
+        for _ in range(8):
+            mid = 0.5 * (lo + hi)
+            if _synth_solve(sc, c - mid * h, c + mid * h, s_vecs, bound=False, disk=None)[0] is None:
+                hi = mid
+            else:
+                lo = mid
+    near.update(binding="sector", sector_fraction_certifiable=lo)
+    return DesignError("local (synthesis)", f"DG {name}: no local controller for the load sector [{a:.4g}, {b:.4g}] S "
+                       f"(binding: sector; the largest certifiable fraction of its half-width is "
+                       f"{'none' if lo is None else format(lo, '.3g')})", near)
+
+
+def synthesize_gains(m: NetworkedModel, states, sector: Sector, heads: np.ndarray, dV: float, dI: np.ndarray,
+                     lmi: "LocalLMI", names=None, decay_rate: float | None = None,
+                     disk: float = SYNTH_BANDWIDTH) -> dict:
+    """The local stage by synthesis, every DG (same keys as :func:`choose_gains`; omega, zeta,
+    alpha None; method 'synthesis').  The networked decay of the result is reported against
+    decay_rate [1/s] (a requirement the synthesis does not impose: decay_met records it)."""
+    req = float(decay_rate) if decay_rate else 0.0
+    K0, res, per = np.zeros((m.N, 3)), [], []
+    for i in range(m.N):
+        r = synthesize_dg(m, i, float(sector.a[i]), float(sector.b[i]), float(heads[i]), float(dV), float(dI[i]),
+                          lmi, None if names is None else names[i], disk)
+        K0[i] = r["K0"]
+        res.append(r["local"])
+        per.append({k: r[k] for k in ("gamma_scaled", "status", "gain_used_V", "headroom_V")})
+    sig = network_decay(m, K0, states, sector.Y_A)
+    return {"K0": K0, "local": res, "omega": None, "zeta": None, "alpha": None, "family": "synthesis",
+            "method": "synthesis", "tried": per, "decay": float(sig.min()), "decay_states": sig.tolist(),
+            "decay_required": req, "decay_met": bool(sig.min() >= req), "line_limit": line_limit(m)}

@@ -45,6 +45,11 @@ class Options:
     omegas: tuple = (150.0, 200.0, 250.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
     zetas: tuple = (0.2, 0.3, 0.5, 0.7, 1.0)
     alphas: tuple = (0.1, 0.3, 1.0)
+    # how the robust local stage finds K0 (codesign.local): 'scan' (the pole-placement candidates
+    # above), 'synthesis' (the local synthesis LMI, K0 and the local L2 gain together,
+    # synthesize_gains; structure 'full' only) or 'auto' (the scan, and the synthesis where no
+    # scan candidate passes the gain bound and the certificate)
+    local_method: str = "auto"
     gain_family: str = "matched"  # 'matched' (per unit of rating, local.matched_placement) | 'per_dg'
     # required decay rate [1/s] of the linearised networked closed loop at every declared load
     # state: max Re eig <= -decay_rate, with the local gains alone and with the consensus

@@ -158,11 +158,12 @@ def simulation_checks(design: Design, scenario: Scenario) -> dict:
     sc = scenario
     t0 = time.perf_counter()
     runs = {}
+    droop_inner, droop_rule = droop_inner_loop(design, sc)
     laws = {"design": law_from_design(design),
             "k0": HierarchicalLaw(grid, design.K0, np.zeros_like(design.k),
                                   np.array(design.equilibrium.V_r), np.array(design.equilibrium.u_s),
                                   np.array(design.equilibrium.I_t)),
-            "droop": DroopLaw(grid)}
+            "droop": DroopLaw(grid, K0=droop_inner)}
     for name, law in laws.items():
         res = simulate(sc, law, redesign=_redesign if name != "droop" else None)
         runs[name] = (res, sim_metrics(res))
@@ -207,7 +208,41 @@ def simulation_checks(design: Design, scenario: Scenario) -> dict:
         "consensus_earns_links_every_event": all(s["spread_integral"] < s["spread_integral_k0"] for s in ev),
     }
     return {"stages": stages, "checks": checks, "wall_s": time.perf_counter() - t0,
-            "window_ok": md["summary"]["window_ok"]}
+            "window_ok": md["summary"]["window_ok"], "droop_inner_loop": droop_rule}
+
+
+def droop_inner_loop(design: Design, scenario: Scenario):
+    """The droop baseline's inner loop: its own pole placement (dcmg_model.laws.local_pi_gains,
+    docs/model.md) where that loop is admissible under the converter-headroom rule every design
+    obeys (codesign.local.gain_ok: |k_V| dV + |k_I| dI <= min(u_s, V_dc - u_s) over the declared
+    load states), else the design's own K0 -- a baseline is compared as a controller the same
+    converter could run; with identical inner loops the two differ only in the sharing layer.
+    On the paper grid the standalone gains are admissible (unchanged); on grids with large
+    filters (the authors' 0.36-0.62 F) the 300 rad/s placement needs k_V ~ -770..-1350, 15-25
+    times the headroom.  Returns (K0 or None for the standalone gains, the rule's record)."""
+    from dcmg_model.laws import local_pi_gains
+    from .local import gain_ok
+    grid = design.grid
+    try:
+        states = declared_load_states(scenario)
+    except DesignError:
+        return None, {"inner": "standalone", "reason": "no declared load states"}
+    a = arrays(grid)
+    u_s = np.array([s.op.u_s for s in states])
+    I_t = np.array([s.op.I_t for s in states])
+    V_r = np.array([s.op.V_r for s in states])
+    dI = np.maximum(0.5 * (I_t.max(axis=0) - I_t.min(axis=0)), 0.05 * I_t.max(axis=0))
+    dV = max(float(np.max(grid.V_max - V_r)), float(np.max(V_r - grid.V_min)))
+    K = local_pi_gains(grid)
+    ok = gain_ok(K, u_s.min(axis=0), a.V_dc, dV, dI, share=1.0) & gain_ok(K, a.V_dc - u_s.max(axis=0), a.V_dc, dV, dI,
+                                                                            share=1.0)
+    if np.all(ok):
+        return None, {"inner": "standalone"}
+    head = np.minimum(np.minimum(u_s.min(axis=0), a.V_dc - u_s.min(axis=0)), np.minimum(a.V_dc - u_s.max(axis=0),
+                                                                                          u_s.max(axis=0)))
+    used = np.abs(K[:, 0]) * dV + np.abs(K[:, 1]) * dI
+    return np.asarray(design.K0, float), {"inner": "design K0", "standalone_over_headroom_max": float(np.max(used / head)),
+                                          "dgs_over": [grid.dgs[i].name for i in np.nonzero(~ok)[0]]}
 
 
 def _sec_tp(design: Design) -> float:
