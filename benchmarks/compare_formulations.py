@@ -3,6 +3,16 @@
 benchmarks/results/compare_formulations.json and the table in docs/formulations.md.
 
     .venv/bin/python benchmarks/compare_formulations.py [--n-grids 50] [--no-docs]
+
+With --families (issue 14): the robust design (default options, local_method 'auto') on
+--family-grids random grids per parameter family (dcmg_model.scenarios.FAMILIES; N = 4 + seed
+mod 7), each certified and verified (codesign.verify with the nonlinear simulation: every
+check); the certified-and-verified rate per family and the reason per failing grid; the
+authors' 6-DG set; and the paper grid's figures with the scan (today's default) next to the
+local synthesis (gamma, H-inf, transient deviation per event, sharing).  Writes
+benchmarks/results/compare_families.json and the table in docs/formulations.md.
+
+    .venv/bin/python benchmarks/compare_formulations.py --families [--family-grids 20] [--family lv24 ...]
 """
 
 from __future__ import annotations
@@ -51,14 +61,127 @@ def run_one(form: str, graph: str, sc):
                             if k in ("t_max_of_DWD", "line_minor_ratio_max", "R_l_C_t_min", "nu_abs_max")}}
 
 
+def design_and_verify(sc, options=None) -> dict:
+    """One robust design of sc and its verification (with the simulation): the figures."""
+    from codesign.formulations import Options
+    from codesign.verify import verify
+    t0 = time.perf_counter()
+    out = {"grid": sc.grid.name, "N": sc.grid.N, "L": sc.grid.L}
+    try:
+        D = Designer("robust", "soft", options or Options())
+        d = D.design(sc)
+        t1 = time.perf_counter()
+        v, rep = verify(d, sc, simulate=True)
+        loc = D.last_solution.extra["local"]
+        st = rep.get("sim", {}).get("stages", [])
+        out.update({
+            "certified": bool(d.certificate.valid), "min_eig": d.certificate.min_eig,
+            "verified": bool(rep["ok"]), "failed_checks": [k for k, ok in rep["checks"].items() if not ok],
+            "local_method": loc.get("method"), "scan_failed": loc.get("scan_failed"),
+            "sampled_radius": loc.get("sampled_radius"), "decay_local": loc.get("decay"),
+            "K0_first": [float(x) for x in d.K0[0]], "gamma": d.global_.gamma, "hinf": v.hinf_norm,
+            "max_real_eig": v.max_real_eig, "links": len(d.global_.links),
+            "secondary": None if d.secondary is None else {"c": d.secondary.c, "reason": d.secondary.reason},
+            "transient_dev_V": [s_["transient_dev_V"] for s_ in st[1:]],
+            "max_dev_V": [s_["max_dev_V"] for s_ in st[1:]],
+            "spread_integral": [s_["spread_integral"] for s_ in st[1:]],
+            "spread_end": [s_["spread_end"] for s_ in st],
+            "droop_inner_loop": rep.get("sim", {}).get("droop_inner_loop"),
+            "design_s": t1 - t0, "time_s": time.perf_counter() - t0})
+        out["reason"] = None if out["certified"] and out["verified"] else (
+            "not certified" if not out["certified"] else "verify: " + ", ".join(out["failed_checks"]))
+    except (DesignError, GridError) as e:
+        out.update({"certified": False, "verified": False, "time_s": time.perf_counter() - t0,
+                    "reason": f"{getattr(e, 'stage', 'grid')}: {getattr(e, 'reason', str(e))}"[:400],
+                    "nearest": {k: v for k, v in getattr(e, "nearest", {}).items()
+                                if isinstance(v, (int, float, str, type(None)))}})
+    return out
+
+
+def families_main(a) -> None:
+    from codesign.formulations import Options
+    fams = a.family or [f for f in scenarios.FAMILIES]
+    res = {"families": {}, "commit": None}
+    try:
+        import subprocess
+        res["commit"] = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                                       text=True).stdout.strip()
+    except OSError:
+        pass
+    for fam in fams:
+        lst = []
+        for s_ in range(a.family_grids):
+            N = 4 + s_ % 7
+            r = design_and_verify(scenarios.random(N, seed=s_, family=fam))
+            r["seed"] = s_
+            lst.append(r)
+            print(f"{fam:10s} seed {s_:2d} N {N:2d} certified={r['certified']!s:5s} verified={r['verified']!s:5s} "
+                  f"local={r.get('local_method')} t={r['time_s']:.1f}s {r.get('reason') or ''}", flush=True)
+        res["families"][fam] = lst
+    res["authors6"] = design_and_verify(scenarios.authors6())
+    print("authors6", {k: res["authors6"].get(k) for k in ("certified", "verified", "local_method", "gamma", "hinf",
+                                                           "reason")}, flush=True)
+    res["paper"] = {"scan (today)": design_and_verify(scenarios.paper(), Options(local_method="scan")),
+                    "synthesis": design_and_verify(scenarios.paper(), Options(local_method="synthesis"))}
+    out = Path(a.out).with_name("compare_families.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=1, default=float))
+    rows = ["| family | grids | certified | certified and verified | local stage (scan / synthesis) | median gamma | "
+            "median design time [s] |", "|---|---|---|---|---|---|---|"]
+    for fam, lst in res["families"].items():
+        nc = sum(r["certified"] for r in lst)
+        nv = sum(r["certified"] and r["verified"] for r in lst)
+        ns = sum(r.get("local_method") == "scan" for r in lst)
+        ny = sum(r.get("local_method") == "synthesis" for r in lst)
+        g = [r["gamma"] for r in lst if r["certified"]]
+        t = [r.get("design_s", r["time_s"]) for r in lst]
+        rows.append(f"| {fam} | {len(lst)} | {nc} | {nv} ({100 * nv / max(len(lst), 1):.0f} %) | {ns} / {ny} | "
+                    f"{statistics.median(g) if g else float('nan'):.4g} | {statistics.median(t):.2f} |")
+    a6 = res["authors6"]
+    rows.append(f"| authors6 (own load steps) | 1 | {int(a6['certified'])} | {int(a6['certified'] and a6['verified'])} | "
+                f"{a6.get('local_method')} | {a6.get('gamma', float('nan')):.4g} | {a6.get('design_s', a6['time_s']):.2f} |")
+    txt = "\n".join(rows)
+    fails = [f"- {fam} seed {r['seed']} (N = {r['N']}): {r['reason']}" for fam, lst in res["families"].items()
+             for r in lst if r["reason"]]
+    txt += "\n\nFailing grids and their reasons:\n\n" + ("\n".join(fails) if fails else "- none")
+    pr = ["", "Paper grid, today's scan next to the local synthesis (verify with the simulation):", "",
+          "| local stage | certified | verified | gamma | H-inf | K0 (DG1) | transient dev. per event [V] | "
+          "max dev. per event [V] | sharing spread at stage end [%] |", "|---|---|---|---|---|---|---|---|---|"]
+    for k, r in res["paper"].items():
+        if r.get("gamma") is None:
+            pr.append(f"| {k} | {r['certified']} | {r['verified']} | - | - | - | - | - | {r.get('reason')} |")
+            continue
+        pr.append(f"| {k} | {r['certified']} | {r['verified']} | {r['gamma']:.4g} | {r['hinf']:.4g} | "
+                  f"{[round(x, 3) for x in r['K0_first']]} | {[round(x, 3) for x in r['transient_dev_V']]} | "
+                  f"{[round(x, 3) for x in r['max_dev_V']]} | {[round(100 * x, 3) for x in r['spread_end']]} |")
+    txt += "\n" + "\n".join(pr)
+    print(txt)
+    if not a.no_docs:
+        doc = ROOT / "docs/formulations.md"
+        body = doc.read_text() if doc.exists() else ""
+        start, end = "<!-- families:start -->", "<!-- families:end -->"
+        block = start + f"\n(benchmarks/compare_formulations.py --families at {res['commit']})\n\n" + txt + "\n" + end
+        if start in body:
+            body = body[: body.index(start)] + block + body[body.index(end) + len(end):]
+        else:
+            body = body + "\n## Parameter families (issue 14)\n\n" + block + "\n"
+        doc.write_text(body)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--n-grids", type=int, default=50)
+    ap.add_argument("--families", action="store_true", help="the per-family certified-and-verified rate (issue 14)")
+    ap.add_argument("--family-grids", type=int, default=20)
+    ap.add_argument("--family", action="append", default=None, help="only this family (repeatable)")
     ap.add_argument("--no-docs", action="store_true")
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/compare_formulations.json"))
     ap.add_argument("--from-json", default=None, help="re-make the table from saved results (no solving)")
     a = ap.parse_args(argv)
     warnings.filterwarnings("ignore")
+    if a.families:
+        families_main(a)
+        return
     res = {}
     if a.from_json:
         res = json.loads(Path(a.from_json).read_text())

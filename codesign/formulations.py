@@ -58,6 +58,19 @@ def _headroom_inputs(p: Problem):
     return u_s.min(axis=0), u_s.max(axis=0), a.V_dc, dV, dI
 
 
+def sampled_local_radius(p: Problem, K0, h: float = 1e-3) -> float:
+    """Largest spectral radius, over the declared load states' slopes, of the networked loop
+    with the local gains alone (k = 0) sampled at the controllers' period h [s] (ZOH plant,
+    forward-Euler integrators: codesign.secondary.sampled_radius); < 1: the sampled law is
+    stable."""
+    from .errormodel import linear_slope
+    from .secondary import ExtendedModel, sampled_radius
+    net = p.model
+    z = np.zeros((net.N, net.N))
+    mod = ExtendedModel(net, np.asarray(K0, float), z, z, 0.0, {})
+    return float(max(sampled_radius(mod, linear_slope(s.loads, s.op.V_r, p.sector.Y_A), h) for s in p.states))
+
+
 def _c0(m: NetworkedModel) -> np.ndarray:
     return np.column_stack([np.zeros(m.N), m.L_t / 2, np.zeros(m.N)])  # P_i[I,I] = p_i L_t/2
 
@@ -207,6 +220,7 @@ class Robust(Formulation):
 
     def __init__(self):
         self._lmi = LocalLMI()  # the local LMI (DPP, memo of exact inputs), every structure
+        self._lmi_syn = LocalLMI(accept_inaccurate=True)  # the synthesis' re-check (numpy-decided)
         self._global = {}  # (N, nL, line ends) -> RobustGlobal (analysis problems by pattern)
         self._shape = {}  # (N, candidate pairs) -> ShapeSDP (forbidden links a Parameter mask)
         self._ifofp = IfofpDPP()  # the reported IF-OFP indices (DPP, memo of exact inputs)
@@ -259,24 +273,50 @@ class Robust(Formulation):
             raise DesignError("local (synthesis)", f"the local synthesis LMI gives K0 = [k_V, k_I, k_v] (structure "
                               f"'full'); structure {structure!r} has only the scan (local_method 'scan')")
         t0 = time.perf_counter()
-        scan_err = None
+        scan_err, r_scan = None, None
         if method in ("auto", "scan"):
             try:
-                r = choose_gains(m, G, p.states, p.sector, pats, structure, bound_ok, o.decay_rate, self._lmi,
-                                 o.gain_family)
-                r["method"] = "scan"
-                r["time_s"] = time.perf_counter() - t0
-                return r
+                r_scan = choose_gains(m, G, p.states, p.sector, pats, structure, bound_ok, o.decay_rate, self._lmi,
+                                      o.gain_family)
+                r_scan["method"] = "scan"
             except DesignError as e:
                 if method == "scan" or structure != "full":
                     raise
                 scan_err = e
+            # 'auto': the scan's gains are kept where they meet the decay requirement and their
+            # networked loop (k = 0) sampled at the controllers' period h = 1 ms is stable at
+            # every declared state (the paper grid: its tuned design stays); else the synthesis
+            # is made too and kept unless the scan's loop is the better of the two
+            if r_scan is not None:
+                r_scan["sampled_radius"] = sampled_local_radius(p, r_scan["K0"])
+            if r_scan is not None and (method == "scan" or structure != "full"
+                                       or (r_scan["decay_met"] and r_scan["sampled_radius"] < 1.0)):
+                r_scan["time_s"] = time.perf_counter() - t0
+                return r_scan
         # the synthesis LMI (codesign.local.synthesize_gains): every DG's K0 and local gain together
         heads = np.minimum(np.minimum(us_lo, V_dc - us_lo), np.minimum(V_dc - us_hi, us_hi))
-        r = synthesize_gains(m, p.states, p.sector, heads, dV, dI, self._lmi, [d.name for d in p.grid.dgs],
-                             o.decay_rate)
+        try:
+            r = synthesize_gains(m, p.states, p.sector, heads, dV, dI, self._lmi_syn, [d.name for d in p.grid.dgs],
+                                 o.decay_rate)
+        except DesignError as e:
+            if r_scan is None:
+                if scan_err is not None:
+                    e.nearest["scan"] = scan_err.reason
+                raise
+            r_scan["synthesis_failed"] = e.reason
+            r_scan["time_s"] = time.perf_counter() - t0
+            return r_scan
+        r["sampled_radius"] = sampled_local_radius(p, r["K0"])
+        if r_scan is not None and (r_scan["sampled_radius"] < 1.0 <= r["sampled_radius"]
+                                   or (r_scan["decay"] > r["decay"]
+                                       and (r_scan["sampled_radius"] < 1.0) == (r["sampled_radius"] < 1.0))):
+            r_scan["synthesis_decay"] = r["decay"]
+            r_scan["time_s"] = time.perf_counter() - t0
+            return r_scan
         if scan_err is not None:
             r["scan_failed"] = scan_err.reason
+        if r_scan is not None:
+            r["scan_decay"] = r_scan["decay"]
         r["time_s"] = time.perf_counter() - t0
         return r
 
@@ -292,6 +332,8 @@ class Robust(Formulation):
         res = []
         for i in range(m.N):
             r = self._lmi.solve(m.A_hat_i(i, K0[i]), m.C_t[i], m.L_t[i], p.sector.a[i], p.sector.b[i])
+            if r is None or r["max_eig_F"] >= 0:
+                r = self._lmi_syn.solve(m.A_hat_i(i, K0[i]), m.C_t[i], m.L_t[i], p.sector.a[i], p.sector.b[i])
             if r is None or r["max_eig_F"] >= 0:
                 raise DesignError("local (kept K0)", f"DG {p.grid.dgs[i].name}: K0 = {np.round(K0[i], 4).tolist()} "
                                   "has no local certificate for the declared loads",
@@ -404,7 +446,8 @@ class Robust(Formulation):
                                "nonzero_only": p.shared, "forbidden": [list(f) for f in fb],
                                "local": {"omega": loc["omega"], "zeta": loc["zeta"], "tried": loc["tried"],
                                          "gamma_local": [r["gamma"] for r in loc["local"]],
-                                         **{f: loc[f] for f in ("alpha", "family", "method", "scan_failed", "decay", "decay_states",
+                                         **{f: loc[f] for f in ("alpha", "family", "method", "sampled_radius", "scan_failed", "scan_decay",
+                                                                "synthesis_failed", "synthesis_decay", "decay", "decay_states",
                                                                 "decay_required", "decay_met", "line_limit")
                                             if f in loc}},
                                "structure": self.structure(o)})

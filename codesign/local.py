@@ -141,7 +141,13 @@ class LocalLMI:
     the exact inputs: the same DG, gains and sector give the same LMI and the same answer, so a
     long-lived instance re-checks kept gains of an unchanged sector without a solve."""
 
-    def __init__(self, structure_P: str = "free", eps: float = 1e-6):
+    def __init__(self, structure_P: str = "free", eps: float = 1e-6, accept_inaccurate: bool = False):
+        # accept_inaccurate: a solve that ends 'optimal_inaccurate' is kept when its matrix,
+        # re-evaluated in numpy, is negative definite and P > 0 (the certificate is that
+        # evaluation, never the status); the scan keeps the strict default (its candidates, and
+        # so the paper design, unchanged), the synthesis' re-check and kept gains use it
+        # (small filters, w0 ~ 1e4 rad/s: Clarabel reports 'inaccurate' on a valid point)
+        self.accept_inaccurate = accept_inaccurate
         self.memo = {}
         self.vars = VarIndex()
         for nm in ("P00", "P01", "P02", "P11", "P12", "P22", "tau", "g2"):
@@ -227,13 +233,17 @@ class LocalLMI:
         self.Pm.set(Dp, vs, Tp)
         if solve(self.prob).startswith("solver_error"):
             return None
-        if self.prob.status not in ("optimal",) or self.x.value is None:
+        ok_status = ("optimal", "optimal_inaccurate") if self.accept_inaccurate else ("optimal",)
+        if self.prob.status not in ok_status or self.x.value is None:
             return None
         xv = self.x.value * vs
         P = np.array([[xv[v["P00"]], xv[v["P01"]], xv[v["P02"]]],
                       [xv[v["P01"]], xv[v["P11"]], xv[v["P12"]]],
                       [xv[v["P02"]], xv[v["P12"]], xv[v["P22"]]]])
         Fm = T.evaluate(xv, D)
+        if self.prob.status != "optimal" and not (np.linalg.eigvalsh(Fm)[-1] < 0
+                                                  and min_eig(P * Dp[:, None] * Dp[None, :]) > 0):
+            return None
         return {"P": P, "gamma": float(np.sqrt(max(xv[v["g2"]], 0.0))), "tau": float(xv[v["tau"]]),
                 "max_eig_F": float(np.linalg.eigvalsh(Fm)[-1]), "min_eig_P": min_eig(P * Dp[:, None] * Dp[None, :])}
 
@@ -369,8 +379,11 @@ def choose_gains(m: NetworkedModel, G: np.ndarray, states, sector: Sector, patte
 # Th:Local_CPL as a synthesis: the same dissipation inequality as LocalLMI (storage x~^T P x~,
 # sector S-procedure on phi, L2 gain from (w_v, w_c) to x~), with K0 a decision variable through
 # the change of variables Q = P^-1, Y = K Q (docs/theory.md §3.1b).
-SYNTH_BANDWIDTH = 4.0  # closed-loop poles (mid-sector) in |s| <= 4 w0, w0 = 1/sqrt(L_t C_t) [-]
+SYNTH_BANDWIDTH = 4.0  # closed-loop poles (mid-sector) in |s| <= 4 w0, w0 = 1/sqrt(L_t C_t) [-] ...
+SYNTH_OMEGA_MAX = 800.0  # ... and |s| <= 800 rad/s [rad/s]: the controllers run at h = 1 ms (services),
+# a loop faster than about 1/h is not realisable by the sampled law (the scan's paper design: 600 rad/s)
 SYNTH_EPS = 1e-6  # strictness margin of the scaled LMIs
+SYNTH_DELTAS = (1.0, 0.1, 0.01)  # disturbance weights tried in turn (see _synth_problem)
 
 
 @dataclass
@@ -408,7 +421,7 @@ class LocalScaling:
 
 
 def _synth_problem(sc: LocalScaling, a: float, b: float, s_vecs, bound: bool = True, disk: float | None = SYNTH_BANDWIDTH,
-                   eps: float = SYNTH_EPS):
+                   eps: float = SYNTH_EPS, delta: float = 1.0):
     """The scaled synthesis LMIs of one DG; returns (problem, Q, Yv, g2, ts).
 
     Robust L2 (bounded-real lemma with the sector as a norm-bounded uncertainty): phi^ =
@@ -422,7 +435,13 @@ def _synth_problem(sc: LocalScaling, a: float, b: float, s_vecs, bound: bool = T
     |K s_j| <= 1 for s_j = (dV, +-Z0 dI, 0)/h by [[t_j, Y], [Y^T, Q]] >= 0, Q >= t_j s_j s_j^T
     (Cauchy-Schwarz: (Y Q^-1 s)^2 <= (Y Q^-1 Y^T)(s^T Q^-1 s) <= t_j / t_j).  Bandwidth: the
     poles of A_c + e2 K^ in the disk |s^| <= disk: [[-disk Q, A_c Q + e2 Y], [*, -disk Q]] <= 0.
-    Objective: minimise g2 (the scaled local L2 gain)."""
+    Objective: minimise g2 (the scaled local L2 gain).
+
+    delta (<= 1) weighs the disturbance, E -> delta E, with g2 = delta^2 g (g the variable): the
+    L2 gain from w^ to x^ is still sqrt(g), but the storage may be scaled so that the ellipsoid of
+    the gain bound is not held by the performance block (the bound is homogeneous of degree 0
+    in (Q, Y), the block [Q, -I] is not).  delta -> 0 leaves robust stability + gain bound +
+    bandwidth: the widest set of K the bound admits."""
     Q = cp.Variable((3, 3), symmetric=True)
     Yv = cp.Variable((1, 3))
     g2 = cp.Variable()
@@ -431,16 +450,16 @@ def _synth_problem(sc: LocalScaling, a: float, b: float, s_vecs, bound: bool = T
     Ac = A + c * np.outer([1, 0, 0], [1, 0, 0])
     e1 = np.array([[1.0], [0.0], [0.0]])
     e2 = np.array([[0.0], [1.0], [0.0]])
-    E = np.hstack([e1, e2])
+    E = delta * np.hstack([e1, e2])
     AQ = Ac @ Q + e2 @ Yv
     He = AQ + AQ.T
     rob = r > 1e-12
     lam = cp.Variable() if rob else None
     top = He + (lam * (e1 @ e1.T) if rob else 0)
     rows = [[top, E] + ([r * (Q @ e1)] if rob else []) + [Q],
-            [E.T, -g2 * np.eye(2)] + ([np.zeros((2, 1))] if rob else []) + [np.zeros((2, 3))]]
+            [E.T, -(delta**2) * g2 * np.eye(2)] + ([np.zeros((2, 1))] if rob else []) + [np.zeros((2, 3))]]
     if rob:
-        rows.append([r * (e1.T @ Q), np.zeros((1, 2)), cp.reshape(-lam, (1, 1)), np.zeros((1, 3))])
+        rows.append([r * (e1.T @ Q), np.zeros((1, 2)), cp.reshape(-lam, (1, 1), order="C"), np.zeros((1, 3))])
     rows.append([Q, np.zeros((3, 2))] + ([np.zeros((3, 1))] if rob else []) + [-np.eye(3)])
     M = cp.bmat(rows)
     n = M.shape[0]
@@ -452,7 +471,7 @@ def _synth_problem(sc: LocalScaling, a: float, b: float, s_vecs, bound: bool = T
         for s in s_vecs:
             t = cp.Variable(nonneg=True)
             s = np.asarray(s, float).reshape(3, 1)
-            G = cp.bmat([[cp.reshape(t, (1, 1)), Yv], [Yv.T, Q]])
+            G = cp.bmat([[cp.reshape(t, (1, 1), order="C"), Yv], [Yv.T, Q]])
             cons += [0.5 * (G + G.T) >> 0, Q - t * (s @ s.T) >> 0]
             ts.append(t)
     if disk is not None:
@@ -470,11 +489,82 @@ def _synth_solve(sc, a, b, s_vecs, **kw):
     if min_eig(Qv) <= 0:
         return None, "Q not positive definite"
     Ks = np.linalg.solve(Qv, Yv.value.ravel())  # K^ = Y Q^-1 (Q symmetric)
-    return {"K0": sc.gain(Ks), "gamma_scaled": float(np.sqrt(max(g2.value, 0.0))), "status": prob.status}, prob.status
+    if kw.get("bound", True) and max(abs(float(Ks @ np.asarray(v, float))) for v in s_vecs) > 1.0 + 1e-6:
+        return None, "recovered gains outside the bound (inaccurate solve)"  # decided on K, not on the LMI
+    lam_v = None
+    for v in prob.variables():  # the S-procedure multiplier lam = 1/tau^ (absent when r^ = 0)
+        if v.shape == () and v.id != g2.id and v.value is not None and not v.attributes.get("nonneg"):
+            lam_v = float(v.value)
+    return {"K0": sc.gain(Ks), "gamma_scaled": float(np.sqrt(max(g2.value, 0.0))), "status": prob.status,
+            "Q": Qv, "lam": lam_v}, prob.status
+
+
+def storage_certificate(m: NetworkedModel, i: int, K: np.ndarray, sc: LocalScaling, Qs: np.ndarray, lam, a: float,
+                        b: float, lmi: "LocalLMI") -> dict | None:
+    """The analysis certificate of LocalLMI (the same matrix, SymTerms of LocalLMI.terms) for
+    gains K, built from the synthesis' storage instead of a solve, decided in numpy.
+
+    The scaled inequality holds for V^ = x^T Q^-1 x^ with tau^ = 1/lam; in physical time and
+    states it is d/dt(x~^T P1 x~) <= -|T x~|^2 + g |D_w w|^2 - tau^ L_t (r^2 V~^2 - p^2) with
+    P1 = T Q^-1 T / w0 (x^ = T x~, d/dt = w0 d/dt^, p^2 r^ ... = L_t (r^2 V~^2 - p^2)).  The physical
+    certificate takes P = c P1, tau = c tau^ L_t and the smallest gamma^2 for which the matrix is
+    negative definite (Schur complement on the w block), c by a golden search in log c.
+    Returns the LocalLMI result dict or None."""
+    T = lmi.terms(m.A_hat_i(i, K), m.C_t[i], m.L_t[i], a, b)
+    v = {k: s_.start for k, s_ in lmi.vars.slices.items()}
+    Tv = sc.T
+    P1 = (Tv[:, None] * np.linalg.inv(Qs) * Tv[None, :]) / sc.w0
+    tau1 = (1.0 / lam if lam else 0.0) * sc.L
+
+    def fill(c, g2):
+        x = np.zeros(lmi.vars.size)
+        P = c * P1
+        x[v["P00"]], x[v["P01"]], x[v["P02"]] = P[0, 0], P[0, 1], P[0, 2]
+        x[v["P11"]], x[v["P12"]], x[v["P22"]] = P[1, 1], P[1, 2], P[2, 2]
+        x[v["tau"]], x[v["g2"]] = c * tau1, g2
+        return x, P
+
+    def g2_of(c):
+        x, _ = fill(c, 0.0)
+        F = T.evaluate(x)
+        F11, F12, F22 = F[:4, :4], F[:4, 4:], F[4:, 4:]
+        d = diag_scaling(F11)
+        e11 = np.linalg.eigvalsh(F11 * d[:, None] * d[None, :])[-1]
+        if not e11 < 0:
+            return np.inf
+        S = F22 - F12.T @ np.linalg.solve(F11, F12)
+        return float(np.linalg.eigvalsh(S)[-1])
+
+    lo, hi = np.log(1e-6), np.log(1e8)
+    grid = np.linspace(lo, hi, 57)
+    vals = [g2_of(np.exp(u)) for u in grid]
+    k = int(np.argmin(vals))
+    if not np.isfinite(vals[k]):
+        return None
+    a_, b_ = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
+    for _ in range(40):  # golden section on log c
+        m1, m2 = a_ + 0.382 * (b_ - a_), a_ + 0.618 * (b_ - a_)
+        if g2_of(np.exp(m1)) < g2_of(np.exp(m2)):
+            b_ = m2
+        else:
+            a_ = m1
+    c = float(np.exp(0.5 * (a_ + b_)))
+    g2 = max(g2_of(c), 0.0) * (1 + 1e-6) + 1e-12
+    x, P = fill(c, g2 * 1.01)
+    F = T.evaluate(x)
+    D = diag_scaling(F)
+    eF = float(np.linalg.eigvalsh(F * D[:, None] * D[None, :])[-1])
+    Dp = 1.0 / np.sqrt(np.abs(np.diag(P)))
+    mP = min_eig(P * Dp[:, None] * Dp[None, :])
+    if not (eF < 0 and mP > 0):
+        return None
+    return {"P": P, "gamma": float(np.sqrt(x[v["g2"]])), "tau": float(x[v["tau"]]), "max_eig_F": eF, "min_eig_P": mP,
+            "from": "synthesis storage"}
 
 
 def synthesize_dg(m: NetworkedModel, i: int, a: float, b: float, head: float, dV: float, dI: float,
-                  lmi: "LocalLMI", name: str | None = None, disk: float = SYNTH_BANDWIDTH) -> dict:
+                  lmi: "LocalLMI", name: str | None = None, disk: float = SYNTH_BANDWIDTH,
+                  omega_max: float = SYNTH_OMEGA_MAX) -> dict:
     """K0 of DG i by the local synthesis LMI (:func:`_synth_problem`), re-checked independently:
     the exact gain bound |k_V| dV + |k_I| dI <= head [V] and the analysis certificate
     (:class:`LocalLMI`: its matrix re-evaluated in numpy, max eig < 0) of the recovered gains.
@@ -490,16 +580,28 @@ def synthesize_dg(m: NetworkedModel, i: int, a: float, b: float, head: float, dV
         raise DesignError("local (synthesis)", f"DG {name}: no converter headroom (min(u_s, V_dc - u_s) = {head:.4g} V)",
                           {"dg": name, "binding": "gain bound", "headroom_V": head})
     s_vecs = [np.array([dV, sgn * sc.Z0 * dI, 0.0]) / head for sgn in (1.0, -1.0)]
-    r, status = _synth_solve(sc, a, b, s_vecs, disk=disk)
+    disk = min(disk, omega_max / sc.w0)  # in units of w0
+    r, status = None, "not solved"
+    for delta in SYNTH_DELTAS:  # the plain objective first; smaller delta where the gain bound holds it
+        r, status = _synth_solve(sc, a, b, s_vecs, disk=disk, delta=delta)
+        if r is not None:
+            r["delta"] = delta
+            break
     if r is not None:
         K = r["K0"]
         used = abs(K[0]) * dV + abs(K[1]) * dI
         cert = lmi.solve(m.A_hat_i(i, K), m.C_t[i], m.L_t[i], a, b)
+        if cert is None or not cert["max_eig_F"] < 0:  # the solve failed: the synthesis' own storage
+            cert = storage_certificate(m, i, K, sc, r["Q"], r["lam"], a, b, lmi)
         if used <= head * (1 + 1e-9) and cert is not None and cert["max_eig_F"] < 0:
-            return {"K0": K, "local": cert, "gamma_scaled": r["gamma_scaled"], "status": r["status"],
+            return {"K0": K, "local": cert, "gamma_scaled": r["gamma_scaled"], "status": r["status"], "delta": r["delta"],
                     "gain_used_V": float(used), "headroom_V": float(head)}
-        status = (f"recovered gains fail the re-check (gain bound {used:.4g} of {head:.4g} V, certificate "
-                  f"{'none' if cert is None else format(cert['max_eig_F'], '.3e')})")
+        from .errormodel import DesignError
+        raise DesignError("local (synthesis)", f"DG {name}: the synthesised gains K0 = {np.round(K, 5).tolist()} fail "
+                          f"the independent re-check (gain bound {used:.4g} of {head:.4g} V; certificate "
+                          f"{'none' if cert is None else 'max eig ' + format(cert['max_eig_F'], '.3e')})",
+                          {"dg": name, "binding": "re-check", "K0": K.tolist(), "gain_used_V": float(used),
+                           "headroom_V": float(head)})
     raise _no_local_controller(sc, a, b, s_vecs, head, dV, dI, name, status, disk)
 
 
@@ -512,27 +614,44 @@ def _no_local_controller(sc, a, b, s_vecs, head, dV, dI, name, status, disk):
     from .errormodel import DesignError
     near = {"dg": name, "synthesis_status": status, "sector_S": [float(a), float(b)], "headroom_V": float(head),
             "window_dV_V": float(dV), "window_dI_A": float(dI), "w0_rad_s": float(sc.w0), "Z0_ohm": float(sc.Z0)}
-    r, _ = _synth_solve(sc, a, b, s_vecs, bound=False, disk=disk)
+    d_min = SYNTH_DELTAS[-1]
+    r, _ = _synth_solve(sc, a, b, s_vecs, bound=False, disk=disk, delta=d_min)
     if r is not None:
-        K = r["K0"]
-        need = float(abs(K[0]) * dV + abs(K[1]) * dI)
-        near.update(binding="gain bound", K0_without_bound=K.tolist(), headroom_needed_V=need)
-        return DesignError("local (synthesis)", f"DG {name}: no local controller within the gain bound: the "
-                           f"synthesis without it needs |k_V| dV + |k_I| dI = {need:.4g} V of a headroom of "
-                           f"{head:.4g} V (binding: gain bound)", near)
-    r, _ = _synth_solve(sc, a, b, s_vecs, bound=False, disk=None)
+        # the smallest headroom (a factor beta of the available one) with which the synthesis
+        # is feasible: bisection on beta in [1, 2^k] (s_j / beta)
+        lo, hi = 1.0, None
+        for k in range(1, 12):
+            if _synth_solve(sc, a, b, [v / 2.0**k for v in s_vecs], disk=disk, delta=d_min)[0] is not None:
+                hi = 2.0**k
+                break
+            lo = 2.0**k
+        if hi is not None:
+            for _ in range(6):
+                mid = np.sqrt(lo * hi)
+                if _synth_solve(sc, a, b, [v / mid for v in s_vecs], disk=disk, delta=d_min)[0] is not None:
+                    hi = mid
+                else:
+                    lo = mid
+        need = None if hi is None else float(hi * head)
+        near.update(binding="gain bound", headroom_needed_V=need)
+        return DesignError("local (synthesis)", f"DG {name}: no local controller within the gain bound "
+                           f"|k_V| dV + |k_I| dI <= {head:.4g} V (dV = {dV:.4g} V, dI = {dI:.4g} A): the synthesis "
+                           f"needs a headroom of {'more than 2048x' if need is None else format(need, '.4g') + ' V'} "
+                           "(binding: gain bound)", near)
+    r, _ = _synth_solve(sc, a, b, s_vecs, bound=False, disk=None, delta=d_min)
     if r is not None:
-        near.update(binding="bandwidth", K0_without_bandwidth=r["K0"].tolist(), disk_rad_s=float(disk * sc.w0))
+        near.update(binding="bandwidth", disk_rad_s=float(disk * sc.w0))
         return DesignError("local (synthesis)", f"DG {name}: no local controller with its poles in |s| <= "
-                           f"{disk * sc.w0:.4g} rad/s ({disk:g} w0) (binding: bandwidth)", near)
+                           f"{disk * sc.w0:.4g} rad/s (min(4 w0, {SYNTH_OMEGA_MAX:g} rad/s), w0 = {sc.w0:.4g} rad/s; "
+                           "binding: bandwidth)", near)
     c, h = 0.5 * (a + b), 0.5 * (b - a)
     lo, hi = 0.0, 1.0
-    if _synth_solve(sc, c, c, s_vecs, bound=False, disk=None)[0] is None:
+    if _synth_solve(sc, c, c, s_vecs, bound=False, disk=None, delta=d_min)[0] is None:
         lo = None
     else:
         for _ in range(8):
             mid = 0.5 * (lo + hi)
-            if _synth_solve(sc, c - mid * h, c + mid * h, s_vecs, bound=False, disk=None)[0] is None:
+            if _synth_solve(sc, c - mid * h, c + mid * h, s_vecs, bound=False, disk=None, delta=d_min)[0] is None:
                 hi = mid
             else:
                 lo = mid
@@ -555,7 +674,7 @@ def synthesize_gains(m: NetworkedModel, states, sector: Sector, heads: np.ndarra
                           lmi, None if names is None else names[i], disk)
         K0[i] = r["K0"]
         res.append(r["local"])
-        per.append({k: r[k] for k in ("gamma_scaled", "status", "gain_used_V", "headroom_V")})
+        per.append({k: r[k] for k in ("gamma_scaled", "status", "delta", "gain_used_V", "headroom_V")})
     sig = network_decay(m, K0, states, sector.Y_A)
     return {"K0": K0, "local": res, "omega": None, "zeta": None, "alpha": None, "family": "synthesis",
             "method": "synthesis", "tried": per, "decay": float(sig.min()), "decay_states": sig.tolist(),

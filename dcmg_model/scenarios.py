@@ -157,27 +157,26 @@ class Family:
 
 FAMILIES = {
     "paper": Family("paper", V_REF, V_DC, NOMINAL, description="the paper's ranges (today's random grids)"),
-    # 24 V vehicle / e-mobility bus: small ceramic/film filters, short heavy cables
+    # 24 V vehicle bus (ISO 16750-2 24 V class; docs/model.md "Parameter families")
     "lv24": Family("lv24", 24.0, 48.0, {
-        "R_t": (0.01, 0.3), "L_t": (47e-6, 0.3), "C_t": (470e-6, 0.3), "P_n": (1.0, 0.3),
+        "R_t": (0.01, 0.3), "L_t": (220e-6, 0.3), "C_t": (10e-3, 0.3), "P_n": (1.0, 0.3),
         "R_L": (2.0, 0.2), "I_L": (0.2, 0.2), "P_L": (0.2, 0.2),
         "R_l": (5e-3, 0.5), "L_l": (2e-6, 0.5)}, per_unit=True,
-        description="24 V vehicle bus (ISO 16750-2 24 V class): 0.7-1.3 kW converters, 47 uH / 470 uF "
-                    "filters, 1-2 m cables of a few mOhm"),
-    # 48 V telecom / server rack bus
-    "telecom48": Family("telecom48", 48.0, 60.0, {
-        "R_t": (0.02, 0.3), "L_t": (220e-6, 0.3), "C_t": (4.7e-3, 0.3), "P_n": (3.0, 0.3),
+        description="24 V vehicle bus: 0.7-1.3 kW converters on 48 V, 220 uH / 10 mF, 1-3 m cables"),
+    # 48 V telecom / rack bus (ETSI EN 300 132-2)
+    "telecom48": Family("telecom48", 48.0, 100.0, {
+        "R_t": (0.02, 0.3), "L_t": (470e-6, 0.3), "C_t": (4.7e-3, 0.3), "P_n": (3.0, 0.3),
         "R_L": (2.0, 0.2), "I_L": (0.2, 0.2), "P_L": (0.3, 0.2),
         "R_l": (0.02, 0.5), "L_l": (10e-6, 0.5)}, per_unit=True,
-        description="48 V telecom / rack bus (ETSI EN 300 132-2): 2-4 kW rectifier modules, 220 uH / "
-                    "4.7 mF, 10-30 m of busbar or cable"),
-    # 380 V building / data-centre bus
+        description="48 V telecom / rack bus: 2-4 kW rectifiers (100 V equivalent input), 470 uH / 4.7 mF, "
+                    "10-30 m busbar or cable"),
+    # 380 V building / data-centre bus (ETSI EN 300 132-3-1, EMerge Alliance 380 V DC)
     "dc380": Family("dc380", 380.0, 700.0, {
         "R_t": (0.1, 0.3), "L_t": (2e-3, 0.3), "C_t": (1e-3, 0.3), "P_n": (20.0, 0.3),
         "R_L": (2.0, 0.2), "I_L": (0.2, 0.2), "P_L": (0.3, 0.2),
         "R_l": (0.05, 0.5), "L_l": (50e-6, 0.5)}, per_unit=True,
-        description="380 V building / data-centre bus (ETSI EN 300 132-3-1, EMerge Alliance 380 V): "
-                    "14-26 kW converters, 2 mH / 1 mF, 50-200 m feeders"),
+        description="380 V building / data-centre bus: 14-26 kW converters on a 700 V link, 2 mH / 1 mF, "
+                    "50-200 m feeders"),
 }
 
 
