@@ -26,9 +26,15 @@ def add_design_parser(subparsers) -> argparse.ArgumentParser:
                               description="Co-design a grid: the operating point (V_r, I_s), the local "
                                           "controllers and their certificates, the consensus gains and which "
                                           "communication links exist; writes design.json and a topology figure.")
-    p.add_argument("--scenario", required=True, help="built-in name (paper, random) or a TOML file")
+    p.add_argument("--scenario", required=True, help="built-in name (paper, random, authors6) or a TOML file")
     p.add_argument("--n", type=int, default=None, help="number of DGs (random)")
     p.add_argument("--seed", type=int, default=None, help="seed (random)")
+    p.add_argument("--family", default=None,
+                   help="parameter family of the random grid: paper (default), lv24, telecom48, dc380 "
+                        "(docs/model.md 'Parameter families')")
+    p.add_argument("--local-method", choices=("auto", "scan", "synthesis"), default="auto",
+                   help="robust local stage: the pole-placement scan, the synthesis LMI, or auto (the scan where "
+                        "it meets the decay requirement with a stable 1 ms sampled loop, else the synthesis)")
     p.add_argument("--formulation", choices=("paper", "robust"), default="robust",
                    help="paper: the paper's local and global LMIs as printed; robust: searched local gains "
                         "with LMI certificates and the network dissipation LMI (docs/formulations.md)")
@@ -185,8 +191,8 @@ def cmd_design(args) -> int:
     from .pipeline import Designer, resolve
     warnings.filterwarnings("ignore", module="cvxpy")
     try:
-        src = resolve(args.scenario, args.n, args.seed)
-        opts = Options(structure=args.structure)
+        src = resolve(args.scenario, args.n, args.seed, getattr(args, "family", None))
+        opts = Options(structure=args.structure, local_method=getattr(args, "local_method", "auto"))
         designer = Designer(args.formulation, args.graph, opts)
         ver = not getattr(args, "no_verify", False)
         N = (src.grid if isinstance(src, Scenario) else src).N

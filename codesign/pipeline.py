@@ -41,13 +41,16 @@ from .problem import Options, Problem, Solution
 from .solve import blas_threads, cold_starts
 
 
-def resolve(source, n: int | None = None, seed: int | None = None) -> Scenario | Grid:
-    """A Scenario/Grid as given, or a built-in name / TOML file (random takes n, seed)."""
+def resolve(source, n: int | None = None, seed: int | None = None, family: str | None = None) -> Scenario | Grid:
+    """A Scenario/Grid as given, or a built-in name / TOML file (random takes n, seed and a
+    parameter family, dcmg_model.scenarios.FAMILIES)."""
     if isinstance(source, (Scenario, Grid)):
         return source
     kw = {}
     if source == "random":
-        kw = {"N": n or 4, "seed": seed or 0}
+        kw = {"N": n or 4, "seed": seed or 0, "family": family or "paper"}
+    elif family is not None:
+        raise GridError(f"family = {family!r} applies only to the random scenario, not {source!r}")
     return _scenarios.get(source, **kw)
 
 
