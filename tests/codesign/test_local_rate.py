@@ -96,7 +96,8 @@ def test_no_candidate_beats_the_line_limit(paper_design):
 
 def test_unreachable_requirement_is_reported_not_dropped():
     sc = scenarios.paper()
-    D = Designer("robust", "soft", Options(decay_rate=5.0))  # above the line limit 1.67 1/s
+    # the scan's own report (local_method 'scan'; 'auto' is checked below)
+    D = Designer("robust", "soft", Options(decay_rate=5.0, local_method="scan"))  # above the line limit 1.67 1/s
     p = D.problem(sc)
     loc = D.form.local(p)
     assert loc["decay_met"] is False and loc["decay_required"] == 5.0
@@ -107,6 +108,13 @@ def test_unreachable_requirement_is_reported_not_dropped():
     assert len(chosen) == 1 and "gamma_local_max" in chosen[0]
     faster = [t for t in loc["tried"] if t.get("decay_nominal", -1.0) > chosen[0]["decay_nominal"]]
     assert all(t.get("reason") == "no local certificate" for t in faster)
+    # 'auto': the scan's fastest candidate is not stable sampled at 1 ms, so the synthesis is
+    # kept (issue 14); the requirement is still reported as not met
+    Da = Designer("robust", "soft", Options(decay_rate=5.0))
+    auto = Da.form.local(Da.problem(sc))
+    assert loc["sampled_radius"] > 1.0
+    assert auto["method"] == "synthesis" and auto["sampled_radius"] < 1.0 and auto["scan_decay"] == loc["decay"]
+    assert auto["decay_met"] is False and auto["decay_required"] == 5.0 and auto["decay"] < auto["line_limit"]
 
 
 @pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf")])

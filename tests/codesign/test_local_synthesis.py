@@ -102,3 +102,12 @@ def test_no_local_controller_names_dg_binding_and_figures():
 def test_bad_local_method_is_named():
     with pytest.raises(ValueError, match="local_method = 'lmi'"):
         Designer(options=Options(local_method="lmi")).design(scenarios.paper())
+
+
+def test_resolve_family_and_bad_use():
+    from codesign.pipeline import resolve
+    from dcmg_model.schema import GridError
+    sc = resolve("random", 5, 2, "telecom48")
+    assert sc.grid.V_ref == 48.0 and sc.grid.N == 5 and sc.grid.name == "random-telecom48-N5-s2"
+    with pytest.raises(GridError, match="family = 'dc380' applies only to the random scenario"):
+        resolve("paper", None, None, "dc380")
