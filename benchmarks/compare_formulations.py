@@ -100,7 +100,18 @@ def design_and_verify(sc, options=None) -> dict:
 
 def families_main(a) -> None:
     from codesign.formulations import Options
-    fams = a.family or [f for f in scenarios.FAMILIES]
+    if a.merge:  # combine the results of several runs (e.g. one process per family), then the table
+        res = {"families": {}, "commit": None}
+        for f in a.merge:
+            r = json.loads(Path(f).read_text())
+            res["families"].update(r.get("families", {}))
+            for k in ("authors6", "paper", "commit"):
+                if r.get(k) is not None:
+                    res[k] = r[k]
+        Path(a.out).with_name("compare_families.json").write_text(json.dumps(res, indent=1, default=float))
+        return families_table(a, res)
+    fams = a.family if a.family is not None else [f for f in scenarios.FAMILIES]
+    fams = [f for f in fams if f != "none"]
     res = {"families": {}, "commit": None}
     try:
         import subprocess
@@ -118,14 +129,21 @@ def families_main(a) -> None:
             print(f"{fam:10s} seed {s_:2d} N {N:2d} certified={r['certified']!s:5s} verified={r['verified']!s:5s} "
                   f"local={r.get('local_method')} t={r['time_s']:.1f}s {r.get('reason') or ''}", flush=True)
         res["families"][fam] = lst
-    res["authors6"] = design_and_verify(scenarios.authors6())
-    print("authors6", {k: res["authors6"].get(k) for k in ("certified", "verified", "local_method", "gamma", "hinf",
-                                                           "reason")}, flush=True)
-    res["paper"] = {"scan (today)": design_and_verify(scenarios.paper(), Options(local_method="scan")),
-                    "synthesis": design_and_verify(scenarios.paper(), Options(local_method="synthesis"))}
-    out = Path(a.out).with_name("compare_families.json")
+    if not a.no_extras:
+        res["authors6"] = design_and_verify(scenarios.authors6())
+        print("authors6", {k: res["authors6"].get(k) for k in ("certified", "verified", "local_method", "gamma",
+                                                               "hinf", "reason")}, flush=True)
+        res["paper"] = {"scan (today)": design_and_verify(scenarios.paper(), Options(local_method="scan")),
+                        "synthesis": design_and_verify(scenarios.paper(), Options(local_method="synthesis"))}
+    name = "compare_families.json" if a.family is None else f"compare_families-{'-'.join(a.family)}.json"
+    out = Path(a.out).with_name(name)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=1, default=float))
+    if a.family is None:
+        families_table(a, res)
+
+
+def families_table(a, res) -> None:
     rows = ["| family | grids | certified | certified and verified | local stage (scan / synthesis) | median gamma | "
             "median design time [s] |", "|---|---|---|---|---|---|---|"]
     for fam, lst in res["families"].items():
@@ -137,7 +155,7 @@ def families_main(a) -> None:
         t = [r.get("design_s", r["time_s"]) for r in lst]
         rows.append(f"| {fam} | {len(lst)} | {nc} | {nv} ({100 * nv / max(len(lst), 1):.0f} %) | {ns} / {ny} | "
                     f"{statistics.median(g) if g else float('nan'):.4g} | {statistics.median(t):.2f} |")
-    a6 = res["authors6"]
+    a6 = res.get("authors6") or {"certified": False, "verified": False, "time_s": float("nan")}
     rows.append(f"| authors6 (own load steps) | 1 | {int(a6['certified'])} | {int(a6['certified'] and a6['verified'])} | "
                 f"{a6.get('local_method')} | {a6.get('gamma', float('nan')):.4g} | {a6.get('design_s', a6['time_s']):.2f} |")
     txt = "\n".join(rows)
@@ -147,7 +165,7 @@ def families_main(a) -> None:
     pr = ["", "Paper grid, today's scan next to the local synthesis (verify with the simulation):", "",
           "| local stage | certified | verified | gamma | H-inf | K0 (DG1) | transient dev. per event [V] | "
           "max dev. per event [V] | sharing spread at stage end [%] |", "|---|---|---|---|---|---|---|---|---|"]
-    for k, r in res["paper"].items():
+    for k, r in (res.get("paper") or {}).items():
         if r.get("gamma") is None:
             pr.append(f"| {k} | {r['certified']} | {r['verified']} | - | - | - | - | - | {r.get('reason')} |")
             continue
@@ -173,7 +191,9 @@ def main(argv=None):
     ap.add_argument("--n-grids", type=int, default=50)
     ap.add_argument("--families", action="store_true", help="the per-family certified-and-verified rate (issue 14)")
     ap.add_argument("--family-grids", type=int, default=20)
-    ap.add_argument("--family", action="append", default=None, help="only this family (repeatable)")
+    ap.add_argument("--family", action="append", default=None, help="only this family (repeatable; 'none': no family)")
+    ap.add_argument("--no-extras", action="store_true", help="--families without the authors' set and the paper grid")
+    ap.add_argument("--merge", nargs="+", default=None, help="--families: combine these result files into the table")
     ap.add_argument("--no-docs", action="store_true")
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/compare_formulations.json"))
     ap.add_argument("--from-json", default=None, help="re-make the table from saved results (no solving)")

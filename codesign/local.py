@@ -422,7 +422,7 @@ class LocalScaling:
 
 def _synth_problem(sc: LocalScaling, a: float, b: float, s_vecs, bound: bool = True, disk: float | None = SYNTH_BANDWIDTH,
                    eps: float = SYNTH_EPS, delta: float = 1.0):
-    """The scaled synthesis LMIs of one DG; returns (problem, Q, Yv, g2, ts).
+    """The scaled synthesis LMIs of one DG; returns (problem, Q, Yv, g2, ts, lam).
 
     Robust L2 (bounded-real lemma with the sector as a norm-bounded uncertainty): phi^ =
     c^ V^ + p, |p| <= r^ |V^|, c^ = Z0 (a+b)/2, r^ = Z0 (b-a)/2, A_c = A^ + c^ e1 e1^T,
@@ -477,11 +477,12 @@ def _synth_problem(sc: LocalScaling, a: float, b: float, s_vecs, bound: bool = T
     if disk is not None:
         D = cp.bmat([[-disk * Q, AQ], [AQ.T, -disk * Q]])
         cons.append(0.5 * (D + D.T) << 0)
-    return cp.Problem(cp.Minimize(g2), cons), Q, Yv, g2, ts
+    return cp.Problem(cp.Minimize(g2), cons), Q, Yv, g2, ts, lam
 
 
 def _synth_solve(sc, a, b, s_vecs, **kw):
-    prob, Q, Yv, g2, _ = _synth_problem(sc, a, b, s_vecs, **kw)
+    """Solve the synthesis LMIs; ({K0, gamma_scaled, status, Q, lam}, status) or (None, status)."""
+    prob, Q, Yv, g2, _, lam = _synth_problem(sc, a, b, s_vecs, **kw)
     st = solve(prob)
     if st.startswith("solver_error") or prob.status not in ("optimal", "optimal_inaccurate") or Q.value is None:
         return None, prob.status
@@ -491,10 +492,7 @@ def _synth_solve(sc, a, b, s_vecs, **kw):
     Ks = np.linalg.solve(Qv, Yv.value.ravel())  # K^ = Y Q^-1 (Q symmetric)
     if kw.get("bound", True) and max(abs(float(Ks @ np.asarray(v, float))) for v in s_vecs) > 1.0 + 1e-6:
         return None, "recovered gains outside the bound (inaccurate solve)"  # decided on K, not on the LMI
-    lam_v = None
-    for v in prob.variables():  # the S-procedure multiplier lam = 1/tau^ (absent when r^ = 0)
-        if v.shape == () and v.id != g2.id and v.value is not None and not v.attributes.get("nonneg"):
-            lam_v = float(v.value)
+    lam_v = None if lam is None else float(lam.value)  # the S-procedure multiplier 1/tau^ (none when r^ = 0)
     return {"K0": sc.gain(Ks), "gamma_scaled": float(np.sqrt(max(g2.value, 0.0))), "status": prob.status,
             "Q": Qv, "lam": lam_v}, prob.status
 
