@@ -141,7 +141,13 @@ class LocalLMI:
     the exact inputs: the same DG, gains and sector give the same LMI and the same answer, so a
     long-lived instance re-checks kept gains of an unchanged sector without a solve."""
 
-    def __init__(self, structure_P: str = "free", eps: float = 1e-6):
+    def __init__(self, structure_P: str = "free", eps: float = 1e-6, accept_inaccurate: bool = False):
+        # accept_inaccurate: a solve that ends 'optimal_inaccurate' is kept when its matrix,
+        # re-evaluated in numpy, is negative definite and P > 0 (the certificate is that
+        # evaluation, never the status); the scan keeps the strict default (its candidates, and
+        # so the paper design, unchanged), the synthesis' re-check and kept gains use it
+        # (small filters, w0 ~ 1e4 rad/s: Clarabel reports 'inaccurate' on a valid point)
+        self.accept_inaccurate = accept_inaccurate
         self.memo = {}
         self.vars = VarIndex()
         for nm in ("P00", "P01", "P02", "P11", "P12", "P22", "tau", "g2"):
@@ -227,13 +233,17 @@ class LocalLMI:
         self.Pm.set(Dp, vs, Tp)
         if solve(self.prob).startswith("solver_error"):
             return None
-        if self.prob.status not in ("optimal",) or self.x.value is None:
+        ok_status = ("optimal", "optimal_inaccurate") if self.accept_inaccurate else ("optimal",)
+        if self.prob.status not in ok_status or self.x.value is None:
             return None
         xv = self.x.value * vs
         P = np.array([[xv[v["P00"]], xv[v["P01"]], xv[v["P02"]]],
                       [xv[v["P01"]], xv[v["P11"]], xv[v["P12"]]],
                       [xv[v["P02"]], xv[v["P12"]], xv[v["P22"]]]])
         Fm = T.evaluate(xv, D)
+        if self.prob.status != "optimal" and not (np.linalg.eigvalsh(Fm)[-1] < 0
+                                                  and min_eig(P * Dp[:, None] * Dp[None, :]) > 0):
+            return None
         return {"P": P, "gamma": float(np.sqrt(max(xv[v["g2"]], 0.0))), "tau": float(xv[v["tau"]]),
                 "max_eig_F": float(np.linalg.eigvalsh(Fm)[-1]), "min_eig_P": min_eig(P * Dp[:, None] * Dp[None, :])}
 
@@ -370,3 +380,307 @@ def choose_gains(m: NetworkedModel, G: np.ndarray, states, sector: Sector, patte
     return {"K0": K0, "local": res, "omega": ent["omega"], "zeta": ent["zeta"], "alpha": ent["alpha"],
             "family": family, "tried": tried, "decay": float(sig.min()), "decay_states": sig.tolist(), "decay_required": req,
             "decay_met": bool(sig.min() >= req), "line_limit": line_limit(m)}
+
+
+# ------------------------------------------------------------------ local synthesis by LMI (issue 14)
+# Th:Local_CPL as a synthesis: the same dissipation inequality as LocalLMI (storage x~^T P x~,
+# sector S-procedure on phi, L2 gain from (w_v, w_c) to x~), with K0 a decision variable through
+# the change of variables Q = P^-1, Y = K Q (docs/theory.md §3.1b).
+SYNTH_BANDWIDTH = 4.0  # closed-loop poles (mid-sector) in |s| <= 4 w0, w0 = 1/sqrt(L_t C_t) [-] ...
+SYNTH_OMEGA_MAX = 800.0  # ... and |s| <= 800 rad/s [rad/s]: the controllers run at h = 1 ms (services),
+# a loop faster than about 1/h is not realisable by the sampled law (the scan's paper design: 600 rad/s)
+SYNTH_EPS = 1e-6  # strictness margin of the scaled LMIs
+SYNTH_DELTAS = (1.0, 0.1, 0.01)  # disturbance weights tried in turn (see _synth_problem)
+
+
+@dataclass
+class LocalScaling:
+    """Energy/time scaling of one DG (errata 10 applied to the synthesis): states
+    x^ = T x~, T = diag(sqrt C_t, sqrt L_t, sqrt C_t w0), time t^ = w0 t, w0 = 1/sqrt(L_t C_t)
+    [rad/s]; input u^ = sqrt(C_t) u [V sqrt(F)]; phi^ = sqrt(L_t) phi, w^ = [sqrt L_t w_v,
+    sqrt C_t w_c]; sector slopes in units of Z0 = sqrt(L_t / C_t) [ohm].  In these units the
+    open loop is [[-Y_A Z0, 1, 0], [-1, -R_t/Z0, 0], [1, 0, 0]], input e2, phi^ and w^ enter
+    as e1 and [e1, e2]: every entry O(1) for any C_t, L_t (1e-4..1 F, 1e-5..1e-1 H)."""
+
+    C: float
+    L: float
+    R: float
+    Y_A: float
+
+    @property
+    def w0(self):
+        return 1.0 / np.sqrt(self.L * self.C)
+
+    @property
+    def Z0(self):
+        return np.sqrt(self.L / self.C)
+
+    @property
+    def T(self):
+        return np.array([np.sqrt(self.C), np.sqrt(self.L), np.sqrt(self.C) * self.w0])
+
+    def A(self) -> np.ndarray:
+        return np.array([[-self.Y_A * self.Z0, 1.0, 0.0], [-1.0, -self.R / self.Z0, 0.0], [1.0, 0.0, 0.0]])
+
+    def gain(self, Ks: np.ndarray) -> np.ndarray:
+        """K0 [k_V, k_I, k_v] (V/V, V/A, V/(V s)) from the scaled gain K^ (u^ = K^ x^)."""
+        return np.asarray(Ks, float).ravel() * self.T / np.sqrt(self.C)
+
+
+def _synth_problem(sc: LocalScaling, a: float, b: float, s_vecs, bound: bool = True, disk: float | None = SYNTH_BANDWIDTH,
+                   eps: float = SYNTH_EPS, delta: float = 1.0):
+    """The scaled synthesis LMIs of one DG; returns (problem, Q, Yv, g2, ts, lam).
+
+    Robust L2 (bounded-real lemma with the sector as a norm-bounded uncertainty): phi^ =
+    c^ V^ + p, |p| <= r^ |V^|, c^ = Z0 (a+b)/2, r^ = Z0 (b-a)/2, A_c = A^ + c^ e1 e1^T,
+
+        [[He(A_c Q + e2 Y) + lam e1 e1^T, E, r^ Q e1, Q],
+         [E^T, -g2 I_2, 0, 0], [r^ e1^T Q, 0, -lam, 0], [Q, 0, 0, -I_3]]  <=  -eps I
+
+    (congruence diag(Q, 1, I) and two Schur complements of the analysis LMI of LocalLMI with
+    lam = 1/tau: exactly the same condition).  Gain bound (converter headroom h, window dV, dI):
+    |K s_j| <= 1 for s_j = (dV, +-Z0 dI, 0)/h by [[t_j, Y], [Y^T, Q]] >= 0, Q >= t_j s_j s_j^T
+    (Cauchy-Schwarz: (Y Q^-1 s)^2 <= (Y Q^-1 Y^T)(s^T Q^-1 s) <= t_j / t_j).  Bandwidth: the
+    poles of A_c + e2 K^ in the disk |s^| <= disk: [[-disk Q, A_c Q + e2 Y], [*, -disk Q]] <= 0.
+    Objective: minimise g2 (the scaled local L2 gain).
+
+    delta (<= 1) weighs the disturbance, E -> delta E, with g2 = delta^2 g (g the variable): the
+    L2 gain from w^ to x^ is still sqrt(g), but the storage may be scaled so that the ellipsoid of
+    the gain bound is not held by the performance block (the bound is homogeneous of degree 0
+    in (Q, Y), the block [Q, -I] is not).  delta -> 0 leaves robust stability + gain bound +
+    bandwidth: the widest set of K the bound admits."""
+    Q = cp.Variable((3, 3), symmetric=True)
+    Yv = cp.Variable((1, 3))
+    g2 = cp.Variable()
+    A = sc.A()
+    c, r = sc.Z0 * 0.5 * (a + b), sc.Z0 * 0.5 * (b - a)
+    Ac = A + c * np.outer([1, 0, 0], [1, 0, 0])
+    e1 = np.array([[1.0], [0.0], [0.0]])
+    e2 = np.array([[0.0], [1.0], [0.0]])
+    E = delta * np.hstack([e1, e2])
+    AQ = Ac @ Q + e2 @ Yv
+    He = AQ + AQ.T
+    rob = r > 1e-12
+    lam = cp.Variable() if rob else None
+    top = He + (lam * (e1 @ e1.T) if rob else 0)
+    rows = [[top, E] + ([r * (Q @ e1)] if rob else []) + [Q],
+            [E.T, -(delta**2) * g2 * np.eye(2)] + ([np.zeros((2, 1))] if rob else []) + [np.zeros((2, 3))]]
+    if rob:
+        rows.append([r * (e1.T @ Q), np.zeros((1, 2)), cp.reshape(-lam, (1, 1), order="C"), np.zeros((1, 3))])
+    rows.append([Q, np.zeros((3, 2))] + ([np.zeros((3, 1))] if rob else []) + [-np.eye(3)])
+    M = cp.bmat(rows)
+    n = M.shape[0]
+    cons = [0.5 * (M + M.T) << -eps * np.eye(n), Q >> eps * np.eye(3)]
+    if rob:
+        cons.append(lam >= eps)
+    ts = []
+    if bound:
+        for s in s_vecs:
+            t = cp.Variable(nonneg=True)
+            s = np.asarray(s, float).reshape(3, 1)
+            G = cp.bmat([[cp.reshape(t, (1, 1), order="C"), Yv], [Yv.T, Q]])
+            cons += [0.5 * (G + G.T) >> 0, Q - t * (s @ s.T) >> 0]
+            ts.append(t)
+    if disk is not None:
+        D = cp.bmat([[-disk * Q, AQ], [AQ.T, -disk * Q]])
+        cons.append(0.5 * (D + D.T) << 0)
+    return cp.Problem(cp.Minimize(g2), cons), Q, Yv, g2, ts, lam
+
+
+def _synth_solve(sc, a, b, s_vecs, **kw):
+    """Solve the synthesis LMIs; ({K0, gamma_scaled, status, Q, lam}, status) or (None, status)."""
+    prob, Q, Yv, g2, _, lam = _synth_problem(sc, a, b, s_vecs, **kw)
+    st = solve(prob)
+    if st.startswith("solver_error") or prob.status not in ("optimal", "optimal_inaccurate") or Q.value is None:
+        return None, prob.status
+    Qv = 0.5 * (Q.value + Q.value.T)
+    if min_eig(Qv) <= 0:
+        return None, "Q not positive definite"
+    Ks = np.linalg.solve(Qv, Yv.value.ravel())  # K^ = Y Q^-1 (Q symmetric)
+    if kw.get("bound", True) and max(abs(float(Ks @ np.asarray(v, float))) for v in s_vecs) > 1.0 + 1e-6:
+        return None, "recovered gains outside the bound (inaccurate solve)"  # decided on K, not on the LMI
+    lam_v = None if lam is None else float(lam.value)  # the S-procedure multiplier 1/tau^ (none when r^ = 0)
+    return {"K0": sc.gain(Ks), "gamma_scaled": float(np.sqrt(max(g2.value, 0.0))), "status": prob.status,
+            "Q": Qv, "lam": lam_v}, prob.status
+
+
+def storage_certificate(m: NetworkedModel, i: int, K: np.ndarray, sc: LocalScaling, Qs: np.ndarray, lam, a: float,
+                        b: float, lmi: "LocalLMI") -> dict | None:
+    """The analysis certificate of LocalLMI (the same matrix, SymTerms of LocalLMI.terms) for
+    gains K, built from the synthesis' storage instead of a solve, decided in numpy.
+
+    The scaled inequality holds for V^ = x^T Q^-1 x^ with tau^ = 1/lam; in physical time and
+    states it is d/dt(x~^T P1 x~) <= -|T x~|^2 + g |D_w w|^2 - tau^ L_t (r^2 V~^2 - p^2) with
+    P1 = T Q^-1 T / w0 (x^ = T x~, d/dt = w0 d/dt^, p^2 r^ ... = L_t (r^2 V~^2 - p^2)).  The physical
+    certificate takes P = c P1, tau = c tau^ L_t and the smallest gamma^2 for which the matrix is
+    negative definite (Schur complement on the w block), c by a golden search in log c.
+    Returns the LocalLMI result dict or None."""
+    T = lmi.terms(m.A_hat_i(i, K), m.C_t[i], m.L_t[i], a, b)
+    v = {k: s_.start for k, s_ in lmi.vars.slices.items()}
+    Tv = sc.T
+    P1 = (Tv[:, None] * np.linalg.inv(Qs) * Tv[None, :]) / sc.w0
+    tau1 = (1.0 / lam if lam else 0.0) * sc.L
+
+    def fill(c, g2):
+        x = np.zeros(lmi.vars.size)
+        P = c * P1
+        x[v["P00"]], x[v["P01"]], x[v["P02"]] = P[0, 0], P[0, 1], P[0, 2]
+        x[v["P11"]], x[v["P12"]], x[v["P22"]] = P[1, 1], P[1, 2], P[2, 2]
+        x[v["tau"]], x[v["g2"]] = c * tau1, g2
+        return x, P
+
+    def g2_of(c):
+        x, _ = fill(c, 0.0)
+        F = T.evaluate(x)
+        F11, F12, F22 = F[:4, :4], F[:4, 4:], F[4:, 4:]
+        d = diag_scaling(F11)
+        e11 = np.linalg.eigvalsh(F11 * d[:, None] * d[None, :])[-1]
+        if not e11 < 0:
+            return np.inf
+        S = F22 - F12.T @ np.linalg.solve(F11, F12)
+        return float(np.linalg.eigvalsh(S)[-1])
+
+    lo, hi = np.log(1e-6), np.log(1e8)
+    grid = np.linspace(lo, hi, 57)
+    vals = [g2_of(np.exp(u)) for u in grid]
+    k = int(np.argmin(vals))
+    if not np.isfinite(vals[k]):
+        return None
+    a_, b_ = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
+    for _ in range(40):  # golden section on log c
+        m1, m2 = a_ + 0.382 * (b_ - a_), a_ + 0.618 * (b_ - a_)
+        if g2_of(np.exp(m1)) < g2_of(np.exp(m2)):
+            b_ = m2
+        else:
+            a_ = m1
+    c = float(np.exp(0.5 * (a_ + b_)))
+    g2 = max(g2_of(c), 0.0) * (1 + 1e-6) + 1e-12
+    x, P = fill(c, g2 * 1.01)
+    F = T.evaluate(x)
+    D = diag_scaling(F)
+    eF = float(np.linalg.eigvalsh(F * D[:, None] * D[None, :])[-1])
+    Dp = 1.0 / np.sqrt(np.abs(np.diag(P)))
+    mP = min_eig(P * Dp[:, None] * Dp[None, :])
+    if not (eF < 0 and mP > 0):
+        return None
+    return {"P": P, "gamma": float(np.sqrt(x[v["g2"]])), "tau": float(x[v["tau"]]), "max_eig_F": eF, "min_eig_P": mP,
+            "from": "synthesis storage"}
+
+
+def synthesize_dg(m: NetworkedModel, i: int, a: float, b: float, head: float, dV: float, dI: float,
+                  lmi: "LocalLMI", name: str | None = None, disk: float = SYNTH_BANDWIDTH,
+                  omega_max: float = SYNTH_OMEGA_MAX) -> dict:
+    """K0 of DG i by the local synthesis LMI (:func:`_synth_problem`), re-checked independently:
+    the exact gain bound |k_V| dV + |k_I| dI <= head [V] and the analysis certificate
+    (:class:`LocalLMI`: its matrix re-evaluated in numpy, max eig < 0) of the recovered gains.
+
+    a, b [S]: the sector of phi_i; head [V]: the converter headroom; dV [V], dI [A]: the
+    window of the gain bound.  Returns {K0, local (the LocalLMI result), gamma_scaled, status};
+    raises DesignError (stage 'local (synthesis)') naming the DG, the binding constraint and
+    the nearest figures when no local controller exists (:func:`_no_local_controller`)."""
+    sc = LocalScaling(float(m.C_t[i]), float(m.L_t[i]), float(m.R_t[i]), float(m.Y_A[i]))
+    name = name or f"DG{i + 1}"
+    if not head > 0:
+        from .errormodel import DesignError
+        raise DesignError("local (synthesis)", f"DG {name}: no converter headroom (min(u_s, V_dc - u_s) = {head:.4g} V)",
+                          {"dg": name, "binding": "gain bound", "headroom_V": head})
+    s_vecs = [np.array([dV, sgn * sc.Z0 * dI, 0.0]) / head for sgn in (1.0, -1.0)]
+    disk = min(disk, omega_max / sc.w0)  # in units of w0
+    r, status = None, "not solved"
+    for delta in SYNTH_DELTAS:  # the plain objective first; smaller delta where the gain bound holds it
+        r, status = _synth_solve(sc, a, b, s_vecs, disk=disk, delta=delta)
+        if r is not None:
+            r["delta"] = delta
+            break
+    if r is not None:
+        K = r["K0"]
+        used = abs(K[0]) * dV + abs(K[1]) * dI
+        cert = lmi.solve(m.A_hat_i(i, K), m.C_t[i], m.L_t[i], a, b)
+        if cert is None or not cert["max_eig_F"] < 0:  # the solve failed: the synthesis' own storage
+            cert = storage_certificate(m, i, K, sc, r["Q"], r["lam"], a, b, lmi)
+        if used <= head * (1 + 1e-9) and cert is not None and cert["max_eig_F"] < 0:
+            return {"K0": K, "local": cert, "gamma_scaled": r["gamma_scaled"], "status": r["status"], "delta": r["delta"],
+                    "gain_used_V": float(used), "headroom_V": float(head)}
+        from .errormodel import DesignError
+        raise DesignError("local (synthesis)", f"DG {name}: the synthesised gains K0 = {np.round(K, 5).tolist()} fail "
+                          f"the independent re-check (gain bound {used:.4g} of {head:.4g} V; certificate "
+                          f"{'none' if cert is None else 'max eig ' + format(cert['max_eig_F'], '.3e')})",
+                          {"dg": name, "binding": "re-check", "K0": K.tolist(), "gain_used_V": float(used),
+                           "headroom_V": float(head)})
+    raise _no_local_controller(sc, a, b, s_vecs, head, dV, dI, name, status, disk)
+
+
+def _no_local_controller(sc, a, b, s_vecs, head, dV, dI, name, status, disk):
+    """The DesignError of a DG without a local controller: which constraint binds and the
+    nearest figures.  Drop the gain bound: if then feasible, the gain bound binds (figures: the
+    headroom the unbounded synthesis uses); else drop the bandwidth disk too: if feasible, the
+    bandwidth binds; else the sector binds (figures: the largest certifiable fraction theta of
+    the sector's half-width about its centre, by bisection)."""
+    from .errormodel import DesignError
+    near = {"dg": name, "synthesis_status": status, "sector_S": [float(a), float(b)], "headroom_V": float(head),
+            "window_dV_V": float(dV), "window_dI_A": float(dI), "w0_rad_s": float(sc.w0), "Z0_ohm": float(sc.Z0)}
+    d_min = SYNTH_DELTAS[-1]
+    r, _ = _synth_solve(sc, a, b, s_vecs, bound=False, disk=disk, delta=d_min)
+    if r is not None:
+        # the smallest headroom (a factor beta of the available one) with which the synthesis
+        # is feasible: bisection on beta in [1, 2^k] (s_j / beta)
+        lo, hi = 1.0, None
+        for k in range(1, 12):
+            if _synth_solve(sc, a, b, [v / 2.0**k for v in s_vecs], disk=disk, delta=d_min)[0] is not None:
+                hi = 2.0**k
+                break
+            lo = 2.0**k
+        if hi is not None:
+            for _ in range(6):
+                mid = np.sqrt(lo * hi)
+                if _synth_solve(sc, a, b, [v / mid for v in s_vecs], disk=disk, delta=d_min)[0] is not None:
+                    hi = mid
+                else:
+                    lo = mid
+        need = None if hi is None else float(hi * head)
+        near.update(binding="gain bound", headroom_needed_V=need)
+        return DesignError("local (synthesis)", f"DG {name}: no local controller within the gain bound "
+                           f"|k_V| dV + |k_I| dI <= {head:.4g} V (dV = {dV:.4g} V, dI = {dI:.4g} A): the synthesis "
+                           f"needs a headroom of {'more than 2048x' if need is None else format(need, '.4g') + ' V'} "
+                           "(binding: gain bound)", near)
+    r, _ = _synth_solve(sc, a, b, s_vecs, bound=False, disk=None, delta=d_min)
+    if r is not None:
+        near.update(binding="bandwidth", disk_rad_s=float(disk * sc.w0))
+        return DesignError("local (synthesis)", f"DG {name}: no local controller with its poles in |s| <= "
+                           f"{disk * sc.w0:.4g} rad/s (min(4 w0, {SYNTH_OMEGA_MAX:g} rad/s), w0 = {sc.w0:.4g} rad/s; "
+                           "binding: bandwidth)", near)
+    c, h = 0.5 * (a + b), 0.5 * (b - a)
+    lo, hi = 0.0, 1.0
+    if _synth_solve(sc, c, c, s_vecs, bound=False, disk=None, delta=d_min)[0] is None:
+        lo = None
+    else:
+        for _ in range(8):
+            mid = 0.5 * (lo + hi)
+            if _synth_solve(sc, c - mid * h, c + mid * h, s_vecs, bound=False, disk=None, delta=d_min)[0] is None:
+                hi = mid
+            else:
+                lo = mid
+    near.update(binding="sector", sector_fraction_certifiable=lo)
+    return DesignError("local (synthesis)", f"DG {name}: no local controller for the load sector [{a:.4g}, {b:.4g}] S "
+                       f"(binding: sector; the largest certifiable fraction of its half-width is "
+                       f"{'none' if lo is None else format(lo, '.3g')})", near)
+
+
+def synthesize_gains(m: NetworkedModel, states, sector: Sector, heads: np.ndarray, dV: float, dI: np.ndarray,
+                     lmi: "LocalLMI", names=None, decay_rate: float | None = None,
+                     disk: float = SYNTH_BANDWIDTH) -> dict:
+    """The local stage by synthesis, every DG (same keys as :func:`choose_gains`; omega, zeta,
+    alpha None; method 'synthesis').  The networked decay of the result is reported against
+    decay_rate [1/s] (a requirement the synthesis does not impose: decay_met records it)."""
+    req = float(decay_rate) if decay_rate else 0.0
+    K0, res, per = np.zeros((m.N, 3)), [], []
+    for i in range(m.N):
+        r = synthesize_dg(m, i, float(sector.a[i]), float(sector.b[i]), float(heads[i]), float(dV), float(dI[i]),
+                          lmi, None if names is None else names[i], disk)
+        K0[i] = r["K0"]
+        res.append(r["local"])
+        per.append({k: r[k] for k in ("gamma_scaled", "status", "delta", "gain_used_V", "headroom_V")})
+    sig = network_decay(m, K0, states, sector.Y_A)
+    return {"K0": K0, "local": res, "omega": None, "zeta": None, "alpha": None, "family": "synthesis",
+            "method": "synthesis", "tried": per, "decay": float(sig.min()), "decay_states": sig.tolist(),
+            "decay_required": req, "decay_met": bool(sig.min() >= req), "line_limit": line_limit(m)}

@@ -310,7 +310,8 @@ def test_local_stage_sampled_admissibility_the_faster_loop_runs_faster_gains():
     """Options.sampled_period: a local candidate must keep the local loop stable sampled at the
     period it runs at.  On paper at decay_rate = 1 1/s the unchecked choice (zeta 0.2) is unstable
     sampled at the networked 1 ms; checked at 1 ms the fastest admissible is kept (requirement
-    reported not met); at the firmware's 0.1 ms the fast candidate is admissible and certified."""
+    reported not met); at the firmware's 0.1 ms the fast candidate is admissible and certified (the
+    scan: local_method 'scan'; 'auto' takes the synthesis where the scan's choice cannot run)."""
     from codesign.pipeline import Designer
     from codesign.problem import Options
     from dcmg_model import scenarios
@@ -318,7 +319,7 @@ def test_local_stage_sampled_admissibility_the_faster_loop_runs_faster_gains():
     sc = scenarios.paper()
     out = {}
     for sp in (None, 1e-3, 1e-4):
-        D = Designer("robust", "soft", Options(decay_rate=1.0, sampled_period=sp))
+        D = Designer("robust", "soft", Options(decay_rate=1.0, sampled_period=sp, local_method="scan"))
         p = D.problem(sc)
         out[sp] = (D.form.local(p), p)
     from codesign.formulations import sampled_check
