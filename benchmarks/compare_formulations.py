@@ -144,19 +144,21 @@ def families_main(a) -> None:
 
 
 def families_table(a, res) -> None:
-    rows = ["| family | grids | certified | certified and verified | local stage (scan / synthesis) | median gamma | "
-            "median design time [s] |", "|---|---|---|---|---|---|---|"]
+    rows = ["| family | grids | certified | certified and verified | failing only consensus_earns_links_every_event "
+            "| local stage (scan / synthesis) | median gamma | median design time [s] |",
+            "|---|---|---|---|---|---|---|---|"]
     for fam, lst in res["families"].items():
         nc = sum(r["certified"] for r in lst)
         nv = sum(r["certified"] and r["verified"] for r in lst)
+        n1 = sum(r["certified"] and r.get("failed_checks") == ["consensus_earns_links_every_event"] for r in lst)
         ns = sum(r.get("local_method") == "scan" for r in lst)
         ny = sum(r.get("local_method") == "synthesis" for r in lst)
         g = [r["gamma"] for r in lst if r["certified"]]
         t = [r.get("design_s", r["time_s"]) for r in lst]
-        rows.append(f"| {fam} | {len(lst)} | {nc} | {nv} ({100 * nv / max(len(lst), 1):.0f} %) | {ns} / {ny} | "
+        rows.append(f"| {fam} | {len(lst)} | {nc} | {nv} ({100 * nv / max(len(lst), 1):.0f} %) | {n1} | {ns} / {ny} | "
                     f"{statistics.median(g) if g else float('nan'):.4g} | {statistics.median(t):.2f} |")
     a6 = res.get("authors6") or {"certified": False, "verified": False, "time_s": float("nan")}
-    rows.append(f"| authors6 (own load steps) | 1 | {int(a6['certified'])} | {int(a6['certified'] and a6['verified'])} | "
+    rows.append(f"| authors6 (own load steps) | 1 | {int(a6['certified'])} | {int(a6['certified'] and a6['verified'])} | - | "
                 f"{a6.get('local_method')} | {a6.get('gamma', float('nan')):.4g} | {a6.get('design_s', a6['time_s']):.2f} |")
     txt = "\n".join(rows)
     fails = [f"- {fam} seed {r['seed']} (N = {r['N']}): {r['reason']}" for fam, lst in res["families"].items()
