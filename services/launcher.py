@@ -626,12 +626,19 @@ def run_up(opts: UpOptions, hook=None) -> int:
            "signal": got_signal[0] if got_signal else None,
            "children": {c.name: c.poll() for c in sup.children},
            "restarts": [{k: v for k, v in r.items() if k != "t"} for r in sup.restarts]}
+    # the children's records (a child stopped hard at the run's limit may have left one cut
+    # short: named in the log and in run.json's `unreadable`, never a crash before run.json)
     stats_path = out / "plant_stats.json"
-    if stats_path.exists():
-        run["plant"] = json.loads(stats_path.read_text())
-    _newest_manager_record(out, opts.managers)
-    if (out / "manager.json").exists():
-        run["manager"] = json.loads((out / "manager.json").read_text())
+    for key, path in (("plant", stats_path), ("manager", out / "manager.json")):
+        try:
+            if key == "manager":
+                _newest_manager_record(out, opts.managers)
+            if path.exists():
+                run[key] = json.loads(path.read_text())
+        except (OSError, ValueError) as e:
+            log(ROLE, f"could not read {path}: {type(e).__name__}: {e}", "error")
+            run.setdefault("unreadable", []).append(str(path))
+            rc = rc or 1
     streams = out / "raw" / "streams.parquet"
     trace_ticks = None  # the plant ticks of the trace built below
     if not streams.exists() and (out / "raw" / "streams.parts").is_dir():

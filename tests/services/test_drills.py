@@ -128,6 +128,7 @@ def test_drill_naming_what_its_grid_lacks_fails_before_any_process(tmp_path, bod
 
 
 def test_example_drills_load():
+    """docs/examples/*.toml are drill files (scenario and grid examples: docs/examples/scenarios/)."""
     from pathlib import Path
 
     files = sorted((Path(__file__).parents[2] / "docs" / "examples").glob("*.toml"))

@@ -24,10 +24,11 @@ CHANGED = {
     O.PlantOptions: O.PlantOptions(
         scenario=SCEN, zenoh=ZEN, mode="realtime", period=2e-3, duration=1.5, substeps=3,
         timeout=0.25, wait_start=False, stats_out="/tmp/s.json", telemetry_every=7,
-        trace_batch=10, rt_priority=20, sensor_noise="off", sensor_seed=4, design="d.json"),
+        trace_batch=10, rt_priority=20, sensor_noise="off", sensor_seed=4, design="d.json",
+        execution="converter", primary_steps=20),
     O.ControllerOptions: O.ControllerOptions(
         scenario=SCEN, zenoh=ZEN, dg=3, mode="realtime", peer_timeout=0.125, log_every=9,
-        transfer="integrator", transfer_ticks=0, rt_priority=5),
+        transfer="integrator", transfer_ticks=0, rt_priority=5, execution="converter"),
     O.ManagerOptions: O.ManagerOptions(
         scenario=SCEN, zenoh=ZEN, design="d.json", period=5e-4, margin=7, threshold=0.1,
         lead_tau=0.0, load_settle_ticks=0, stale_ticks=4, redesign_initial=True, redesign=False,
@@ -47,11 +48,13 @@ CHANGED = {
         record="essential",
         redesign=False, redesign_initial=True, margin=0, timeout=1.0, start_timeout=5.0,
         wall_timeout=9.0, rt_priority=1, sensor_noise="off", sensor_seed=5, managers=2,
-        wrap=("plant=ip netns exec h1", "controller/0=env A='x y' nice"), links="router"),
+        wrap=("plant=ip netns exec h1", "controller/0=env A='x y' nice"), links="router",
+        execution="converter", primary_steps=50),
     O.DrillOptions: O.DrillOptions(drill="link-drop", out="/tmp/d", mode="realtime", period=2e-3,
                                    listen="tcp/127.0.0.1:3", timeout=1.0, rt_priority=2, list=True,
                                    sensor_noise="off", all=True, connect="tls/10.0.0.1:7447",
-                                   wrap=("manager=ip netns exec h2",), chaos=3, faults=2, grid="islands8"),
+                                   wrap=("manager=ip netns exec h2",), chaos=3, faults=2, grid="islands8",
+                                   execution="converter"),
 }
 
 # the modules whose add_parser(subparsers) is the service's own command line

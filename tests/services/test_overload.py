@@ -69,6 +69,7 @@ def test_realtime_run_that_falls_behind_says_so_and_exits_non_zero(tmp_path):
     finally:
         kill_leftovers(ep)
     wall = time.monotonic() - t0
+    assert (out / "run.json").exists(), (p.returncode, p.stderr[-4000:])
     run = json.loads((out / "run.json").read_text())
     assert p.returncode == 1, p.stderr[-3000:]
     assert "realtime run falling behind" in p.stderr  # while it ran
