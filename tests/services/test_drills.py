@@ -606,9 +606,10 @@ KNOWN: dict[str, str] = {}
 
 # the built-in drills that CI also runs in the converter execution (issue 13; every one of them
 # in both executions: benchmarks/drills.py): a controller's crash and rejoin (its converter
-# keeps its set-point) and a split into islands (lost and late set-points and shares:
-# test_lost_or_late_secondary_messages_never_destabilise_the_grid)
-CONVERTER = ("controller-crash", "islanding")
+# keeps its set-point; lost and late set-points and shares:
+# test_lost_or_late_secondary_messages_never_destabilise_the_grid); the rest, islanding included,
+# in the benchmark (suite time)
+CONVERTER = ("controller-crash",)
 
 
 def _params():
