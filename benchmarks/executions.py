@@ -51,7 +51,15 @@ def run_up(tmp: Path, name: str, N: int, execution: str, mode: str, duration: fl
     sargs = ["--scenario", "paper"] if N == 4 else ["--scenario", "random", "--n", str(N), "--seed", "0"]
     design = tmp / f"design-N{N}.json"
     if not design.exists():
-        (tmp / f"design-N{N}.src").write_text(design_for(sargs, design))
+        if N == 4:  # the paper grid: its co-design
+            (tmp / f"design-N{N}.src").write_text(design_for(sargs, design))
+        else:  # random grids: the test fixture gains (the co-design's secondary stage takes minutes
+            # and gigabytes at N = 16: an open point of issue 14); the loop's timing is what is measured
+            from dcmg_model import scenarios
+            from tests.services.conftest import write_fixture_design
+
+            write_fixture_design(design, scenarios.get("random", N=N, seed=0))
+            (tmp / f"design-N{N}.src").write_text("fixture gains (tests/services/conftest.py)")
     ep = f"tcp/127.0.0.1:{free_port()}"
     cmd = [sys.executable, "-m", "services.launcher", *sargs, "--design", str(design), "--mode", mode,
            "--duration", str(duration), "--out", str(out), "--listen", ep, "--record", "essential",
