@@ -50,7 +50,49 @@ sys.path.insert(0, str(ROOT))
 
 from services.zsession import SMALL_RUNTIME, free_port  # noqa: E402
 
-PING = textwrap.dedent("""
+# the two ends of a 1 kHz ping-pong after the session is open (as `s`, the peer linked): the
+# echo answers every ping; the pinger times `seconds` of them (benchmarks/mesh.py uses it too)
+PING_ENDS = """
+if role == "echo":
+    pub = s.declare_publisher("bench/pong", express=True)
+    sub = s.declare_subscriber("bench/ping", lambda smp: pub.put(smp.payload))
+    print("ready", flush=True)
+    sys.stdin.readline()
+else:
+    pub = s.declare_publisher("bench/ping", express=True)
+    ev = threading.Event()
+    sub = s.declare_subscriber("bench/pong", lambda smp: ev.set())
+    for _ in range(400):  # until the echo answers
+        ev.clear(); pub.put(b"x" * 64)
+        if ev.wait(0.05):
+            break
+    rtt = []
+    n = int(float(seconds) * 1000)
+    t0 = time.monotonic()
+    for k in range(n):
+        target = t0 + k * 1e-3
+        d = target - time.monotonic()
+        if d > 0:
+            time.sleep(d)
+        ev.clear()
+        a = time.monotonic_ns()
+        pub.put(b"x" * 64)
+        if ev.wait(1.0):
+            rtt.append(time.monotonic_ns() - a)
+    r = np.array(rtt) / 1e3
+    print(json.dumps({"n": int(r.size), "lost": n - int(r.size), "p50": float(np.percentile(r, 50)),
+                      "p99": float(np.percentile(r, 99)), "max": float(r.max()),
+                      "mean": float(r.mean())}), flush=True)
+"""
+
+
+def ping_script(head: str) -> str:
+    """A ping-pong process: `head` opens the session `s` (its lines at the top level, ending
+    in the `with open_session(...) as s:` line), then PING_ENDS inside it."""
+    return textwrap.dedent(head) + textwrap.indent(PING_ENDS, "    ")
+
+
+PING = ping_script("""
     import sys, time, threading, json
     import numpy as np
     from services.zsession import open_session, peer_config
@@ -63,37 +105,8 @@ PING = textwrap.dedent("""
         t_end = time.monotonic() + 30
         while len(list(s.info.peers_zid())) < 1 and time.monotonic() < t_end:
             time.sleep(0.01)
-        if role == "echo":
-            pub = s.declare_publisher("bench/pong", express=True)
-            sub = s.declare_subscriber("bench/ping", lambda smp: pub.put(smp.payload))
-            print("ready", flush=True)
-            sys.stdin.readline()
-        else:
-            pub = s.declare_publisher("bench/ping", express=True)
-            ev = threading.Event()
-            sub = s.declare_subscriber("bench/pong", lambda smp: ev.set())
-            for _ in range(200):  # until the echo answers
-                ev.clear(); pub.put(b"x" * 64)
-                if ev.wait(0.05):
-                    break
-            rtt = []
-            n = int(seconds * 1000)
-            t0 = time.monotonic()
-            for k in range(n):
-                target = t0 + k * 1e-3
-                d = target - time.monotonic()
-                if d > 0:
-                    time.sleep(d)
-                ev.clear()
-                a = time.monotonic_ns()
-                pub.put(b"x" * 64)
-                if ev.wait(1.0):
-                    rtt.append(time.monotonic_ns() - a)
-            r = np.array(rtt) / 1e3
-            print(json.dumps({"n": int(r.size), "lost": n - int(r.size), "p50": float(np.percentile(r, 50)),
-                              "p99": float(np.percentile(r, 99)), "max": float(r.max()),
-                              "mean": float(r.mean())}), flush=True)
 """)
+
 
 
 def env() -> dict:

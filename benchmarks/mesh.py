@@ -34,16 +34,18 @@ import platform
 import subprocess
 import sys
 import tempfile
-import textwrap
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from services.zsession import SMALL_RUNTIME, free_port  # noqa: E402
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
-PING = textwrap.dedent("""
+from loop import env, load, ping_script  # noqa: E402
+from services.zsession import free_port  # noqa: E402
+
+PING = ping_script("""
     import sys, time, threading, json
     import numpy as np
     from services.zsession import open_session, make_config
@@ -55,47 +57,7 @@ PING = textwrap.dedent("""
         if mode == "peer":
             while len(list(s.info.peers_zid())) < 1 and time.monotonic() < t_end:
                 time.sleep(0.01)
-        if role == "echo":
-            pub = s.declare_publisher("bench/pong", express=True)
-            sub = s.declare_subscriber("bench/ping", lambda smp: pub.put(smp.payload))
-            print("ready", flush=True)
-            sys.stdin.readline()
-        else:
-            pub = s.declare_publisher("bench/ping", express=True)
-            ev = threading.Event()
-            sub = s.declare_subscriber("bench/pong", lambda smp: ev.set())
-            for _ in range(400):  # until the echo answers
-                ev.clear(); pub.put(b"x" * 64)
-                if ev.wait(0.05):
-                    break
-            rtt = []
-            n = int(float(seconds) * 1000)
-            t0 = time.monotonic()
-            for k in range(n):
-                target = t0 + k * 1e-3
-                d = target - time.monotonic()
-                if d > 0:
-                    time.sleep(d)
-                ev.clear()
-                a = time.monotonic_ns()
-                pub.put(b"x" * 64)
-                if ev.wait(1.0):
-                    rtt.append(time.monotonic_ns() - a)
-            r = np.array(rtt) / 1e3
-            print(json.dumps({"n": int(r.size), "lost": n - int(r.size), "p50": float(np.percentile(r, 50)),
-                              "p99": float(np.percentile(r, 99)), "max": float(r.max()),
-                              "mean": float(r.mean())}), flush=True)
 """)
-
-
-def env() -> dict:
-    e = dict(os.environ, PYTHONUNBUFFERED="1")
-    e.setdefault("ZENOH_RUNTIME", SMALL_RUNTIME)
-    return e
-
-
-def load() -> list[float]:
-    return [round(x, 2) for x in os.getloadavg()]
 
 
 def pingpong(option: str, seconds: float, tmp: Path) -> dict:

@@ -386,13 +386,7 @@ class Controller(Service):
         self.declare_publishers()
         self.subscribe(k.config(i), P.Config, self.on_config)
         self.subscribe(k.meas(i), P.Measurement, self.on_meas)
-        self.subscribe(F.set_key(k), F.FaultSet, self.on_faults)
-        try:  # the fault set in force (a drill answers; nothing when no one injects faults)
-            for reply in self.session.get(F.state_key(k), timeout=0.3):
-                if reply.ok is not None:
-                    self.on_faults(P.decode(reply.ok.payload.to_bytes(), F.FaultSet), None)
-        except Exception as e:  # noqa: BLE001
-            log(self.name, f"fault state query: {e}", "warning")
+        self.subscribe_faults(self.on_faults)
         # the current config from the manager (also after a restart)
         t0 = time.monotonic()
         while not self.stopping() and self.config is None and not self.pending:

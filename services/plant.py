@@ -180,13 +180,7 @@ class Plant(Service):
         self.subscribe(f"{k.base}/config/*", P.Config, self.on_config)
         self.subscribe(f"{k.base}/ack/*", P.ConfigAck, self.on_ack)
         self.subscribe(k.permit, P.Permit, self.on_permit)
-        self.subscribe(F.set_key(k), F.FaultSet, self.on_faults)
-        try:  # the fault set in force (a drill answers; nothing when no one injects faults)
-            for reply in self.session.get(F.state_key(k), timeout=0.3):
-                if reply.ok is not None:
-                    self.on_faults(P.decode(reply.ok.payload.to_bytes(), F.FaultSet), None)
-        except Exception as e:  # noqa: BLE001
-            log(self.name, f"fault state query: {e}", "warning")
+        self.subscribe_faults(self.on_faults)
         self.live_sub = self.session.liveliness().declare_subscriber(
             k.alive("controller", "*"), self.on_liveliness, history=True)
         self.declare_alive()

@@ -293,6 +293,20 @@ class Service:
 
         return self.session.declare_subscriber(key, cb)
 
+    def subscribe_faults(self, on_faults) -> None:
+        """The fault sets (services/faults.py): faults/set from now on, and the set in force
+        now from faults/state (a drill answers it; nothing when no one injects faults)."""
+        from . import faults as F
+
+        k = self.keys
+        self.subscribe(F.set_key(k), F.FaultSet, on_faults)
+        try:
+            for reply in self.session.get(F.state_key(k), timeout=0.3):
+                if reply.ok is not None:
+                    on_faults(P.decode(reply.ok.payload.to_bytes(), F.FaultSet), None)
+        except Exception as e:  # noqa: BLE001
+            log(self.name, f"fault state query: {e}", "warning")
+
     def status_msg(self, tick: int = -1, epoch: int = 0, **kw) -> P.Status:
         return P.Status(v=P.SCHEMA_VERSION, role=self.role, dg=-1 if self.dg is None else self.dg,
                         tick=tick, epoch=epoch, counters=dict(self.counters), **kw)
