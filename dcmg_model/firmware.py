@@ -18,7 +18,7 @@ set-point's correction dv is added to v_i once per correction id (SetPoint.reset
 
 :class:`Firmware` is vectorised over the N DGs (numpy arrays of the set-points); it is
 stepped by the offline simulation (dcmg_model.simulate, ``execution='converter'``) and by
-the plant emulator (services/plant.py) with the same code: :func:`run_primary`.
+the plant emulator (services/plant.py) with the same code: :func:`propagate`.
 
 The M primary periods of a secondary period are propagated as one map (:class:`Lifted`,
 :func:`propagate`): between two set-points the firmware and the plant's ZOH step are linear
@@ -90,12 +90,11 @@ def run_primary(step, xp: np.ndarray, fw: Firmware, M: int, N: int, m0: int = 0,
     """M primary periods of the converters on the plant: per primary tick m, the firmware
     reads V, I_t (plus ``noise``), commands u, the plant is propagated over h_p with u held
     (``step(xp, u) -> xp``), the integrators advance.  Returns (xp, u of the first primary
-    tick, the mean u over the M ticks)."""
+    tick)."""
     zV = zI = None
     if noise is not None:
         zV, zI = noise(m0, M)
     u_first = None
-    u_sum = np.zeros(N)
     for m in range(M):
         V, I_t = xp[:N], xp[N:2 * N]
         if zV is not None:
@@ -103,10 +102,9 @@ def run_primary(step, xp: np.ndarray, fw: Firmware, M: int, N: int, m0: int = 0,
         u = fw.u(V, I_t)
         if u_first is None:
             u_first = u
-        u_sum += u
         fw.integrate(V)
         xp = step(xp, u)
-    return xp, u_first, u_sum / M
+    return xp, u_first
 
 
 def configure(fw: Firmware, law, I_t, h: float, delta=None) -> None:
@@ -252,5 +250,4 @@ def propagate(z, xp, fw: Firmware, M: int, N: int, m0: int = 0, noise=None, cach
         return out
     if cache is not None:
         cache["stepped"] = cache.get("stepped", 0) + 1
-    xp, u0, _ = run_primary(z.step, xp, fw, M, N, m0, (lambda _m0, _M: (zV, zI)) if zV is not None else None)
-    return xp, u0
+    return run_primary(z.step, xp, fw, M, N, m0, (lambda _m0, _M: (zV, zI)) if zV is not None else None)

@@ -195,15 +195,6 @@ class LocalLaw(msgspec.Struct, **_S):
             return 0.0
         return tr.d * (tr.ticks - (tick - tr.tick)) / tr.ticks
 
-    def consensus(self, I_t: float, shares, skip=()) -> float:
-        """sum_j k_ij (s_i - s_j) over the peers not in `skip` (Eq:ControllerG)."""
-        s_i = I_t / self.P_n
-        u_g = 0.0
-        for p in self.peers:
-            if p.j not in skip:
-                u_g += p.k * (s_i - shares[p.j])
-        return u_g
-
     def secondary(self, I_t: float, shares, skip=()) -> float:
         """d delta_i/dt = -sum_j kappa_ij (s_i - s_j) [V/s] over the secondary peers not in
         `skip` (Eq:secondary); 0 out of service (delta frozen)."""

@@ -157,14 +157,19 @@ class DiscreteController:
         self.v = self.v + self.h * self.law.dv_local(i, float(V), float(I_t), self.v, shares)
         return u
 
+    def _refresh_locals(self) -> None:
+        """The per-DG LocalLaws of the law (HierarchicalLaw.local), rebuilt when it changed."""
+        law = self.law
+        if getattr(self, "_version", None) != law.version:
+            self._locals = [law.local(i, self.h) for i in range(law.N)]
+            self._version = law.version
+
     def setpoints(self, V, I_t) -> list:
         """The converter execution's network part of tick k for every DG (vectorised
         controller of a law with per-DG forms): [SetPoint] from LocalLaw.setpoint on the
         readings of tick k and the shares of tick k; delta advances (v is the firmware's)."""
         law = self.law
-        if getattr(self, "_version", None) != law.version:
-            self._locals = [law.local(i, self.h) for i in range(law.N)]
-            self._version = law.version
+        self._refresh_locals()
         Il = np.asarray(I_t, float).tolist()
         dl = self.delta.tolist() if self.S else [0.0] * law.N
         shares = (np.asarray(I_t, float) / law.P_n).tolist()
@@ -181,9 +186,7 @@ class DiscreteController:
         """Every DG's dcmg_model.local_law.LocalLaw (HierarchicalLaw.local), each on its own
         measurements and the shares of tick k: the same code as the controller service."""
         law = self.law
-        if getattr(self, "_version", None) != law.version:
-            self._locals = [law.local(i, self.h) for i in range(law.N)]
-            self._version = law.version
+        self._refresh_locals()
         Vl, Il, vl = V.tolist(), I_t.tolist(), self.v.tolist()
         dl = self.delta.tolist() if self.S else [0.0] * law.N
         shares = (I_t / law.P_n).tolist()
@@ -634,7 +637,7 @@ def _run_delayed(step, xp, fw, sps, M: int, N: int, m0: int):
     while m < end:
         _take_due(fw, m)
         nxt = min(end, fw.queue[0][0]) if fw.queue else end
-        xp, u, _ = run_primary(step, xp, fw, nxt - m, N, m, fw.noise)
+        xp, u = run_primary(step, xp, fw, nxt - m, N, m, fw.noise)
         u_first = u if u_first is None else u_first
         m = nxt
     return xp, u_first

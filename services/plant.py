@@ -293,14 +293,10 @@ class Plant(Service):
             self.counters["late_commands"] += 1  # arrived after its deadline: not applied
             if self.fw is None:
                 return
-        if self.fw is not None:
-            self.xi[i] = msg.xi
-            if self.has_delta:
-                self.delta[i] = msg.delta
-            return
-        self.u[i] = msg.u
-        ua = self.u_avg[i]
-        self.u_avg[i] = msg.u if ua is None else ua + self.hold_a * (msg.u - ua)
+        if self.fw is None:
+            self.u[i] = msg.u
+            ua = self.u_avg[i]
+            self.u_avg[i] = msg.u if ua is None else ua + self.hold_a * (msg.u - ua)
         self.xi[i] = msg.xi
         if self.has_delta:
             self.delta[i] = msg.delta

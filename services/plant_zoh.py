@@ -45,10 +45,6 @@ class FastZOH:
         if not np.allclose(got, ref, rtol=1e-11, atol=1e-9 * max(1.0, float(np.max(np.abs(ref))))):
             self.ok = False  # keep the reference propagator
 
-    def step_np(self, xp, u):
-        """step with u a numpy array (the converter execution's primary periods)."""
-        return self.step(xp, u.tolist())
-
     def step(self, xp, u):
         N = self.N
         if not self.ok or self.substeps != 1:

@@ -120,7 +120,7 @@ def test_a_silent_controller_leaves_the_converter_its_local_loop():
     u_held = fw.u(xp[:N], xp[N:2 * N]).copy()
     xh = xp.copy()
     for _ in range(300):  # 0.3 s
-        xp, _, _ = run_primary(z.step, xp, fw, 10, N)
+        xp, _ = run_primary(z.step, xp, fw, 10, N)
         for _ in range(10):
             xh = z.step(xh, u_held)
     dev_fw = np.max(np.abs(xp[:N] - x[:N]))
@@ -175,7 +175,7 @@ def test_the_lifted_primary_periods_equal_the_periods_one_by_one(M):
     xa, xb, cache, worst, moved = xp.copy(), xp.copy(), {}, 0.0, 0.0
     for k in range(200):
         xa, ua = propagate(z, xa, fw_a, M, N, k * M, noise, cache)
-        xb, ub, _ = run_primary(z.step, xb, fw_b, M, N, k * M, noise)
+        xb, ub = run_primary(z.step, xb, fw_b, M, N, k * M, noise)
         worst = max(worst, float(np.max(np.abs(xa[:N] - xb[:N]))))
         moved = max(moved, float(np.max(np.abs(xb[:N] - xp[:N]))))
     assert cache["builds"] == 1 and cache.get("stepped", 0) == 0
