@@ -76,6 +76,23 @@ def test_fault_errors_name_field_and_value():
         F.check(F.Fault("drop", dst=7), 4)
     with pytest.raises(ValueError, match="kind = 'cut'"):
         F.check(F.Fault("cut"), 4)
+    # the command path (issue 13): a stream that does not exist, a fault it cannot take
+    with pytest.raises(ValueError, match="stream = 'setpoints'"):
+        F.check(F.Fault("loss", p=0.1, stream="setpoints"), 4)
+    with pytest.raises(ValueError, match="on stream cmd: kind and dst = 2"):
+        F.check(F.Fault("drop", dst=2, stream="cmd"), 4)
+    with pytest.raises(ValueError, match="on stream cmd"):
+        F.check(F.Fault("isolate", dst=1, stream="cmd"), 4)
+
+
+def test_a_filter_takes_its_own_stream_and_a_delay_with_p_delays_that_fraction():
+    fs = _fs(F.Fault("drop", src=1), F.Fault("delay", delay_ticks=2, p=0.25, seed=3, stream="cmd"))
+    shares, cmds = F.FaultFilter(0, 4), F.FaultFilter(-1, 4, "cmd")
+    shares.update(fs)
+    cmds.update(fs)
+    assert [f.kind for f in shares.faults] == ["drop"] and [f.kind for f in cmds.faults] == ["delay"]
+    held = sum(not cmds.on_share(2, k, k) for k in range(4000))
+    assert 0.2 * 4000 <= held <= 0.3 * 4000 and cmds.due(10 ** 6)  # about p of them, all released
 
 
 def test_drill_file_errors(tmp_path):
@@ -88,6 +105,9 @@ def test_drill_file_errors(tmp_path):
         D.load_drill(str(p))
     with pytest.raises(ValueError, match="not a file nor a built-in"):
         D.load_drill("no-such-drill")
+    p.write_text('name = "x"\nduration = 2.0\nexecution = "firmware"\n')
+    with pytest.raises(ValueError, match="execution = 'firmware', expected networked or converter"):
+        D.load_drill(str(p))
     p.write_text('name = "x"\nduration = 2.0\n[[faults]]\ntype = "process"\nt = 0.5\n'
                  'process = "controller/1"\nrestart_at = 3.0\n')
     with pytest.raises(ValueError, match="restart_at = 3.0"):
