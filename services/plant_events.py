@@ -295,7 +295,8 @@ class ConfigAcks:
         # by the controllers (services/security.py), so the plant does not wait for their acks
 
     def _epoch(self, epoch: int, tick: int) -> dict:
-        return self.epochs.setdefault(epoch, {"tick": tick, "dgs": set(), "acked": set(), "term": self.term})
+        # term None: only acks seen so far (an ack can overtake its config: other publishers)
+        return self.epochs.setdefault(epoch, {"tick": tick, "dgs": set(), "acked": set(), "term": None})
 
     def config(self, msg: P.Config) -> None:
         """A config of DG msg.dg (only its envelope is read: term, epoch, activation tick, DG)."""
@@ -303,7 +304,9 @@ class ConfigAcks:
             return  # a manager that lost the lease: no controller takes it
         if msg.term > self.term:
             self.term = msg.term
-            self.epochs = {e: c for e, c in self.epochs.items() if c["term"] >= msg.term}
+            # (an epoch known from acks only is kept: dropping it lost an ack that overtook the
+            # new term's config, and the plant waited its ack timeout, 2 s, at the takeover)
+            self.epochs = {e: c for e, c in self.epochs.items() if c["term"] is None or c["term"] >= msg.term}
         c = self._epoch(msg.epoch, msg.activation_tick)
         c["tick"] = msg.activation_tick
         c["term"] = msg.term

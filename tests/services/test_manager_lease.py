@@ -140,3 +140,17 @@ def test_an_active_lease_seen_before_the_liveliness_token_keeps_the_standby_foll
     assert s.decide(6.2) == "take" and s.active  # not taken for a live manager again
     s.alive(0, True)  # restarted
     assert s.decide(7.0) == "yield"
+
+
+def test_an_ack_that_overtakes_the_new_terms_config_is_kept_by_the_plant():
+    """CI and fresh-clone failure of manager-failover (the takeover's epoch active 2.1 s after
+    it was made): a controller's ack of the standby's first epoch reached the plant before that
+    config did; the new term's config then dropped the epoch with the old term's tag, ack and
+    all, and the lockstep plant waited its ack timeout."""
+    acks = ConfigAcks()
+    acks.config(_cfg(2, 0, activation=100, dg=0))
+    acks.ack(P.ConfigAck(V, 0, 3, 585, False, 500))  # the ack of term 17's epoch 3 first ...
+    acks.config(_cfg(3, 17, manager="manager-1", activation=585, dg=0))  # ... then its config
+    assert acks.missing(585, {0}) == []
+    acks.config(_cfg(4, 17, manager="manager-1", activation=610, dg=0))
+    assert acks.missing(610, {0}) == [4]  # a config not acknowledged is still waited for
