@@ -367,6 +367,7 @@ class Controller(Service):
         self.fresh_now: list[int] = []  # watched peers (Config.watch) whose shares are fresh
         self.watch: list[int] = []  # the watched peers of the config in force
         self.prepared = threading.Event()  # the first config's subscribers are declared
+        self.reack = False  # acknowledge the pending configs again with the next measurement (prepare)
 
     config = property(lambda self: self.cfgs.config)  # (ConfigIntake's, for the tests)
     pending = property(lambda self: self.cfgs.pending)
@@ -437,6 +438,12 @@ class Controller(Service):
         def prepare():
             self.links.declare(js)
             self._ack(msg, False, self.done_tick)
+            # acknowledged once more with the next measurement answered: an ack put before this
+            # session knew the plant's subscriber (a restarted controller's first config, from
+            # the query, before its link to the plant is up) reaches no one, and lockstep waited
+            # its ack timeout (2 s) at the activation tick.  A measurement comes after the
+            # plant's declarations on the same link, so the second ack has a route.
+            self.reack = True
             self.prepared.set()
             log(self.name, f"config epoch {msg.epoch} ({msg.reason}) received: peers {list(js)}, "
                            f"activation tick {msg.activation_tick}", "debug")
@@ -488,6 +495,10 @@ class Controller(Service):
                 links.drain()
             for held in links.faults.due(msg.tick):  # delayed shares now due (faults.py)
                 links.on_share(held)
+            if self.reack:
+                self.reack = False
+                for c in cfgs.pending:
+                    self.defer(self._ack, c, False, self.done_tick)
             switched = cfgs.activate_due(msg.tick)
             if switched is not None:
                 links.peers = switched.law.peer_js()

@@ -147,6 +147,32 @@ def test_switch_keeps_the_subscribers_of_a_config_still_pending():
     assert c.epoch == 3 and [a for n, a in c.deferred if n == "undeclare"][-1] == ({1, 2},)
 
 
+def test_a_pending_config_is_acknowledged_again_with_the_next_measurement():
+    """The ack a config's prepare puts can reach no one (a restarted controller's config
+    from the query, put before its session knows the plant's ack subscriber: lockstep then
+    waited its 2 s ack timeout at the activation tick).  The next measurement answered
+    acknowledges every pending config again, once; the one after it does not."""
+    c = _ctrl()
+    todo = []
+    c.defer = lambda f, *a: (todo.append((f, a)), c.deferred.append((getattr(f, "__name__", str(f)), a)))
+    c.links.declare = lambda js: None
+    c.on_config(_cfg(1, _law(), 10, v0=0.0), None)
+    c.on_config(_cfg(2, _law(), 50), None)
+    _run(c, [8])  # before any prepare ran: no ack again (epoch 1, the first, switches at once)
+    assert [(a[0].epoch, a[1]) for n, a in c.deferred if n == "_ack"] == [(1, True)]
+    for f, a in [t for t in todo if t[0].__name__ == "prepare"]:
+        f(*a)
+    first = [P.decode(b, P.ConfigAck) for b in c.pub_ack.sent]
+    assert [(m.epoch, m.active) for m in first] == [(1, False), (2, False)]
+    c.deferred.clear()
+    _run(c, [9])
+    acks = [a for n, a in c.deferred if n == "_ack"]
+    assert [(cfg.epoch, act, k) for cfg, act, k in acks] == [(2, False, 8)]  # epoch 2 pending, once
+    c.deferred.clear()
+    _run(c, [10, 11])
+    assert not [a for n, a in c.deferred if n == "_ack"]
+
+
 def test_switch_from_a_law_with_a_lead_and_a_transfer_left():
     """A second switch while the first one's lead and transfer are still in force: u_old is
     the old law with what is left of them, so u stays continuous again."""

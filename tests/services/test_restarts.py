@@ -71,6 +71,7 @@ def _run_and_check(d: Drill, out, procs: list[str]) -> dict:
     # return (the plant waited for none of them in vain: no command timeout)
     plant = json.loads((run / "plant_stats.json").read_text())
     assert plant["timeouts"] == 0, plant.get("counters")
+    assert plant["counters"].get("ack_timeouts", 0) == 0, plant["counters"]  # every ack reached the plant
     rec = json.loads((run / "raw" / "recorder.json").read_text())
     for p in procs:
         if p.startswith("controller/"):
@@ -170,6 +171,7 @@ def _cycling_run(tmp_path, procs: list[str], duration: float, want: int) -> dict
         end = hook.cycles[n + 1]["kill_tick"] if n + 1 < len(hook.cycles) else n_ticks - 1
         after = np.diff(stamps[c["back_tick"]:end + 1]) * 1e-9
         figures.append({**c, "slowest_tick_after_s": float(after.max()) if after.size else None,
+                        "slowest_at_tick": int(c["back_tick"] + 1 + after.argmax()) if after.size else None,
                         "ticks_after": int(after.size)})
     out = {"cycles": figures, "rc": rc, "ticks": rec["ticks"], "plant_timeouts": plant["timeouts"],
            "ticks_per_s": plant["ticks_per_s"]}
@@ -183,6 +185,7 @@ def _cycling_run(tmp_path, procs: list[str], duration: float, want: int) -> dict
         assert f["ticks_after"] >= 100, f  # the run went on after their return
         assert f["slowest_tick_after_s"] < PEER_TIMEOUT, f  # no wait for a peer that cannot answer
     assert plant["timeouts"] == 0, plant["counters"]  # the plant waited for no one in vain
+    assert plant["counters"].get("ack_timeouts", 0) == 0, plant["counters"]  # every ack reached the plant
     # the restarted controllers answered every tick but those they were away for (and the up to
     # 49 of their last unsent log batch that each SIGKILL loses)
     away = sum(c["back_tick"] - c["kill_tick"] + 50 for c in done)
