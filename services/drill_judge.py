@@ -41,6 +41,7 @@ class Series:
     gone: np.ndarray  # tripped or leaving: out of the sharing (ticks x N)
     devavg: np.ndarray | None = None  # devmax of V's SMOOTH_S trailing mean (the steady band, ripple out)
     island: np.ndarray | None = None  # per tick and DG its island of the closed lines (dcmg_model.islands)
+    groups: np.ndarray | None = None  # per tick and DG its sharing group: island x reachable peers (comm_groups)
 
     @property
     def band(self) -> np.ndarray:
@@ -104,6 +105,63 @@ def manager_record(run_dir: Path):
     return [], none, None
 
 
+def cuts(d: Drill, N: int) -> list[tuple[float, float, set]]:
+    """(from, until [s], the undirected peer links {(i, j), i < j} it cuts) of each fault of
+    the share stream that removes every message of a link: `isolate` (every link of its DG),
+    `drop`, and `loss` with p >= 1 (src / dst -1: every DG).  Loss below 1 and delays leave a
+    link usable (the consensus runs on the shares that get through)."""
+    out = []
+    for f in d.faults:
+        if not isinstance(f, LinkFault) or f.stream != "share":
+            continue
+        if not (f.kind in ("isolate", "drop") or (f.kind == "loss" and f.p >= 1.0)):
+            continue
+        every = range(N)
+        if f.kind == "isolate":
+            ends = [f.dst] if f.dst >= 0 else list(every)
+            cut = {(min(a, b), max(a, b)) for a in ends for b in every if a != b}
+        else:
+            src = [f.src] if f.src >= 0 else list(every)
+            dst = [f.dst] if f.dst >= 0 else list(every)
+            cut = {(min(a, b), max(a, b)) for a in src for b in dst if a != b}
+        out.append((f.t, np.inf if f.until is None else f.until, cut))
+    return out
+
+
+def comm_groups(d: Drill, N: int, t: np.ndarray, island: np.ndarray | None) -> np.ndarray | None:
+    """(ticks x N) each DG's sharing group: the DGs of its island that it can reach over the
+    peer links the drill's faults leave (every pair of DGs may be linked: the manager chooses
+    the links; a cut link is one whose messages the fault removes, `cuts`).  Proportional
+    sharing is a consensus over the communication graph: a DG cut from every peer (an
+    isolation) follows its own reference, and no controller can share with it until a link
+    comes back (docs/drills.md "What sharing is judged over").  None without such faults."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    cs = cuts(d, N)
+    if not cs or t.size == 0:
+        return None
+    isl = island if island is not None else np.zeros((t.size, N), int)
+    out = np.zeros((t.size, N), int)
+    memo: dict[tuple, np.ndarray] = {}
+    bounds = np.array(sorted({x for a, b, _ in cs for x in (a, b) if np.isfinite(x)}))
+    seg = np.searchsorted(bounds, t + 1e-9, side="right")  # the cut set is constant per segment
+    mid = [(bounds[k - 1] if k > 0 else -np.inf) for k in range(bounds.size + 1)]
+    seg_cut = [frozenset().union(*(c for a, b, c in cs if a <= m < b)) for m in mid]
+    for n in range(t.size):
+        cut = seg_cut[seg[n]]
+        key = (cut, tuple(isl[n]))
+        if key not in memo:
+            pairs = [(a, b) for a in range(N) for b in range(a + 1, N)
+                     if (a, b) not in cut and isl[n, a] == isl[n, b]]
+            r = [a for a, _ in pairs] + [b for _, b in pairs]
+            c = [b for _, b in pairs] + [a for a, _ in pairs]
+            g = coo_matrix((np.ones(len(r)), (r, c)), shape=(N, N))
+            memo[key] = connected_components(g, directed=False)[1]
+        out[n] = memo[key]
+    return out
+
+
 def _moving_mean(x: np.ndarray, m: int) -> np.ndarray:
     """The trailing mean of `x` (ticks x N) over `m` ticks (fewer at the start)."""
     if m <= 1 or x.shape[0] == 0:
@@ -154,7 +212,8 @@ SMOOTH_S = 0.1  # [s] trailing mean of V and of the shares before the band after
 def sharing_series(ser: Series, act: np.ndarray, h: float) -> np.ndarray:
     """The sharing spread per tick of the shares' SMOOTH_S trailing mean over the DGs
     under control `act` (under_control)."""
-    return spread(_moving_mean(ser.share, max(1, int(round(SMOOTH_S / h)))), act, ser.island)
+    return spread(_moving_mean(ser.share, max(1, int(round(SMOOTH_S / h)))), act,
+                  ser.island if ser.groups is None else ser.groups)
 
 
 def judge_faults(d: Drill, ser: Series, recs: list[R.Reconfig], tl, ends: dict | None = None) -> list[dict]:
@@ -192,7 +251,8 @@ def judge_faults(d: Drill, ser: Series, recs: list[R.Reconfig], tl, ends: dict |
             # the former figure: the spread of the mean shares over the window's last 10 %
             last = np.nonzero(win)[0][-max(1, int(0.1 * win.sum())):]
             a = act[last[-1]]
-            isl = ser.island[last[-1]][None] if ser.island is not None else None
+            grp = ser.island if ser.groups is None else ser.groups
+            isl = grp[last[-1]][None] if grp is not None else None
             ent["sharing_end"] = float(spread(ser.share[last].mean(axis=0)[None], a[None], isl)[0])
         else:
             ent["band_after"] = ent["ripple_after"] = ent["sharing_spread"] = ent["sharing_end"] = None
@@ -506,6 +566,7 @@ def analyse(d: Drill, sc, run_dir: Path, injector_log=(), sensor_noise: dict | N
     cfgs = sorted({(m.epoch, m.dg): m for m in st.get("config", [])}.values(),
                   key=lambda m: (m.activation_tick, m.epoch))
     ser = series(grid, tel, cfgs, h)
+    ser.groups = comm_groups(d, N, ser.t, ser.island)
     # during
     t = ser.t
     mask = np.ones(t.size, bool)

@@ -439,6 +439,53 @@ def test_judge_sharing_is_the_worst_in_the_window_over_the_dgs_under_control():
     assert not crit[SHARING]["pass"]
 
 
+def _link_drill(*faults, duration=4.0):
+    return msgspec.convert({"name": "synthetic-links", "duration": duration, "keep_scenario_events": False,
+                            "faults": [{"type": "link", **f} for f in faults]}, D.Drill)
+
+
+def test_judge_sharing_over_the_dgs_that_can_communicate():
+    """Sharing is a consensus over the peer links: while a DG is isolated (every share to
+    and from it removed) it is judged apart, as a group of its own, and with the others
+    again once the isolation is over; a loss below 1 or a delay cuts nothing, a drop cuts
+    the links it names.  Groups are per island of the closed lines too."""
+    import numpy as np
+
+    from dcmg_model import scenarios
+    from services.drill_judge import comm_groups
+
+    g = scenarios.paper_grid()
+    t = np.arange(0, 4001) * 1e-3
+    iso = _link_drill({"t": 1.0, "kind": "isolate", "dst": 1, "until": 2.5})
+    grp = comm_groups(iso, 4, t, None)
+    assert (grp[:1000] == grp[0, 0]).all() and (grp[2500:] == grp[2500, 0]).all()
+    assert grp[1500, 1] != grp[1500, 0] and len(set(grp[1500, [0, 2, 3]])) == 1
+    off = lambda x: [1.0, 1.05 if 1.0 <= x < 2.5 else 1.0, 1.0, 1.0]  # noqa: E731 - DG2 on its own while isolated
+    ser = _series(g, 4.0, off)
+    ser.groups = comm_groups(iso, 4, ser.t, None)
+    faults, crit = _judge(iso, ser, [_reconfig(1, "initial", 0)])
+    assert [f["sharing_spread"] for f in faults] == [0.0, 0.0] and crit[SHARING]["pass"]
+    late = lambda x: [1.0, 1.05 if x >= 1.0 else 1.0, 1.0, 1.0]  # noqa: E731 - still apart after the isolation
+    ser = _series(g, 4.0, late)
+    ser.groups = comm_groups(iso, 4, ser.t, None)
+    faults, crit = _judge(iso, ser, [_reconfig(1, "initial", 0)])
+    assert faults[0]["sharing_spread"] == 0.0 and faults[1]["sharing_spread"] > 0.03 and not crit[SHARING]["pass"]
+    # what cuts nothing: loss below 1, a delay; a drop of the links of DG 1 both ways cuts them
+    for f in ({"kind": "loss", "p": 0.5}, {"kind": "delay", "delay_ticks": 3}):
+        assert comm_groups(_link_drill({"t": 1.0, "until": 2.5, **f}), 4, t, None) is None
+    both = _link_drill(*({"t": 1.0, "kind": "drop", "src": a, "dst": b, "until": 2.5}
+                         for a, b in ((1, -1), (-1, 1))))
+    assert (comm_groups(both, 4, t, None) == grp).all()
+    one = _link_drill({"t": 1.0, "kind": "drop", "src": 0, "dst": 1, "until": 2.5})
+    assert len(set(comm_groups(one, 4, t, None)[1500])) == 1  # DG 0 and DG 1 still reach each other
+    # two islands of the lines: groups never span them
+    isl = np.zeros((t.size, 4), int)
+    isl[:, 2:] = 1
+    grp = comm_groups(iso, 4, t, isl)
+    assert grp[0, 0] == grp[0, 1] != grp[0, 2] == grp[0, 3]
+    assert len({grp[1500, 0], grp[1500, 1], grp[1500, 2]}) == 3
+
+
 def test_judge_band_after_on_the_mean_voltage_ripple_reported():
     """The band after a fault is judged on the voltages' SMOOTH_S trailing mean (a steady
     quantity); the instantaneous worst (the ripple the sensor noise puts on V) is reported
