@@ -1,7 +1,10 @@
 """Soak run (issue 17 item 5) and the recorder's memory over a long realtime run (issue 16).
 
-`dcmg drill` of a generated drill file runs the whole system in realtime at 1 kHz for
-`--minutes` (default 30) with, every `--every` seconds (default 60), a load change (half of one
+`dcmg drill` of a generated drill file runs the whole system in realtime for `--minutes`
+(default 30), in the converter execution by default (`--execution`: the local law in the
+emulated converters at 10 kHz, the network part - shares, consensus, secondary layer,
+set-points - at the control period `--period`, default 5 ms; networked: the whole law per
+1 ms tick) with, every `--every` seconds (default 60), a load change (half of one
 DG's constant-current load switched on or off through a 100 ms soft start, the DG rotating)
 and, shifted by half a period, a link fault of 20 s (10 % loss on every link, or 2 ticks of
 delay + up to 3 of jitter on every link, alternating); the control path under SCHED_FIFO
@@ -18,7 +21,7 @@ soak_<minutes>min.json when --minutes is not 30):
 * every tick in the trace: the recorder's distinct ticks against the plant's ticks, and the
   truth batches' completeness (recorder.json).
 
-    .venv/bin/python benchmarks/soak.py [--minutes 30] [--every 60] [--rt-priority 10]
+    .venv/bin/python benchmarks/soak.py [--minutes 30] [--every 60] [--rt-priority 10] [--execution converter]
     .venv/bin/python benchmarks/soak.py --minutes 5 --faults off   # the recorder's memory, quiet grid
 
 The drill file is written next to the results (`<out>.drill.toml`), so a run can be replayed
@@ -130,6 +133,14 @@ def main(argv=None) -> int:
     ap.add_argument("--every", type=float, default=60.0, help="[s] between load changes (default 60)")
     ap.add_argument("--faults", choices=["on", "off"], default="on", help="periodic link faults (default on)")
     ap.add_argument("--rt-priority", type=int, default=10, help="SCHED_FIFO priority of the control path (default 10)")
+    ap.add_argument("--execution", choices=["converter", "networked"], default="converter",
+                    help="where the law runs (default converter: the local law in the converters at "
+                         "--primary-period, the network part at --period)")
+    ap.add_argument("--period", type=float, default=None,
+                    help="[s] the control period (default 5 ms converter - the secondary period of "
+                         "benchmarks/executions.py -, 1 ms networked)")
+    ap.add_argument("--primary-period", type=float, default=1e-4,
+                    help="[s] converter: the firmware's period (default 0.1 ms: 10 kHz)")
     ap.add_argument("--sample", type=float, default=5.0, help="[s] between RSS samples (default 5)")
     ap.add_argument("--out", default=None)
     ns = ap.parse_args(argv)
@@ -140,8 +151,11 @@ def main(argv=None) -> int:
     drill = out.with_suffix(".drill.toml")
     drill.write_text(drill_toml(ns.minutes, ns.every, ns.faults == "on"))
     run_dir = Path(os.environ.get("DCMG_SOAK_DIR", "/tmp")) / f"dcmg-soak-{os.getpid()}"
+    period = ns.period if ns.period is not None else (5e-3 if ns.execution == "converter" else 1e-3)
+    M = max(1, int(round(period / ns.primary_period))) if ns.execution == "converter" else 1
     cmd = [sys.executable, "-m", "services.drill", str(drill), "--mode", "realtime", "--out", str(run_dir),
-           "--rt-priority", str(ns.rt_priority)]
+           "--rt-priority", str(ns.rt_priority), "--execution", ns.execution, "--period", f"{period:g}",
+           "--primary-steps", str(M)]
     print("$", " ".join(cmd), flush=True)
     t0 = time.monotonic()
     load0 = os.getloadavg()
@@ -190,6 +204,7 @@ def main(argv=None) -> int:
         "command": " ".join(["benchmarks/soak.py", *(argv if argv is not None else sys.argv[1:])]),
         "drill_file": str(drill.relative_to(ROOT)) if drill.is_relative_to(ROOT) else str(drill),
         "minutes": ns.minutes, "rt_priority": ns.rt_priority, "faults": ns.faults, "wall_s": round(wall, 1),
+        "execution": ns.execution, "period_s": period, "primary_steps": M,
         "load_before": load0, "load_after": os.getloadavg(), "drill_rc": proc.returncode,
         "ticks": plant["ticks"], "deadline_misses": plant["deadline_misses"],
         "commands_expected": plant["commands_expected"],
@@ -211,7 +226,8 @@ def main(argv=None) -> int:
            "every tick recorded": res["every_tick_recorded"]}
     res["acceptance"] = acc
     out.write_text(json.dumps(res, indent=1))
-    print(f"soak {ns.minutes:g} min, SCHED_FIFO {ns.rt_priority}: {plant['ticks']} ticks, deadline misses "
+    print(f"soak {ns.minutes:g} min, {ns.execution} at {period * 1e3:g} ms (M = {M}), SCHED_FIFO {ns.rt_priority}: "
+          f"{plant['ticks']} ticks, deadline misses "
           f"{plant['deadline_misses']} of {plant['commands_expected']} ({100 * (res['deadline_miss_rate'] or 0):.4f} %), "
           f"p99 latency {plant['latency_us'].get('p99', float('nan')):.0f} us, re-designs {res['redesigns']}, "
           f"recorded ticks {rec['ticks']}, drill {'PASS' if res['drill_passed'] else 'FAIL'}")

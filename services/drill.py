@@ -104,11 +104,15 @@ def run_fault(ns) -> int:
 
 
 def with_overrides(d: Drill, opts: DrillOptions) -> Drill:
-    """The drill `d` with the command line's --mode, --execution, --period and --sensor-noise on|off."""
+    """The drill `d` with the command line's --mode, --execution, --primary-steps, --period and
+    --sensor-noise on|off."""
     if opts.mode:
         d.mode = opts.mode
     if getattr(opts, "execution", None):
         d.execution = opts.execution
+    if getattr(opts, "primary_steps", None) is not None:
+        d.primary_steps = opts.primary_steps
+        check_drill(d, f"drill {d.name} with --primary-steps {opts.primary_steps}")
     sn = getattr(opts, "sensor_noise", None)
     if sn is not None:
         d.sensor_noise = sn in (True, "on")

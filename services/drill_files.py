@@ -75,6 +75,7 @@ class Drill(msgspec.Struct, forbid_unknown_fields=True):
     mode: str = "lockstep"
     period: float = 1e-3  # [s]
     execution: str = "networked"  # where the law runs: networked | converter (dcmg up --execution)
+    primary_steps: int = 10  # converter execution: firmware periods per control period (dcmg up --primary-steps)
     design: str | None = None  # design.json (default: the co-design of the scenario)
     keep_scenario_events: bool = True  # the scenario's own events (within duration) stay
     margin: int | None = None  # activation margin [ticks]
@@ -123,6 +124,9 @@ def check_drill(d: Drill, where: str = "drill") -> None:
         raise ValueError(f"{where}: mode = {d.mode!r}, expected lockstep or realtime")
     if d.execution not in ("networked", "converter"):
         raise ValueError(f"{where}: execution = {d.execution!r}, expected networked or converter")
+    if isinstance(d.primary_steps, bool) or not 1 <= d.primary_steps <= 1000:
+        raise ValueError(f"{where}: primary_steps = {d.primary_steps!r}: expected 1..1000 firmware periods per "
+                         "control period")
     if not 1 <= d.managers <= 4:
         raise ValueError(f"{where}: managers = {d.managers}: expected 1..4")
     if not d.duration > 0 or not d.period > 0:

@@ -194,7 +194,7 @@ def up_options(d: Drill, sc_path: Path, out: Path, listen: str | None = None, ti
 
         listen = f"tcp/127.0.0.1:{free_port()}"
     return UpOptions(scenario=ScenarioOptions(name=str(sc_path)), mode=d.mode, period=d.period,
-                     execution=d.execution,
+                     execution=d.execution, primary_steps=d.primary_steps,
                      duration=d.duration, out=str(out / "run"), record="essential", timeout=timeout,
                      listen=listen, design=d.design, margin=d.margin, redesign_initial=d.redesign_initial,
                      wall_timeout=wall_timeout or None, rt_priority=int(rt_priority), managers=d.managers,

@@ -318,6 +318,8 @@ class DrillOptions(Options, kw_only=True):
     mode: opt(Mode | None, "override the drill's mode") = None
     period: opt(float | None, "override the drill's control period [s]", gt=0) = None
     execution: opt(Execution | None, "override the drill's execution: " + EXECUTION_HELP) = None
+    primary_steps: opt(int | None, "override the drill's primary_steps (converter execution: firmware "
+                                   "periods per control period)", ge=1, le=1000) = None
     listen: opt(str | None, "the launcher's endpoint (default: a free loopback port)") = None
     connect: opt(str | None, "join an existing zenoh router instead of listening (with "
                              "$DCMG_ZENOH_CONFIG: a deployment's router, see docs/deploy.md)",

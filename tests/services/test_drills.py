@@ -108,6 +108,9 @@ def test_drill_file_errors(tmp_path):
     p.write_text('name = "x"\nduration = 2.0\nexecution = "firmware"\n')
     with pytest.raises(ValueError, match="execution = 'firmware', expected networked or converter"):
         D.load_drill(str(p))
+    p.write_text('name = "x"\nduration = 2.0\nexecution = "converter"\nprimary_steps = 5000\n')
+    with pytest.raises(ValueError, match="primary_steps = 5000: expected 1..1000"):
+        D.load_drill(str(p))
     p.write_text('name = "x"\nduration = 2.0\n[[faults]]\ntype = "process"\nt = 0.5\n'
                  'process = "controller/1"\nrestart_at = 3.0\n')
     with pytest.raises(ValueError, match="restart_at = 3.0"):
@@ -664,6 +667,16 @@ def test_drill_up_options(tmp_path):
     assert "--redesign-initial" in to_argv(o)
     with pytest.raises(ValueError, match="--rt-priority 5 is for --mode realtime only"):
         up_options(d, tmp_path / "scenario.toml", tmp_path, rt_priority=5)
+    # the execution and its primary steps: from the file, or the command line's override
+    from services.drill import with_overrides
+    from services.options import DrillOptions
+
+    d = with_overrides(D.load_drill("link-drop"), DrillOptions(execution="converter", period=5e-3, primary_steps=50))
+    o = validate(up_options(d, tmp_path / "scenario.toml", tmp_path))
+    assert (o.execution, o.period, o.primary_steps) == ("converter", 5e-3, 50)
+    assert "--primary-steps" in to_argv(o) and to_argv(o)[to_argv(o).index("--primary-steps") + 1] == "50"
+    with pytest.raises(ValueError, match="primary_steps = 0"):
+        with_overrides(D.load_drill("link-drop"), msgspec.structs.replace(DrillOptions(), primary_steps=0))
 
 
 # ---------------------------------------------------------------- the drills (real processes)
