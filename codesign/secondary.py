@@ -67,6 +67,10 @@ from .lmi import min_eig
 from .solve import solve
 
 EPS = 1e-3  # LMI margin (scaled): F <= -EPS I, P >= EPS I
+RICCATI_E = (1e-2, 1e-3, 1e-4, 1e-5, 1e-6, 1e-7)  # the margins e I of the Riccati equation tried, largest first
+# (a slow secondary mode, |Re| ~ 0.01 of the scaled loop, needs a small one: e I is an output too)
+SLOPE_RTOL = 0.02  # predicted_spread: events whose CPL slopes agree within 2 % share one linearisation
+SDP_MAX_DIM = 64  # the extended LMI's SDP is tried (after the Riccati route) up to this n + N (about N = 10)
 KAPPA_TOL = 1e-12  # kappa_ij below this is no link
 
 
@@ -359,18 +363,26 @@ class ExtendedLMI:
         rr = 1.0 / (m.C_t * wb)  # dV / dphi of the congruence
         a, b = sector.a, sector.b
         self.c1, self.c2 = -a * b * rr**2, 0.5 * (a + b) * rr  # S_i on (V~_i, V~_i), (V~_i, phi_i)
-        E = np.zeros((n, N))
-        E[np.arange(N), np.arange(N)] = 1.0
-        self.P = cp.Variable((n, n), symmetric=True)
-        self.tau = cp.Variable(N, nonneg=True)
-        self.A = cp.Parameter((n, n), name="A_r_scaled")
-        PA = self.P @ self.A
-        X = PA + PA.T + E @ cp.diag(cp.multiply(self.c1, self.tau)) @ E.T
-        Xp = self.P @ self.Bp + E @ cp.diag(cp.multiply(self.c2, self.tau))
-        Mx = cp.bmat([[X, Xp], [Xp.T, -cp.diag(self.tau)]])
-        self.prob = cp.Problem(cp.Minimize(cp.sum(self.tau) * 0.0),
-                               [0.5 * (Mx + Mx.T) << -self.eps * np.eye(n + N), self.P >> self.eps * np.eye(n)])
+        self.prob = None  # the SDP (built at its first use: _sdp)
+        self.last: tuple[np.ndarray, np.ndarray] | None = None  # (P, tau) of the last certify
         self.n_solves = 0
+
+    def _sdp(self):
+        """The cvxpy problem (DPP: the scaled A_r a Parameter), built once."""
+        if self.prob is None:
+            n, N = self.n, self.model.net.N
+            E = np.zeros((n, N))
+            E[np.arange(N), np.arange(N)] = 1.0
+            self.P = cp.Variable((n, n), symmetric=True)
+            self.tau = cp.Variable(N, nonneg=True)
+            self.A = cp.Parameter((n, n), name="A_r_scaled")
+            PA = self.P @ self.A
+            X = PA + PA.T + E @ cp.diag(cp.multiply(self.c1, self.tau)) @ E.T
+            Xp = self.P @ self.Bp + E @ cp.diag(cp.multiply(self.c2, self.tau))
+            Mx = cp.bmat([[X, Xp], [Xp.T, -cp.diag(self.tau)]])
+            self.prob = cp.Problem(cp.Minimize(cp.sum(self.tau) * 0.0),
+                                   [0.5 * (Mx + Mx.T) << -self.eps * np.eye(n + N), self.P >> self.eps * np.eye(n)])
+        return self.prob
 
     def scaled_A(self, kappa, T_p: float = 0.0) -> np.ndarray:
         """W A_r W^-1 / w_b for kappa, T_p (kappa's consensus components must be this LMI's)."""
@@ -390,26 +402,156 @@ class ExtendedLMI:
         Xp[np.arange(N), np.arange(N)] += self.c2 * tau
         return np.block([[X, Xp], [Xp.T, -np.diag(tau)]])
 
-    def certify(self, kappa, T_p: float = 0.0) -> dict:
-        """Solve for kappa.  Valid iff W = -D F D, re-evaluated in numpy from the returned P, tau,
-        is positive definite, P > 0, zero slack, and the solver status is optimal (or
-        optimal_inaccurate: the numpy check decides; the status is recorded)."""
+    def certify(self, kappa, T_p: float = 0.0, method: str = "auto") -> dict:
+        """The certificate for kappa, T_p.  Valid iff W = -D F D, re-evaluated in numpy from the
+        returned P, tau, is positive definite and P > 0 (zero slack); how P, tau were found is
+        recorded (`method`, `status`), the numpy check decides:
+
+        * "riccati" (:meth:`riccati`): tau by D-scaling, P the stabilising solution of the
+          Riccati equation the LMI is for that tau (KYP lemma); O(n^3), milliseconds at N = 16;
+        * "sdp": the LMI solved by Clarabel (status optimal or optimal_inaccurate too); its
+          dense cone costs O(svec(n + N)^3) per iteration (14 s at N = 10, minutes at 16);
+        * "auto": riccati, then the SDP when riccati found none and n + N <= SDP_MAX_DIM."""
+        if method not in ("auto", "riccati", "sdp"):
+            raise ValueError(f"method = {method!r}: expected auto, riccati or sdp")
         t0 = time.perf_counter()
         A = self.scaled_A(kappa, T_p)
-        self.A.value = A
-        status = solve(self.prob, max_threads=1)
+        dim = int(self.n + self.model.net.N)
+        out = {"valid": False, "min_eig": None, "P_min_eig": None, "slack_trace": 0.0, "dim": dim,
+               "reduced_states": int(self.n)}
+        tries = []
+        if method in ("auto", "riccati"):
+            r = self.riccati(A)
+            tries.append(r)
+        if method == "sdp" or (method == "auto" and not tries[-1]["valid"] and dim <= SDP_MAX_DIM):
+            tries.append(self._solve_sdp(A))
+        best = next((r for r in tries if r["valid"]), tries[-1])
+        P, tau = best.pop("P", None), best.pop("tau_arr", None)
+        for r in tries:
+            r.pop("P", None), r.pop("tau_arr", None)
+        if P is not None:
+            self.last = (P, tau)
+        out.update(best)
+        if len(tries) > 1:
+            out["attempts"] = [{k: r[k] for k in ("method", "status", "valid", "min_eig")} for r in tries]
+        if method == "auto" and not out["valid"] and dim > SDP_MAX_DIM:
+            out["status"] += f"; the SDP not attempted (dimension {dim} > {SDP_MAX_DIM})"
         self.n_solves += 1
-        out = {"status": status, "valid": False, "min_eig": None, "P_min_eig": None, "slack_trace": 0.0,
-               "dim": int(self.n + self.model.net.N), "reduced_states": int(self.n)}
-        if self.P.value is not None and self.tau.value is not None:
-            P = 0.5 * (self.P.value + self.P.value.T)
-            tau = np.maximum(np.asarray(self.tau.value, float), 0.0)
-            out.update(min_eig=min_eig(-self.matrix(A, P, tau)), P_min_eig=min_eig(P),
-                       tau=tau.tolist())
-            out["valid"] = bool(status in ("optimal", "optimal_inaccurate") and out["min_eig"] > 0
-                                and out["P_min_eig"] > 0)
         out["solve_s"] = time.perf_counter() - t0
         return out
+
+    def _check(self, A, P, tau, method: str, status: str, ok_status=True) -> dict:
+        P = 0.5 * (P + P.T)
+        tau = np.maximum(np.asarray(tau, float), 0.0)
+        me, pe = min_eig(-self.matrix(A, P, tau)), min_eig(P)
+        return {"method": method, "status": status, "min_eig": me, "P_min_eig": pe, "tau": tau.tolist(),
+                "valid": bool(ok_status and me > 0 and pe > 0), "P": P, "tau_arr": tau}
+
+    def _solve_sdp(self, A) -> dict:
+        prob = self._sdp()
+        self.A.value = A
+        status = solve(prob, max_threads=1)
+        if self.P.value is None or self.tau.value is None:
+            return {"method": "sdp", "status": status, "valid": False, "min_eig": None, "P_min_eig": None}
+        return self._check(A, self.P.value, self.tau.value, "sdp", status,
+                           status in ("optimal", "optimal_inaccurate"))
+
+    def center_loop(self, A) -> np.ndarray:
+        """A~ = A + B_phi diag(c2) E^T: the loop with phi at the sector's centre slope (scaled);
+        Hurwitz is necessary for any certificate (the LMI holds for every slope in the sector)."""
+        N = self.model.net.N
+        At = A.copy()
+        At[:, :N] += self.Bp * self.c2[None, :]
+        return At
+
+    def riccati(self, A, iters: int = 6) -> dict:
+        """P, tau of the LMI by its Riccati equation (module doc of the method: docs/theory.md
+        section 12).  For a fixed tau > 0 the LMI F(P, tau) < 0 is, by its Schur complement in
+        -diag(tau), the Riccati inequality  A~^T P + P A~ + P G P + Q~ < 0  with A~ =
+        :meth:`center_loop`, G = B_phi diag(tau)^-1 B_phi^T, Q~ = E diag(tau (c1 + c2^2)) E^T >= 0;
+        its stabilising solution with Q~ + e I (scipy's solve_continuous_are, r = -diag(tau); e
+        from RICCATI_E, largest first)
+        exists iff the scaled gain || diag(sqrt tau) T^(s) diag(1/sqrt tau) ||_inf < 1, T^ =
+        diag(sqrt(c1 + c2^2)) E^T (sI - A~)^-1 B_phi (the bounded-real lemma: a multi-loop
+        circle criterion).  tau: 1 first, then the diagonal scaling that minimises the peak of
+        that gain over a frequency grid (Osborne balancing at the peak frequencies, `iters`
+        rounds).  Each candidate is checked in numpy (:meth:`_check`); the first valid is kept."""
+        N = self.model.net.N
+        At = self.center_loop(A)
+        lam = np.linalg.eigvals(At)
+        if lam.real.max() >= 0:
+            return {"method": "riccati", "status": "the loop at the sector's centre slope is not stable "
+                    f"(max Re eig {lam.real.max():.3g} of the scaled loop)", "valid": False, "min_eig": None,
+                    "P_min_eig": None}
+        q = self.c1 + self.c2 ** 2  # >= 0: (a - b)^2 rr^2 / 4
+        tau = np.ones(N)
+        best = None
+        status = "no tau found"
+        That = self._gain(At, lam, np.sqrt(np.maximum(q, 0.0)))
+        for it in range(iters + 1):
+            peak = float(max(np.linalg.norm(np.sqrt(tau)[:, None] * T / np.sqrt(tau)[None, :], 2) for T in That))
+            for e in RICCATI_E:
+                try:
+                    P = sl.solve_continuous_are(At, self.Bp, np.diag(np.concatenate([tau * q, np.zeros(self.n - N)]))
+                                                + e * np.eye(self.n), -np.diag(tau))
+                except (np.linalg.LinAlgError, ValueError) as ex:
+                    status = f"riccati: {ex}"
+                    continue
+                if not np.all(np.isfinite(P)):
+                    continue
+                r = self._check(A, P, tau, "riccati", f"stabilising solution (tau round {it}, e = {e:g}, "
+                                f"scaled peak gain {peak:.4g})")
+                if r["valid"]:
+                    return r
+                if best is None or (r["min_eig"] or -np.inf) > (best["min_eig"] or -np.inf):
+                    best = r
+                status = f"riccati: no valid certificate (scaled peak gain {peak:.4g})"
+            if it < iters:
+                tau = self._balance(That, tau)
+        if best is not None:
+            best = dict(best, status=status, valid=False)
+            return best
+        return {"method": "riccati", "status": status, "valid": False, "min_eig": None, "P_min_eig": None}
+
+    def _gain(self, At, lam, wq, n_w: int = 120) -> list[np.ndarray]:
+        """T^(j w) = diag(wq) E^T (j w I - A~)^-1 B_phi on a log grid spanning A~'s eigenvalues (and w = 0)."""
+        N = self.model.net.N
+        mags = np.abs(lam)
+        ws = np.concatenate([[0.0], np.geomspace(max(mags.min(), 1e-9) * 0.1, mags.max() * 10.0, n_w)])
+        try:  # diagonalised once: T(j w) = C V diag(1 / (j w - lambda)) V^-1 B
+            w_, V = np.linalg.eig(At)
+            Vi = np.linalg.solve(V, self.Bp)
+            CV = V[:N]
+            if not np.all(np.isfinite(Vi)) or np.linalg.cond(V) > 1e10:
+                V = None  # (nearly) defective: one solve per frequency
+        except np.linalg.LinAlgError:
+            V = None
+        out = []
+        for w in ws:
+            if V is not None:
+                T = (CV / (1j * w - w_)[None, :]) @ Vi
+            else:
+                T = np.linalg.solve(1j * w * np.eye(At.shape[0]) - At, self.Bp)[:N]
+            out.append(wq[:, None] * T)
+        return out
+
+    @staticmethod
+    def _balance(That, tau, top: int = 5, sweeps: int = 20) -> np.ndarray:
+        """tau = d^2 with d the Osborne balancing of sum |T^|^2 over the `top` frequencies where
+        the scaled gain peaks (the diagonal scaling that minimises its Frobenius norm there)."""
+        d = np.sqrt(tau)
+        gains = [np.linalg.norm(d[:, None] * T / d[None, :], 2) for T in That]
+        idx = np.argsort(gains)[-top:]
+        Mabs = sum(np.abs(That[i]) ** 2 for i in idx)
+        Mabs = Mabs - np.diag(np.diag(Mabs))
+        for _ in range(sweeps):
+            for i in range(len(d)):
+                c = float(np.sum(Mabs[:, i] * d ** 2) / d[i] ** 2)  # column i of D M D^-1 (squared scale)
+                rw = float(np.sum(Mabs[i, :] / d ** 2) * d[i] ** 2)
+                if c > 0 and rw > 0:
+                    d[i] *= (c / rw) ** 0.25
+        d /= np.exp(np.mean(np.log(d)))
+        return d ** 2
 
 
 # ------------------------------------------------------------------ sampled loop, sharing prediction
@@ -474,8 +616,10 @@ def predicted_spread(model: ExtendedModel, responses: list[dict], window=(1.0, 2
     """Per event: the largest sharing spread max_i |s_i - mean s| / mean s of the linearised
     extended loop (references held) over `window` [s after the event], within each consensus
     component of two or more DGs (what the secondary layer equalises; an isolated DG, e.g. an
-    absent one, is not judged).  The events with the same slope share one pair of matrix
-    exponentials (the probe events all have the nominal one)."""
+    absent one, is not judged).  The events whose slopes agree within SLOPE_RTOL share one
+    pair of matrix exponentials (the first one's slope: a prediction to rank the candidates,
+    not a certificate; at N = 32 every probe event had a slope of its own, 35 exponentials of
+    a 194-state loop per candidate)."""
     N = model.net.N
     P_n = model.net.P_n
     comps = [c for c in consensus_components(model.kappa) if len(c) >= 2]
@@ -485,7 +629,7 @@ def predicted_spread(model: ExtendedModel, responses: list[dict], window=(1.0, 2
     groups: list[tuple[np.ndarray, list[int]]] = []
     for n, r in enumerate(responses):
         for sl_, idx in groups:
-            if np.array_equal(sl_, r["slope"]):
+            if np.allclose(sl_, r["slope"], rtol=SLOPE_RTOL, atol=0.0):
                 idx.append(n)
                 break
         else:
@@ -539,7 +683,7 @@ class StageOptions:
     h_margin: float = 2.0  # the sampled loop must be stable at h_margin * h too (timing margin; see margin_factor)
     refine: int = 3  # bisection steps towards the largest admissible magnitude, per T_p
     max_certify: int = 4  # certification attempts
-    max_N: int = 16  # larger grids: not attempted (a dense LMI; stated as the reason)
+    max_N: int = 64  # larger grids: not attempted (the dense Riccati and the scan grow as N^3; stated as the reason)
 
 
 def link_weights(k, shape=None) -> tuple[np.ndarray, str]:
@@ -570,8 +714,14 @@ def natural_rate(net: NetworkedModel, W: np.ndarray) -> float:
 def loop_checks(mod: ExtendedModel, slopes, sub, h: float, m: float) -> tuple[float, float, float, bool]:
     """(max Re eig over `slopes`, sampled radius at h and at m h over `sub`, admissible): the
     checks every candidate gain passes (reduced loop stable, sampled loop stable at h and m h);
-    the radii are not computed (inf) once an earlier check fails."""
-    mx = max(float(np.linalg.eigvals(mod.reduced(x)).real.max()) for x in slopes)
+    the radii are not computed (inf) once an earlier check fails.  A filter before the
+    certificate (which covers every slope of the sector, these included): the callers pass
+    every held slope up to 12 of them, else the subset `sub`."""
+    mx = -np.inf
+    for x in slopes:  # the first unstable slope decides (the others are not needed)
+        mx = max(mx, float(np.linalg.eigvals(mod.reduced(x)).real.max()))
+        if mx >= 0:
+            break
     rad = max(sampled_radius(mod, x, h) for x in sub) if mx < 0 else float("inf")
     rad2 = max(sampled_radius(mod, x, m * h) for x in sub) if rad < 1 else float("inf")
     return mx, rad, rad2, bool(mx < 0 and rad < 1.0 and rad2 < 1.0)
@@ -580,7 +730,8 @@ def loop_checks(mod: ExtendedModel, slopes, sub, h: float, m: float) -> tuple[fl
 def certificate_record(r: dict, lmi: "ExtendedLMI", W, sec: Sector) -> dict:
     """The artifact's certificate dict of a valid ExtendedLMI result `r`."""
     cert = {kk: r[kk] for kk in ("status", "min_eig", "P_min_eig", "slack_trace", "dim", "reduced_states")}
-    cert.update(solver="CLARABEL", eps=lmi.eps, coordinates=coordinates_text(W),
+    cert.update(solver="CLARABEL" if r.get("method") == "sdp" else "riccati", method=r.get("method"),
+                eps=lmi.eps, coordinates=coordinates_text(W),
                 sector={"a": sec.a.tolist(), "b": sec.b.tolist(), "Y_A": sec.Y_A.tolist()},
                 covers="the declared load states at their references and at the held-reference "
                        "equilibria of the extended loop (every pair reference state x load state)")
@@ -670,11 +821,19 @@ def choose_kappa(grid: Grid, states: list[LoadState], sector: Sector, events, K0
     def row(rate, T_p):
         c = float(rate / lam)
         mod = ExtendedModel(net, K0, k, c * W, float(T_p), cache)
-        mx, rad, rad2, ok = loop_checks(mod, slopes, sub, o.h, m)
-        spread = predicted_spread(mod, resp, o.window, 11) if ok else []
+        mx, rad, rad2, ok = loop_checks(mod, slopes if len(slopes) <= 12 else sub, sub, o.h, m)
         return {"rate_1_s": float(rate), "c": c, "T_p": float(T_p), "max_real_eig": mx,
-                "sampled_radius": rad, "sampled_radius_margin": rad2, "predicted_spread": spread,
-                "worst": max(spread, default=float("inf")), "admissible": ok}
+                "sampled_radius": rad, "sampled_radius_margin": rad2, "predicted_spread": None,
+                "worst": float("inf"), "admissible": ok}
+
+    def predict(r):
+        """The row's predicted spreads (one matrix exponential per event slope: computed only
+        for the candidates the order below reaches)."""
+        if r["predicted_spread"] is None:
+            mod = ExtendedModel(net, K0, k, r["c"] * W, r["T_p"], cache)
+            r["predicted_spread"] = predicted_spread(mod, resp, o.window, 11)
+            r["worst"] = max(r["predicted_spread"], default=float("inf"))
+        return r
 
     for T_p in o.T_ps:
         last_ok = None
@@ -692,13 +851,14 @@ def choose_kappa(grid: Grid, states: list[LoadState], sector: Sector, events, K0
                     lo, hi = (mid, hi) if rm["admissible"] else (lo, mid)
                 break  # larger magnitudes only go further out of the unit circle
     fig["scan"] = scan
-    cands = order_candidates(scan, o.target)
-    if not cands:
+    if not any(r["admissible"] for r in scan):
         return none("no magnitude keeps the linearised extended loop stable (continuous, sampled at h and "
                     f"{m:.3g} h)")
     lmi = ExtendedLMI(ExtendedModel(net, K0, k, W), sec)
     tried = []
-    for cand in cands[: o.max_certify]:
+    for cand in lazy_candidates(scan, o.target, predict):
+        if len(tried) >= o.max_certify:
+            break
         r = lmi.certify(cand["c"] * W, cand["T_p"])
         tried.append({"c": cand["c"], "T_p": cand["T_p"],
                       **{kk: r[kk] for kk in ("valid", "status", "min_eig", "P_min_eig", "solve_s")}})
@@ -708,6 +868,18 @@ def choose_kappa(grid: Grid, states: list[LoadState], sector: Sector, events, K0
                              certified=True, certificate=certificate_record(r, lmi, W, sec), figures=clean(fig))
     fig["tried"] = tried
     return none(f"no candidate magnitude certified ({len(tried)} tried: {[t['status'] for t in tried]})")
+
+
+def lazy_candidates(scan: list[dict], target: float, predict):
+    """The candidates in the order of :func:`order_candidates`, their spreads predicted
+    (`predict(row)`) only as far as the order is read: the admissible rows by (c, T_p) until
+    the hits run out, the rest (every spread then needed) best predicted first."""
+    adm = sorted((s for s in scan if s["admissible"]), key=lambda s: (s["c"], s["T_p"]))
+    for s in adm:
+        if predict(s)["worst"] <= target:
+            yield s
+    rest = [s for s in adm if s["worst"] > target]
+    yield from sorted(rest, key=lambda s: (s["worst"], -s["c"]))
 
 
 def order_candidates(scan: list[dict], target: float) -> list[dict]:

@@ -97,7 +97,7 @@ def test_paper_secondary_certified_and_rechecked(paper_design):
     assert sec.certified and sec.c > 0 and sec.reason == ""
     cert = sec.certificate
     assert cert["min_eig"] > 0 and cert["P_min_eig"] > 0 and cert["slack_trace"] == 0.0
-    assert cert["status"] in ("optimal", "optimal_inaccurate") and cert["solver"] == "CLARABEL"
+    assert cert["method"] == "riccati" and cert["solver"] == "riccati" and "stabilising solution" in cert["status"]
     kap = np.asarray(sec.kappa)
     assert np.allclose(kap, kap.T) and np.all(kap >= 0) and np.all(np.diag(kap) == 0)
     assert set(map(tuple, np.argwhere(kap > 0))) <= {tuple(l) for l in d.global_.links}  # designed links only
@@ -116,11 +116,36 @@ def test_numpy_recheck_is_the_verdict(paper_design):
     A = L.scaled_A(kap)
     F_bad = L.matrix(A, np.eye(L.n), np.zeros(p.grid.N))
     assert np.linalg.eigvalsh(-0.5 * (F_bad + F_bad.T))[0] <= 0  # not negative definite: no certificate
-    r = L.certify(kap)
-    assert r["valid"]
-    F = L.matrix(A, L.P.value, np.maximum(L.tau.value, 0))
-    assert np.linalg.eigvalsh(-0.5 * (F + F.T))[0] == pytest.approx(r["min_eig"], rel=1e-9, abs=1e-12)
+    for method in ("riccati", "sdp"):
+        r = L.certify(kap, method=method)
+        assert r["valid"] and r["method"] == method
+        P, tau = L.last
+        F = L.matrix(A, P, tau)
+        assert np.linalg.eigvalsh(-0.5 * (F + F.T))[0] == pytest.approx(r["min_eig"], rel=1e-9, abs=1e-12)
+        assert np.linalg.eigvalsh(P)[0] == pytest.approx(r["P_min_eig"], rel=1e-9, abs=1e-12)
+    with pytest.raises(ValueError, match="method = 'lmi'"):
+        L.certify(kap, method="lmi")
 
+
+def test_riccati_route_is_the_lmi_for_its_tau(paper_design):
+    """The Riccati route (ExtendedLMI.riccati): its P solves A~^T P + P A~ + P G P + Q~ + e I = 0
+    for the tau it reports, so F(P, tau) has the Schur complement -e I in -diag(tau) (the LMI
+    holds, independently of how P was found); the loop at the sector's centre slope is Hurwitz."""
+    D, d, p = paper_design
+    kap = np.asarray(d.secondary.kappa)
+    W, _ = link_weights(d.k)
+    L = ExtendedLMI(ExtendedModel(NetworkedModel.of(p.grid, p.sector.Y_A), d.K0, d.k, W), p.sector)
+    A = L.scaled_A(kap)
+    r = L.certify(kap, method="riccati")
+    assert r["valid"]
+    P, tau = L.last
+    N = p.grid.N
+    F = L.matrix(A, P, tau)
+    X, Xp = F[:L.n, :L.n], F[:L.n, L.n:]
+    schur = X + Xp @ np.diag(1.0 / tau) @ Xp.T
+    e = float(r["status"].split("e = ")[1].split(",")[0])
+    assert np.allclose(schur, -e * np.eye(L.n), atol=1e-8 * max(1.0, np.abs(X).max()))
+    assert np.linalg.eigvals(L.center_loop(A)).real.max() < 0 and np.all(tau > 0) and N == tau.size
 
 def test_not_certified_when_it_should_not_be(paper_design):
     D, d, p = paper_design
@@ -128,8 +153,9 @@ def test_not_certified_when_it_should_not_be(paper_design):
     net = NetworkedModel.of(p.grid, p.sector.Y_A)
     # a CPL far beyond the declared ones (sector up to +2 S per DG: a negative resistance of 0.5 ohm)
     wide = Sector(a=p.sector.a, b=np.full(p.grid.N, 2.0), Y_A=p.sector.Y_A)
-    r = ExtendedLMI(ExtendedModel(net, d.K0, d.k, 5.0 * W), wide).certify(5.0 * W)
-    assert not r["valid"]
+    L = ExtendedLMI(ExtendedModel(net, d.K0, d.k, 5.0 * W), wide)
+    for method in ("auto", "riccati", "sdp"):
+        assert not L.certify(5.0 * W, method=method)["valid"], method
     # a kappa far too large: the loop sampled at the controllers' 1 ms is unstable, so the gain rule
     # never offers it to the certificate
     mod = ExtendedModel(net, d.K0, d.k, 1e4 * W)
@@ -273,3 +299,35 @@ def test_probe_events_margin_factor_and_order(paper_design):
             {"c": 0.2, "T_p": 0.0, "worst": 0.01, "admissible": True}]
     got = [(r["c"], r["T_p"]) for r in order_candidates(rows, 5e-4)]
     assert got == [(1.0, 0.3), (5.0, 0.0), (0.2, 0.0), (0.5, 0.1)]
+    # the lazy order (the stage's): the same order, a spread predicted only when the order reaches it
+    from codesign.secondary import lazy_candidates
+    worst = {(r["c"], r["T_p"]): r["worst"] for r in rows}
+    asked = []
+
+    def predict(r):
+        asked.append((r["c"], r["T_p"]))
+        r["worst"] = worst[(r["c"], r["T_p"])]
+        return r
+
+    lazy = [dict(r, worst=float("inf")) for r in rows]
+    it = lazy_candidates(lazy, 5e-4, predict)
+    assert (next(it)["c"], asked) == (1.0, [(0.2, 0.0), (0.5, 0.1), (1.0, 0.3)])  # 5.0 not predicted yet
+    assert [(r["c"], r["T_p"]) for r in it] == got[1:] and len(asked) == 4
+
+
+def test_a_16_dg_grid_gets_a_certified_secondary_layer():
+    """Issue 14: the dense SDP of the extended loop at N = 16 (n + N = 102) did not finish in
+    6 minutes and took 16 GB; the Riccati route certifies it.  The certificate is re-checked
+    from the stored kappa by a fresh ExtendedLMI (the numpy verdict), and the SDP is not tried."""
+    from codesign.pipeline import Designer
+    from dcmg_model import scenarios
+
+    D = Designer("robust", "soft")
+    d = D.design(scenarios.random(16, seed=0))
+    p = D.last_problem
+    sec = d.secondary
+    assert sec.certified and sec.c > 0, sec.reason
+    assert sec.certificate["method"] == "riccati" and sec.certificate["dim"] > 64
+    kap = np.asarray(sec.kappa)
+    r = certify_kappa(p.grid, p.states, d.K0, d.k, kap, sec.T_p)
+    assert r["valid"] and r["method"] == "riccati" and "attempts" not in r
