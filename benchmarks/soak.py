@@ -6,8 +6,8 @@ emulated converters at 10 kHz, the network part - shares, consensus, secondary l
 set-points - at the control period `--period`, default 5 ms; networked: the whole law per
 1 ms tick) with, every `--every` seconds (default 60), a load change (half of one
 DG's constant-current load switched on or off through a 100 ms soft start, the DG rotating)
-and, shifted by half a period, a link fault of 20 s (10 % loss on every link, or 2 ticks of
-delay + up to 3 of jitter on every link, alternating); the control path under SCHED_FIFO
+and, shifted by half a period, a link fault of 20 s (10 % loss on every link, or a delay of
+2 ms + up to 3 ms of jitter on every link - at least one control period each - alternating); the control path under SCHED_FIFO
 `--rt-priority` (default 10; 0 = normal scheduling).  While it runs, the resident set size
 (RSS, /proc/<pid>/status VmRSS) of every process of the run is sampled every `--sample`
 seconds.  Reported (printed and written to `--out`, default benchmarks/results/soak.json, or
@@ -44,9 +44,21 @@ sys.path.insert(0, str(ROOT))
 PAGE = os.sysconf("SC_PAGE_SIZE")
 
 
-def drill_toml(minutes: float, every: float, faults: bool, grid: str = "paper", n_dg: int = 4) -> str:
+DELAY_S, JITTER_S = 2e-3, 3e-3  # the link delay fault: 2 ms + up to 3 ms of jitter (plant time)
+
+
+def delay_ticks(period: float) -> tuple[int, int]:
+    """(delay, jitter) of the link delay fault in control periods: DELAY_S and JITTER_S, at least one
+    period each (a fault is stated in plant time, not in ticks: 2 + 3 ticks at the converter's
+    5 ms were 10-25 ms, beyond the paper design's delay margin of 15.3 ms, docs/theory.md section 14)."""
+    return max(1, int(round(DELAY_S / period))), max(1, int(round(JITTER_S / period)))
+
+
+def drill_toml(minutes: float, every: float, faults: bool, grid: str = "paper", n_dg: int = 4,
+               period: float = 1e-3) -> str:
     """The soak drill: periodic load changes and (with `faults`) periodic link faults."""
     T = 60.0 * minutes
+    dt, jt = delay_ticks(period)
     lines = [f'name = "soak-{minutes:g}min"',
              f'description = "Soak: {minutes:g} min realtime, a load change every {every:g} s'
              + (', a 20 s link fault (loss / delay, alternating) half a period later"' if faults else '"'),
@@ -64,7 +76,7 @@ def drill_toml(minutes: float, every: float, faults: bool, grid: str = "paper", 
                           "p = 0.1", f"until = {tf + 20.0:g}", f"seed = {k}", ""]
             else:
                 lines += ["[[faults]]", 'type = "link"', f"t = {tf:g}", 'kind = "delay"', "dst = -1", "src = -1",
-                          "delay_ticks = 2", "jitter_ticks = 3", f"until = {tf + 20.0:g}", f"seed = {k}", ""]
+                          f"delay_ticks = {dt}", f"jitter_ticks = {jt}", f"until = {tf + 20.0:g}", f"seed = {k}", ""]
         k += 1
         t += every
     lines += ["[criteria]", "band_during = 0.05", "band_after = 0.01", "after_s = 1.0", "sharing_after = 0.02",
@@ -149,9 +161,9 @@ def main(argv=None) -> int:
     out = Path(ns.out) if ns.out else ROOT / "benchmarks" / "results" / default
     out.parent.mkdir(parents=True, exist_ok=True)
     drill = out.with_suffix(".drill.toml")
-    drill.write_text(drill_toml(ns.minutes, ns.every, ns.faults == "on"))
-    run_dir = Path(os.environ.get("DCMG_SOAK_DIR", "/tmp")) / f"dcmg-soak-{os.getpid()}"
     period = ns.period if ns.period is not None else (5e-3 if ns.execution == "converter" else 1e-3)
+    drill.write_text(drill_toml(ns.minutes, ns.every, ns.faults == "on", period=period))
+    run_dir = Path(os.environ.get("DCMG_SOAK_DIR", "/tmp")) / f"dcmg-soak-{os.getpid()}"
     M = max(1, int(round(period / ns.primary_period))) if ns.execution == "converter" else 1
     cmd = [sys.executable, "-m", "services.drill", str(drill), "--mode", "realtime", "--out", str(run_dir),
            "--rt-priority", str(ns.rt_priority), "--execution", ns.execution, "--period", f"{period:g}",
