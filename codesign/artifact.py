@@ -154,6 +154,32 @@ class Timing(msgspec.Struct, forbid_unknown_fields=True):
     solver_s: float
 
 
+class DesignOptions(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=True):
+    """The design options a re-design must use again (codesign.problem.Options; the manager
+    builds its Designer from them): the execution the design is for, its periods, the local
+    stage's method, structure and decay requirement, the sampling period of its local check."""
+    execution: Literal["networked", "converter"] = "networked"
+    control_period: float = 1e-3  # [s]
+    primary_steps: int = 10
+    decay_rate: float | None = 0.25  # [1/s]
+    local_method: Literal["auto", "scan", "synthesis"] = "auto"
+    structure: Literal["full", "pi"] | None = None
+    sampled_period: float | None = None  # [s]
+
+    @classmethod
+    def of(cls, o) -> "DesignOptions":
+        return cls(execution=o.execution, control_period=float(o.control_period), primary_steps=int(o.primary_steps),
+                   decay_rate=None if o.decay_rate is None else float(o.decay_rate), local_method=o.local_method,
+                   structure=o.structure, sampled_period=None if o.sampled_period is None else float(o.sampled_period))
+
+    def options(self, **kw):
+        """codesign.problem.Options with these fields (and `kw`)."""
+        from .problem import Options
+        return Options(execution=self.execution, control_period=self.control_period, primary_steps=self.primary_steps,
+                       decay_rate=self.decay_rate, local_method=self.local_method, structure=self.structure,
+                       sampled_period=self.sampled_period, **kw)
+
+
 class Design(msgspec.Struct, forbid_unknown_fields=True):
     schema: Literal["dcmg.design/1"]
     grid: Grid
@@ -168,6 +194,7 @@ class Design(msgspec.Struct, forbid_unknown_fields=True):
     timing: Timing
     load_states: list[LoadStateEntry] = []  # the declared load states certified for (old files: none)
     secondary: Secondary | None = None  # the secondary layer (codesign.secondary; old files: none)
+    options: DesignOptions | None = None  # what it was designed with (old files: none = the defaults)
 
     # ---------------------------------------------------------------- helpers
     @property

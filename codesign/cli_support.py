@@ -44,6 +44,19 @@ def add_design_parser(subparsers) -> argparse.ArgumentParser:
                         "(mixed-integer link choice) (docs/theory.md)")
     p.add_argument("--structure", choices=("full", "pi"), default=None,
                    help="local gains: full = [k_V, k_I, k_v], pi = [k_V, 0, k_v] (default: robust full, paper pi)")
+    p.add_argument("--execution", choices=("networked", "converter"), default="networked",
+                   help="the execution the design is for (docs/theory.md \"Two executions\"): networked (default; "
+                        "the whole law per --period) or converter (the local law in the converters' firmware at "
+                        "--period / --primary-steps, the network part per --period, one period late): the "
+                        "secondary stage checks that sampled loop, the local stage the local loop at its rate; "
+                        "recorded in the design (the manager re-designs the same way)")
+    p.add_argument("--period", type=float, default=1e-3, metavar="SECONDS",
+                   help="control period: the networked h, the converter's secondary period (default 0.001)")
+    p.add_argument("--primary-steps", type=int, default=10, metavar="M",
+                   help="converter execution: firmware periods per control period (default 10)")
+    p.add_argument("--decay-rate", type=float, default=0.25, metavar="PER_S",
+                   help="robust local stage: required decay rate of the networked loop [1/s] (default 0.25; a "
+                        "converter design can ask more: its local loop runs at the primary rate)")
     p.add_argument("--out", required=True, help="design.json to write")
     p.add_argument("--figure", default=None, help="topology figure (default: <out>.topology.png)")
     p.add_argument("--no-verify", action="store_true",
@@ -208,7 +221,15 @@ def cmd_design(args) -> int:
     warnings.filterwarnings("ignore", module="cvxpy")
     try:
         src = resolve(args.scenario, args.n, args.seed, getattr(args, "family", None))
-        opts = Options(structure=args.structure, local_method=getattr(args, "local_method", "auto"))
+        try:
+            opts = Options(structure=args.structure, local_method=getattr(args, "local_method", "auto"),
+                           execution=getattr(args, "execution", "networked"),
+                           control_period=getattr(args, "period", 1e-3), primary_steps=getattr(args, "primary_steps", 10),
+                           decay_rate=getattr(args, "decay_rate", 0.25))
+        except ValueError as e:  # names the option and its value
+            raise GridError(str(e).replace("Options.control_period", "--period").replace(
+                "Options.primary_steps", "--primary-steps").replace("Options.execution", "--execution").replace(
+                "Options.decay_rate", "--decay-rate")) from None
         designer = Designer(args.formulation, args.graph, opts)
         ver = not getattr(args, "no_verify", False)
         N = (src.grid if isinstance(src, Scenario) else src).N

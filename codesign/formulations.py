@@ -304,10 +304,10 @@ class Robust(Formulation):
         if method == "synthesis" and structure != "full":
             raise DesignError("local (synthesis)", f"the local synthesis LMI gives K0 = [k_V, k_I, k_v] (structure "
                               f"'full'); structure {structure!r} has only the scan (local_method 'scan')")
-        sampled_ok = None  # Options.sampled_period: the local loop must run sampled at that period
-        h_run = 1e-3 if o.sampled_period is None else float(o.sampled_period)  # the rate 'auto' judges at
-        if o.sampled_period is not None:
-            sampled_ok = sampled_check(p, o.sampled_period)
+        sampled_ok = None  # Options.local_period: the local loop must run sampled at that period
+        h_run = o.control_period if o.local_period is None else float(o.local_period)  # the rate 'auto' judges at
+        if o.local_period is not None:
+            sampled_ok = sampled_check(p, o.local_period)
         t0 = time.perf_counter()
         scan_err, r_scan = None, None
         if method in ("auto", "scan"):

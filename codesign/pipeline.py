@@ -32,7 +32,7 @@ import numpy as np
 from dcmg_model import scenarios as _scenarios
 from dcmg_model.schema import Grid, GridError, Scenario
 
-from .artifact import (SCHEMA, Certificate, Covers, Design, Equilibrium, Global, LineEntry, LoadStateEntry,
+from .artifact import (SCHEMA, Certificate, Covers, Design, DesignOptions, Equilibrium, Global, LineEntry, LoadStateEntry,
                        LocalEntry, Timing, Verification, indexed_grid, law_from_design)
 from .errormodel import DesignError, declared_load_states, load_events, tight_sector
 from .formulations import Robust, get
@@ -215,6 +215,7 @@ class Designer:
                    local=local, lines=lines,
                    global_=Global(k=s.k.tolist(), gamma=float(s.gamma), links=[list(x) for x in s.links]),
                    certificate=cert, verification=Verification(), timing=timing, secondary=sec,
+                   options=DesignOptions.of(self.options),
                    load_states=[LoadStateEntry(Y=st.loads.Y.tolist(), I=st.loads.I.tolist(), P=st.loads.P.tolist())
                                 for st in p.states])  # what it is certified for (the manager's envelope)
         self.last_solution = s
@@ -262,9 +263,15 @@ def redesign_without(designer: Designer | None, source, lost_links=(), previous:
     here: call codesign.verify.verify(design, scenario) if wanted.
     """
     if designer is None:
-        designer = Designer(previous.formulation if previous is not None else "robust",
-                            previous.graph if previous is not None else "soft")
+        designer = designer_for(previous) if previous is not None else Designer("robust", "soft")
     return designer.redesign_without(source, lost_links=lost_links, previous=previous, absent_dgs=absent_dgs)
+
+
+def designer_for(design: Design) -> "Designer":
+    """A Designer that re-designs as `design` was designed: its formulation, graph and options
+    (Design.options: the execution, periods and local stage; the defaults for a file without)."""
+    opts = design.options.options() if design.options is not None else None
+    return Designer(design.formulation, design.graph, opts)
 
 
 def design(source, formulation: str = "robust", graph: str = "soft", *, n: int | None = None,
@@ -275,4 +282,4 @@ def design(source, formulation: str = "robust", graph: str = "soft", *, n: int |
     return Designer(formulation, graph, options).design(src, verify=verify, simulate=simulate)
 
 
-__all__ = ["Designer", "design", "redesign_without", "local_of_K0", "resolve", "law_from_design", "DesignError"]
+__all__ = ["Designer", "design", "designer_for", "redesign_without", "local_of_K0", "resolve", "law_from_design", "DesignError"]

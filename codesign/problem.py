@@ -62,8 +62,38 @@ class Options:
     # the networked execution's control period h, or the converter firmware's primary period
     # h_p (docs/theory.md "Two executions").  None: no sampling check (the designs made before).
     sampled_period: float | None = None
+    # the execution the design is for (docs/theory.md "Two executions"): 'networked' (the whole
+    # law per control period: the secondary stage checks that loop sampled at control_period) or
+    # 'converter' (the local law in the converters' firmware at control_period / primary_steps,
+    # the network part per control period, taken one period late: the secondary stage checks
+    # that lifted loop, codesign.sampled, and the local stage checks the local loop at the
+    # primary period unless sampled_period says otherwise)
+    execution: str = "networked"
+    control_period: float = 1e-3  # [s] the networked execution's h, the converter's secondary period T_s
+    primary_steps: int = 10  # converter: firmware periods per control period (10 kHz at 1 ms)
     p_dg: float = 0.1  # paper: p_i
     p_line: float = 0.01  # paper: p-bar_l
+
+    def __post_init__(self):
+        if self.execution not in ("networked", "converter"):
+            raise ValueError(f"Options.execution = {self.execution!r}: expected 'networked' or 'converter'")
+        cp_ = self.control_period
+        if isinstance(cp_, bool) or not isinstance(cp_, (int, float)) or not (np.isfinite(cp_) and cp_ > 0):
+            raise ValueError(f"Options.control_period = {cp_!r} s: expected a positive number")
+        dr = self.decay_rate
+        if dr is not None and (isinstance(dr, bool) or not isinstance(dr, (int, float)) or not (np.isfinite(dr) and dr >= 0)):
+            raise ValueError(f"Options.decay_rate = {dr!r} 1/s: expected a finite number >= 0 or None")
+        M = self.primary_steps
+        if isinstance(M, bool) or not isinstance(M, (int, np.integer)) or not 1 <= M <= 10000:
+            raise ValueError(f"Options.primary_steps = {M!r}: expected an integer 1..10000")
+
+    @property
+    def local_period(self) -> float | None:
+        """[s] the period the local loop must run stably sampled at: sampled_period, else the
+        converter's primary period (converter execution), else None (no sampling check)."""
+        if self.sampled_period is not None:
+            return self.sampled_period
+        return self.control_period / self.primary_steps if self.execution == "converter" else None
 
 
 @dataclass

@@ -684,6 +684,24 @@ class StageOptions:
     refine: int = 3  # bisection steps towards the largest admissible magnitude, per T_p
     max_certify: int = 4  # certification attempts
     max_N: int = 64  # larger grids: not attempted (the dense Riccati and the scan grow as N^3; stated as the reason)
+    # the execution (codesign.problem.Options.execution): 'networked' - the sampled check above at h;
+    # 'converter' - the lifted loop of codesign.sampled at T_s = h, M primary periods per period,
+    # the set-point taken D primary periods late (default M: one period), and M later still as
+    # the margin (a set-point one more period late)
+    execution: str = "networked"
+    M: int = 10
+    D: int | None = None
+
+    @classmethod
+    def of(cls, options) -> "StageOptions":
+        """The stage's options for a design's codesign.problem.Options (its execution and period)."""
+        return cls(h=float(options.control_period), execution=options.execution, M=int(options.primary_steps))
+
+    def timings(self):
+        """(Timing, margin Timing) of the converter execution (codesign.sampled)."""
+        from .sampled import Timing
+        D = self.M if self.D is None else int(self.D)
+        return Timing(float(self.h), int(self.M), D), Timing(float(self.h), int(self.M), D + int(self.M))
 
 
 def link_weights(k, shape=None) -> tuple[np.ndarray, str]:
@@ -724,6 +742,64 @@ def loop_checks(mod: ExtendedModel, slopes, sub, h: float, m: float) -> tuple[fl
             break
     rad = max(sampled_radius(mod, x, h) for x in sub) if mx < 0 else float("inf")
     rad2 = max(sampled_radius(mod, x, m * h) for x in sub) if rad < 1 else float("inf")
+    return mx, rad, rad2, bool(mx < 0 and rad < 1.0 and rad2 < 1.0)
+
+
+def converter_points(grid: Grid, states: list[LoadState]) -> list:
+    """codesign.sampled PointModels at the (held) states - their op.V_r the equilibrium
+    voltages, their lines - for the converter execution's check; the gains are set per
+    candidate (each point's plant ZOH is computed once)."""
+    from dcmg_model.events import PlantState
+
+    from .sampled import PointModel
+    a = grid_arrays(grid)
+    out = []
+    for s in states:
+        st = PlantState.nominal(grid)
+        st.loads = s.loads.copy()
+        if getattr(s.op, "closed", None) is not None:
+            st.closed = np.asarray(s.op.closed, bool).copy()
+        out.append(PointModel(a, st, np.asarray(s.op.V_r, float), None, f"t = {s.t:g} s"))
+    return out
+
+
+def converter_radius(points, K0, k, kappa, T_p: float, P_n, tm) -> float:
+    """The largest spectral radius over `points` of the converter execution's lifted loop
+    (codesign.sampled.lifted at timing tm) with the local gains K0, consensus k, secondary
+    kappa and T_p; stops at the first point >= 1."""
+    from .sampled import LawGains, lifted
+    K0 = np.asarray(K0, float)
+    P_n = np.asarray(P_n, float)
+    kk = np.array(k, float)
+    np.fill_diagonal(kk, 0.0)
+    kap = np.asarray(kappa, float)
+    N = P_n.size
+    g = LawGains(K0[:, 0].copy(), K0[:, 1] + kk.sum(axis=1) / P_n, K0[:, 2].copy(), np.ones(N, bool), kk, kap,
+                 np.where(kap.any(axis=1), float(T_p), 0.0), P_n)
+    rho = 0.0
+    for pm in points:
+        pm.gains = g
+        rho = max(rho, float(lifted(pm, tm).rho))
+        if rho >= 1.0:
+            break
+    return rho
+
+
+def converter_checks(mod: ExtendedModel, slopes, points, kappa, T_p: float, tm, tm2) -> tuple[float, float, float, bool]:
+    """loop_checks for the converter execution: max Re eig of the reduced loop over `slopes`
+    (continuous), then the lifted loop's radius at tm and, when tm2 is given, at tm2 (a
+    set-point one period later) over `points`; inf once an earlier check fails."""
+    mx = -np.inf
+    for x in slopes:
+        mx = max(mx, float(np.linalg.eigvals(mod.reduced(x)).real.max()))
+        if mx >= 0:
+            break
+    net = mod.net
+    rad = converter_radius(points, mod.K0, mod.k, kappa, T_p, net.P_n, tm) if mx < 0 else float("inf")
+    if tm2 is None:
+        rad2 = rad
+    else:
+        rad2 = converter_radius(points, mod.K0, mod.k, kappa, T_p, net.P_n, tm2) if rad < 1 else float("inf")
     return mx, rad, rad2, bool(mx < 0 and rad < 1.0 and rad2 < 1.0)
 
 
@@ -815,13 +891,27 @@ def choose_kappa(grid: Grid, states: list[LoadState], sector: Sector, events, K0
     scan = []
     cache: dict = {}
     mod0 = ExtendedModel(net, K0, k, 0.0 * W, 0.0, cache)
-    m, f_c = margin_factor(mod0, sub, o.h, o.h_margin)
-    fig["sampling_margin"] = {"primary_critical_factor": f_c, "asked_factor": m}
+    conv = o.execution == "converter"
+    if conv:  # the lifted loop of the converter execution at the held states (a subset beyond 6)
+        pts = converter_points(grid, held[:: max(1, len(held) // 6)])
+        tm, tm2 = o.timings()
+        r0 = converter_radius(pts, K0, k, 0.0 * W, 0.0, net.P_n, tm2)
+        tm2 = tm2 if r0 < 1.0 else None  # the margin is asked only of a primary loop that has it
+        fig["sampling_margin"] = {"execution": "converter", "timing": tm.describe(),
+                                  "margin_delay_primary_periods": None if tm2 is None else tm2.D,
+                                  "primary_radius_at_margin": r0}
+    else:
+        m, f_c = margin_factor(mod0, sub, o.h, o.h_margin)
+        fig["sampling_margin"] = {"primary_critical_factor": f_c, "asked_factor": m}
 
     def row(rate, T_p):
         c = float(rate / lam)
         mod = ExtendedModel(net, K0, k, c * W, float(T_p), cache)
-        mx, rad, rad2, ok = loop_checks(mod, slopes if len(slopes) <= 12 else sub, sub, o.h, m)
+        chk = slopes if len(slopes) <= 12 else sub
+        if conv:
+            mx, rad, rad2, ok = converter_checks(mod, chk, pts, c * W, float(T_p), tm, tm2)
+        else:
+            mx, rad, rad2, ok = loop_checks(mod, chk, sub, o.h, m)
         return {"rate_1_s": float(rate), "c": c, "T_p": float(T_p), "max_real_eig": mx,
                 "sampled_radius": rad, "sampled_radius_margin": rad2, "predicted_spread": None,
                 "worst": float("inf"), "admissible": ok}
@@ -852,6 +942,10 @@ def choose_kappa(grid: Grid, states: list[LoadState], sector: Sector, events, K0
                 break  # larger magnitudes only go further out of the unit circle
     fig["scan"] = scan
     if not any(r["admissible"] for r in scan):
+        if conv:
+            return none("no magnitude keeps the linearised extended loop stable (continuous, and the converter "
+                        f"execution's lifted loop at T_s = {tm.T_s:g} s, M = {tm.M}, set-point delay {tm.D}"
+                        + ("" if tm2 is None else f" and {tm2.D}") + " primary periods)")
         return none("no magnitude keeps the linearised extended loop stable (continuous, sampled at h and "
                     f"{m:.3g} h)")
     lmi = ExtendedLMI(ExtendedModel(net, K0, k, W), sec)
@@ -945,8 +1039,15 @@ def rescaled(p, s, prev, opts: StageOptions | None = None):
     slopes = unique_slopes([linear_slope(x.loads, x.op.V_r, sec.Y_A) for x in held])
     sub = slopes[:: max(1, len(slopes) // 6)]
     mod = ExtendedModel(net, s.K0, s.k, kap, prev.T_p, cache)
-    m, _ = margin_factor(ExtendedModel(net, s.K0, s.k, 0.0 * W, 0.0, cache), sub, o.h, o.h_margin)
-    mx, rad, rad2, ok = loop_checks(mod, slopes, sub, o.h, m)
+    if o.execution == "converter":
+        pts = converter_points(p.grid, held[:: max(1, len(held) // 6)])
+        tm, tm2 = o.timings()
+        if converter_radius(pts, s.K0, s.k, 0.0 * W, 0.0, net.P_n, tm2) >= 1.0:
+            tm2 = None
+        mx, rad, rad2, ok = converter_checks(mod, slopes if len(slopes) <= 12 else sub, pts, kap, prev.T_p, tm, tm2)
+    else:
+        m, _ = margin_factor(ExtendedModel(net, s.K0, s.k, 0.0 * W, 0.0, cache), sub, o.h, o.h_margin)
+        mx, rad, rad2, ok = loop_checks(mod, slopes, sub, o.h, m)
     if not ok:
         return None
     lmi = ExtendedLMI(ExtendedModel(net, s.K0, s.k, W), sec)
@@ -967,6 +1068,7 @@ def stage(p, s, keep=None, opts: StageOptions | None = None, rescale=None):
     the design a re-design starts from) its c and T_p on the new links (:func:`rescaled`);
     else, or when these are not certified, chosen anew."""
     from .artifact import Secondary
+    opts = opts or StageOptions.of(p.options)
     if rescale is not None and rescale.c > 0 and rescale.certified:
         r = rescaled(p, s, rescale, opts)
         if r is not None:

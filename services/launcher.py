@@ -431,7 +431,7 @@ def run_up(opts: UpOptions, hook=None) -> int:
                          "ENDPOINT, the router the launcher and every child are clients of")
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
-    design = initial_design(sc, opts.design)
+    design = initial_design(sc, opts.design, opts.execution, opts.period, opts.primary_steps)
     if isinstance(design, dict):
         (out / "design.json").write_text(json.dumps(design, indent=2))
     else:  # a codesign.artifact.Design

@@ -24,12 +24,19 @@ from .redesign import Redesigner, SolverProcess, actual_check, held_commands, re
 from .service import Manager
 
 
-def initial_design(scenario, path: str | None):
-    """The design to start from: design.json at `path`, or the co-design of `scenario`."""
+def initial_design(scenario, path: str | None, execution: str = "networked", period: float = 1e-3,
+                   primary_steps: int = 10):
+    """The design to start from: design.json at `path`, or the co-design of `scenario` for the
+    run's execution and control period (codesign.problem.Options: the secondary stage checks
+    the loop as it will run; the converter's local stage, the local loop at the primary period)."""
     from codesign.artifact import load_design
     from codesign.pipeline import design
+    from codesign.problem import Options
 
-    return load_design(path) if path else design(scenario)
+    if path:
+        return load_design(path)
+    return design(scenario, options=Options(execution=execution, control_period=float(period),
+                                            primary_steps=int(primary_steps)))
 
 
 def run(opts: ManagerOptions) -> int:

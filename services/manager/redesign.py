@@ -196,7 +196,7 @@ class Redesigner:
     GridError (DesignError is one) when no certified design exists."""
 
     def __init__(self, scenario, design0: Design):
-        from codesign.pipeline import Designer
+        from codesign.pipeline import designer_for
 
         from .estimate import declared_loads
 
@@ -216,7 +216,8 @@ class Redesigner:
         self._sector = None  # the declared states' tight sector (computed when first needed)
         self._inside: dict[int, tuple] = {}  # id(estimate) -> (estimate, inside?) of the latest estimates
         self.anticipated: list[int] = []  # the key numbers n of the declared states' bands (anticipate)
-        self.designer = Designer(design0.formulation, design0.graph) if self.enabled else None
+        # re-designs as the design in force was made (its execution, periods, local stage: Design.options)
+        self.designer = designer_for(design0) if self.enabled else None
 
     # ------------------------------------------------------------ configurations
     def key(self, st, lost_links=(), absent=(), estimate=None) -> Key:

@@ -119,7 +119,10 @@ def test_unreachable_requirement_is_reported_not_dropped():
 
 @pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf")])
 def test_bad_decay_rate_names_the_field(bad):
-    D = Designer("robust", "soft", Options(decay_rate=bad))
+    with pytest.raises(ValueError, match=r"Options.decay_rate = .* 1/s"):  # refused when the options are made
+        Options(decay_rate=bad)
+    D = Designer("robust", "soft")
+    D.options.decay_rate = bad  # (a dataclass field set later: the local stage still refuses it)
     p = D.problem(scenarios.paper())
     with pytest.raises(ValueError, match="decay_rate"):
         D.form.local(p)

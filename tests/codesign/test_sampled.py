@@ -334,3 +334,62 @@ def test_local_stage_sampled_admissibility_the_faster_loop_runs_faster_gains():
     assert any(t.get("reason") == "sampled local loop unstable" for t in net["tried"])
     with pytest.raises(ValueError, match=r"Options.sampled_period = -0.001 s"):
         sampled_check(p, -1e-3)
+
+
+def test_stage_gains_equal_the_executed_laws_gains(fx):
+    """converter_radius (the secondary stage's converter check) builds its LawGains from K0, k,
+    kappa and T_p; the same lifted radius as the LawGains of the design's per-DG laws
+    (LawGains.of of law.local(i): what the controllers run)."""
+    from codesign.secondary import converter_radius
+
+    d, pm = fx["design"], fx["pm"]
+    tm = S.timing(T_S, 10)
+    ref = S.lifted(pm, tm).rho
+    pm2 = S.PointModel(pm.arrays, fx["state"], pm.V_eq, None)
+    kap = np.asarray(d.secondary.kappa)
+    got = converter_radius([pm2], d.K0, d.k, kap, d.secondary.T_p, pm.gains.P_n, tm)
+    assert got == pytest.approx(ref, abs=1e-12)
+    g1, g2 = pm.gains, pm2.gains
+    for f in ("kV", "kIp", "kv", "k", "kappa", "T_p", "P_n"):
+        assert np.allclose(getattr(g1, f), getattr(g2, f), atol=1e-12), f
+
+
+def test_a_design_for_the_converter_execution_keeps_its_secondary_layer():
+    """Options(execution='converter'): the local stage checks the local loop at the primary
+    period (T_s / M) and the secondary stage the converter's lifted loop (one period of set-point
+    delay, two as the margin) instead of the whole law sampled at 1 ms.  On paper at
+    decay_rate = 1 1/s the fast local gains (zeta 0.2, only a 10 kHz firmware can run them) get a
+    certified secondary layer; the same gains checked as a networked loop get none.  The design
+    records its options, and designer_for re-designs with them."""
+    from codesign.artifact import dumps, loads_design as loads
+    from codesign.pipeline import Designer, designer_for
+    from codesign.problem import Options
+    from dcmg_model import scenarios
+
+    sc = scenarios.paper()
+    conv = Designer("robust", "soft", Options(execution="converter", decay_rate=1.0)).design(sc)
+    net = Designer("robust", "soft", Options(decay_rate=1.0, sampled_period=1e-4)).design(sc)
+    assert np.allclose(conv.K0, net.K0)  # the same local gains (the local loop checked at 0.1 ms in both)
+    assert conv.secondary.certified and conv.secondary.c > 0
+    assert conv.secondary.figures["sampling_margin"]["execution"] == "converter"
+    assert not net.secondary.certified and net.secondary.c == 0.0 and "sampled at h" in net.secondary.reason
+    back = loads(dumps(conv))
+    assert back.options.execution == "converter" and back.options.decay_rate == 1.0
+    again = designer_for(back)
+    assert again.options.execution == "converter" and again.options.decay_rate == 1.0
+    assert again.options.local_period == pytest.approx(1e-4)
+    assert designer_for(msgspec.structs.replace(back, options=None)).options.execution == "networked"
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"execution": "firmware"}, "Options.execution = 'firmware'"),
+    ({"control_period": 0.0}, "Options.control_period = 0.0 s"),
+    ({"primary_steps": 0}, "Options.primary_steps = 0"),
+    ({"decay_rate": -1.0}, "Options.decay_rate = -1.0 1/s"),
+])
+def test_design_options_errors_name_the_field(kw, match):
+    from codesign.problem import Options
+
+    with pytest.raises(ValueError, match=match):
+        Options(**kw)
+

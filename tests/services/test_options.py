@@ -54,7 +54,7 @@ CHANGED = {
                                    listen="tcp/127.0.0.1:3", timeout=1.0, rt_priority=2, list=True,
                                    sensor_noise="off", all=True, connect="tls/10.0.0.1:7447",
                                    wrap=("manager=ip netns exec h2",), chaos=3, faults=2, grid="islands8",
-                                   execution="converter"),
+                                   execution="converter", primary_steps=20),
 }
 
 # the modules whose add_parser(subparsers) is the service's own command line

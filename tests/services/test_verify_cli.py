@@ -50,3 +50,24 @@ def test_verify_converter_option_errors(tmp_path, capsys):
     ):
         rc, out, err = _run(capsys, "verify", str(d), "--no-sim", *argv)
         assert rc == 2 and msg in err and "Traceback" not in err, (argv, err)
+
+
+def test_dcmg_design_for_the_converter_and_its_option_errors(tmp_path, capsys):
+    """`dcmg design --execution converter --decay-rate 1` writes a design that records its
+    options (the manager re-designs with them); a bad option is one line naming it, exit 2."""
+    import json
+
+    from services import cli
+
+    out = tmp_path / "d.json"
+    rc = cli.main(["design", "--scenario", "paper", "--execution", "converter", "--decay-rate", "1",
+                   "--out", str(out), "--no-verify"])
+    assert rc == 0
+    d = json.loads(out.read_text())
+    assert d["options"]["execution"] == "converter" and d["options"]["decay_rate"] == 1.0
+    assert d["secondary"]["certified"] and d["secondary"]["figures"]["sampling_margin"]["execution"] == "converter"
+    for args, msg in ((["--decay-rate", "-1"], "--decay-rate = -1.0 1/s"), (["--period", "0"], "--period = 0.0 s"),
+                      (["--primary-steps", "0"], "--primary-steps = 0")):
+        capsys.readouterr()
+        assert cli.main(["design", "--scenario", "paper", "--out", str(tmp_path / "x.json"), *args]) == 2
+        assert msg in capsys.readouterr().err
