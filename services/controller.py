@@ -53,7 +53,6 @@ from .controller_law import ConfigIntake
 from .options import ControllerOptions, validate
 from .runtime import Service, log, scenario_from_args, service_cli, set_rt_priority, zenoh_kw
 
-STALE_REPORT_TICKS = 2  # a peer is reported stale when its share is this many ticks beyond the law's threshold
 FINISH_LOCK_S = 2.0  # [s] the main thread's longest wait for the control lock (finish, status)
 SHARE_RING = 64  # shares kept per peer between two looks of the control path (newest kept)
 WAKE = b"dcmg/wake"  # attachment of the local sample that wakes a blocked wait (PeerLinks.wake)
@@ -553,19 +552,11 @@ class Controller(Service):
         if stale:
             self.counters["stale_terms"] += len(stale)
         fresh = [j for j in self.watch if share_tick[j] >= k_stale] if self.watch else []
-        # reported stale (the manager's lost-link detection): a share STALE_REPORT_TICKS older than
-        # the law's threshold.  A jittered delay around the threshold (2-4 ticks against 3) makes
-        # a peer stale and fresh again on about a fifth of the ticks; reported at once, each flip
-        # was a status message (hundreds per second per link), the manager's queue fell behind,
-        # and a clearing report arriving late confirmed a link lost that was not (chaos seed
-        # paper-18, docs/chaos.md).  The law still drops the term at the threshold itself.
-        k_rep = k_stale - STALE_REPORT_TICKS
-        rep = [j for j in stale if share_tick[j] < k_rep] if stale else stale
-        if rep != self.stale_now or fresh != self.fresh_now:
-            self.stale_now, self.fresh_now = rep, fresh
+        if stale != self.stale_now or fresh != self.fresh_now:
+            self.stale_now, self.fresh_now = stale, fresh
             # report a change of the stale (or fresh watched) set at once (detection tick = k),
             # not only at 2 Hz
-            self.defer(self.publish_status, self.status_msg(k, cfgs.epoch, stale_peers=list(rep),
+            self.defer(self.publish_status, self.status_msg(k, cfgs.epoch, stale_peers=list(stale),
                                                             fresh_peers=list(fresh), text="stale change"))
         if self.converter:
             cfgs.v = m.xi  # the converter's integrator is the state (dcmg_model/firmware.py)

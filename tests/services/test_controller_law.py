@@ -13,7 +13,7 @@ import pytest
 
 from dcmg_model import scenarios
 from services import protocol as P
-from services.controller import STALE_REPORT_TICKS, Controller, ConfigIntake, LogBatch, PeerLinks
+from services.controller import Controller, ConfigIntake, LogBatch, PeerLinks
 
 V = P.SCHEMA_VERSION
 H = 1e-3
@@ -191,8 +191,7 @@ def test_switch_from_a_law_with_a_lead_and_a_transfer_left():
 
 def test_stale_peer_term_dropped():
     """A peer whose newest share is more than stale_ticks old has its term dropped (the
-    command lists it); the status reports it stale (at once, a change of the reported set) once
-    its share is STALE_REPORT_TICKS older still, and fresh again when it is back."""
+    command lists it; the stale set change goes to the status at once); back when it is."""
     c = _ctrl()
     law = _law(peers=((1, 0.8), (2, -0.6), (3, -0.4)))
     c.on_config(_cfg(1, law, 0, stale_ticks=3), None)
@@ -209,24 +208,7 @@ def test_stale_peer_term_dropped():
         assert m.u == pytest.approx(law.u(*_state(k), m.xi, sh, stale, k), abs=1e-12), k
     assert c.counters["stale_terms"] == 30 - 13
     texts = [a[0] for n, a in c.deferred if n == "publish_status"]
-    assert [(s.tick, s.stale_peers) for s in texts] == [(13 + STALE_REPORT_TICKS, [2]), (30, [])]
-
-
-def test_a_peer_stale_on_and_off_around_the_threshold_is_not_reported():
-    """Shares 2-4 ticks late against stale_ticks = 3 (a jittered delay): the term is dropped on
-    the ticks it is too old, but no status message reports the peer (each flip was one, the
-    manager fell behind and confirmed a link lost that was not: chaos seed paper-18)."""
-    c = _ctrl()
-    c.on_config(_cfg(1, _law(peers=((1, 0.8), (2, -0.6), (3, -0.4))), 0, stale_ticks=3), None)
-    lag = [2, 4, 2, 3, 4, 4, 2, 2, 3, 4] * 6  # peer 2's share of tick k arrives at k + lag[k]
-    for k in range(0, 60):
-        due = [j for j in range(k + 1) if j + lag[j] == k]
-        for j in due:
-            c.links.on_share(P.Share(V, j, 2, 17.0 + 0.01 * j, 1))
-        _shares(c, k, peers=(1, 3))
-        _meas(c, k, *_state(k))
-    assert c.counters["stale_terms"] > 0  # dropped on some ticks
-    assert not [a for n, a in c.deferred if n == "publish_status"]  # never reported
+    assert [(s.tick, s.stale_peers) for s in texts] == [(13, [2]), (30, [])]
 
 
 def test_lockstep_waits_for_the_peers_then_drops_a_missing_one():
