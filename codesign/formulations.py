@@ -76,9 +76,7 @@ def sampled_check(p: Problem, period: float):
         pts.append(PointModel(a, st, np.asarray(s.op.V_r, float), None))
 
     def ok(K0):
-        K0 = np.asarray(K0, float)
-        g = LawGains(K0[:, 0].copy(), K0[:, 1].copy(), K0[:, 2].copy(), np.ones(N, bool), np.zeros((N, N)),
-                     np.zeros((N, N)), np.zeros(N), a.P_n)
+        g = LawGains.of_gains(K0, np.zeros((N, N)), np.zeros((N, N)), 0.0, a.P_n)  # the local loop alone
         rad = 0.0
         for pm in pts:
             pm.gains = g

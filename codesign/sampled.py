@@ -169,6 +169,21 @@ class LawGains:
             kIp[i] = kI + g / lw.P_n
         return cls(kV, kIp, kv, act, k, kap, Tp, Pn)
 
+    @classmethod
+    def of_gains(cls, K0, k, kappa, T_p: float, P_n) -> "LawGains":
+        """The gains of the design's arrays (every DG in service): K0 (N x 3), consensus k and
+        secondary kappa (N x N, diagonal ignored), T_p [s] on the DGs with secondary links, P_n
+        [kW] -- what :meth:`of` reads from the per-DG laws built from them."""
+        K0 = np.asarray(K0, float)
+        P_n = np.asarray(P_n, float)
+        kk = np.array(k, float)
+        np.fill_diagonal(kk, 0.0)
+        kap = np.array(kappa, float)
+        np.fill_diagonal(kap, 0.0)
+        N = P_n.size
+        return cls(K0[:, 0].copy(), K0[:, 1] + kk.sum(axis=1) / P_n, K0[:, 2].copy(), np.ones(N, bool), kk, kap,
+                   np.where(kap.any(axis=1), float(T_p), 0.0), P_n)
+
     @property
     def S(self) -> int:
         """Secondary states in the lifted model: N when any DG has secondary links, else 0."""

@@ -729,17 +729,23 @@ def natural_rate(net: NetworkedModel, W: np.ndarray) -> float:
     return float(np.abs(np.linalg.eigvals(laplacian(W) @ np.diag(1.0 / net.P_n) @ (np.diag(net.Y_A) + Lg))).max())
 
 
+def max_real_eig(mod: ExtendedModel, slopes) -> float:
+    """max Re eig of the reduced loop over `slopes`, up to the first unstable one (which decides)."""
+    mx = -np.inf
+    for x in slopes:
+        mx = max(mx, float(np.linalg.eigvals(mod.reduced(x)).real.max()))
+        if mx >= 0:
+            break
+    return mx
+
+
 def loop_checks(mod: ExtendedModel, slopes, sub, h: float, m: float) -> tuple[float, float, float, bool]:
     """(max Re eig over `slopes`, sampled radius at h and at m h over `sub`, admissible): the
     checks every candidate gain passes (reduced loop stable, sampled loop stable at h and m h);
     the radii are not computed (inf) once an earlier check fails.  A filter before the
     certificate (which covers every slope of the sector, these included): the callers pass
     every held slope up to 12 of them, else the subset `sub`."""
-    mx = -np.inf
-    for x in slopes:  # the first unstable slope decides (the others are not needed)
-        mx = max(mx, float(np.linalg.eigvals(mod.reduced(x)).real.max()))
-        if mx >= 0:
-            break
+    mx = max_real_eig(mod, slopes)
     rad = max(sampled_radius(mod, x, h) for x in sub) if mx < 0 else float("inf")
     rad2 = max(sampled_radius(mod, x, m * h) for x in sub) if rad < 1 else float("inf")
     return mx, rad, rad2, bool(mx < 0 and rad < 1.0 and rad2 < 1.0)
@@ -768,14 +774,7 @@ def converter_radius(points, K0, k, kappa, T_p: float, P_n, tm) -> float:
     (codesign.sampled.lifted at timing tm) with the local gains K0, consensus k, secondary
     kappa and T_p; stops at the first point >= 1."""
     from .sampled import LawGains, lifted
-    K0 = np.asarray(K0, float)
-    P_n = np.asarray(P_n, float)
-    kk = np.array(k, float)
-    np.fill_diagonal(kk, 0.0)
-    kap = np.asarray(kappa, float)
-    N = P_n.size
-    g = LawGains(K0[:, 0].copy(), K0[:, 1] + kk.sum(axis=1) / P_n, K0[:, 2].copy(), np.ones(N, bool), kk, kap,
-                 np.where(kap.any(axis=1), float(T_p), 0.0), P_n)
+    g = LawGains.of_gains(K0, k, kappa, T_p, P_n)
     rho = 0.0
     for pm in points:
         pm.gains = g
@@ -785,15 +784,22 @@ def converter_radius(points, K0, k, kappa, T_p: float, P_n, tm) -> float:
     return rho
 
 
+def converter_setup(grid: Grid, held: list[LoadState], K0, k, W, P_n, o: "StageOptions"):
+    """(points, tm, tm2, r0) of the converter execution's check: the PointModels at the held
+    states (a subset beyond 6), the timing and its margin timing (None when the primary loop
+    alone, kappa = 0, is not stable at it: the margin is asked only of a loop that has it), and
+    that primary loop's radius at the margin."""
+    pts = converter_points(grid, held[:: max(1, len(held) // 6)])
+    tm, tm2 = o.timings()
+    r0 = converter_radius(pts, K0, k, 0.0 * W, 0.0, P_n, tm2)
+    return pts, tm, (tm2 if r0 < 1.0 else None), r0
+
+
 def converter_checks(mod: ExtendedModel, slopes, points, kappa, T_p: float, tm, tm2) -> tuple[float, float, float, bool]:
     """loop_checks for the converter execution: max Re eig of the reduced loop over `slopes`
     (continuous), then the lifted loop's radius at tm and, when tm2 is given, at tm2 (a
     set-point one period later) over `points`; inf once an earlier check fails."""
-    mx = -np.inf
-    for x in slopes:
-        mx = max(mx, float(np.linalg.eigvals(mod.reduced(x)).real.max()))
-        if mx >= 0:
-            break
+    mx = max_real_eig(mod, slopes)
     net = mod.net
     rad = converter_radius(points, mod.K0, mod.k, kappa, T_p, net.P_n, tm) if mx < 0 else float("inf")
     if tm2 is None:
@@ -892,11 +898,8 @@ def choose_kappa(grid: Grid, states: list[LoadState], sector: Sector, events, K0
     cache: dict = {}
     mod0 = ExtendedModel(net, K0, k, 0.0 * W, 0.0, cache)
     conv = o.execution == "converter"
-    if conv:  # the lifted loop of the converter execution at the held states (a subset beyond 6)
-        pts = converter_points(grid, held[:: max(1, len(held) // 6)])
-        tm, tm2 = o.timings()
-        r0 = converter_radius(pts, K0, k, 0.0 * W, 0.0, net.P_n, tm2)
-        tm2 = tm2 if r0 < 1.0 else None  # the margin is asked only of a primary loop that has it
+    if conv:  # the lifted loop of the converter execution
+        pts, tm, tm2, r0 = converter_setup(grid, held, K0, k, W, net.P_n, o)
         fig["sampling_margin"] = {"execution": "converter", "timing": tm.describe(),
                                   "margin_delay_primary_periods": None if tm2 is None else tm2.D,
                                   "primary_radius_at_margin": r0}
@@ -1040,10 +1043,7 @@ def rescaled(p, s, prev, opts: StageOptions | None = None):
     sub = slopes[:: max(1, len(slopes) // 6)]
     mod = ExtendedModel(net, s.K0, s.k, kap, prev.T_p, cache)
     if o.execution == "converter":
-        pts = converter_points(p.grid, held[:: max(1, len(held) // 6)])
-        tm, tm2 = o.timings()
-        if converter_radius(pts, s.K0, s.k, 0.0 * W, 0.0, net.P_n, tm2) >= 1.0:
-            tm2 = None
+        pts, tm, tm2, _ = converter_setup(p.grid, held, s.K0, s.k, W, net.P_n, o)
         mx, rad, rad2, ok = converter_checks(mod, slopes if len(slopes) <= 12 else sub, pts, kap, prev.T_p, tm, tm2)
     else:
         m, _ = margin_factor(ExtendedModel(net, s.K0, s.k, 0.0 * W, 0.0, cache), sub, o.h, o.h_margin)
