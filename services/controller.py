@@ -364,6 +364,8 @@ class Controller(Service):
         self.done_tick = -1
         self.last_cmd = self.last_share = None  # the encoded command and share of it
         self.stale_now: list[int] = []
+        self.stale_from: dict[int, int] = {}  # stale peer -> the first tick of its present stale run
+        self.stale_again: set[int] = set()  # stale peers reported "still stale" in this run
         self.fresh_now: list[int] = []  # watched peers (Config.watch) whose shares are fresh
         self.watch: list[int] = []  # the watched peers of the config in force
         self.prepared = threading.Event()  # the first config's subscribers are declared
@@ -552,12 +554,15 @@ class Controller(Service):
         if stale:
             self.counters["stale_terms"] += len(stale)
         fresh = [j for j in self.watch if share_tick[j] >= k_stale] if self.watch else []
-        if stale != self.stale_now or fresh != self.fresh_now:
+        again = self._stale_runs(k, stale) if stale or self.stale_from else False
+        if stale != self.stale_now or fresh != self.fresh_now or again:
             self.stale_now, self.fresh_now = stale, fresh
             # report a change of the stale (or fresh watched) set at once (detection tick = k),
-            # not only at 2 Hz
+            # not only at 2 Hz; a peer still stale STALE_CONFIRM_TICKS later once more (the
+            # manager confirms a lost link on that report's tick)
             self.defer(self.publish_status, self.status_msg(k, cfgs.epoch, stale_peers=list(stale),
-                                                            fresh_peers=list(fresh), text="stale change"))
+                                                            fresh_peers=list(fresh),
+                                                            text="stale change" if not again else "still stale"))
         if self.converter:
             cfgs.v = m.xi  # the converter's integrator is the state (dcmg_model/firmware.py)
         xi_meas = cfgs.v
@@ -589,6 +594,21 @@ class Controller(Service):
         batch.commands.append(c)
         if len(batch.commands) >= batch.every:
             self.defer(self._put_log, batch.take(False))
+
+    def _stale_runs(self, k: int, stale: list[int]) -> bool:
+        """(lock held) Track each stale peer's run (from its first stale tick); True when a
+        peer has been stale for STALE_CONFIRM_TICKS and was not reported "still stale" in
+        this run yet.  A peer fresh again ends its run."""
+        sf, again = self.stale_from, self.stale_again
+        for j in [j for j in sf if j not in stale]:
+            del sf[j]
+            again.discard(j)
+        out = False
+        for j in stale:
+            if k - sf.setdefault(j, k) >= P.STALE_CONFIRM_TICKS and j not in again:
+                again.add(j)
+                out = True
+        return out
 
     def _put_log(self, msg: P.ControllerLog) -> None:
         self.pub_log.put(P.encode(msg))
@@ -627,7 +647,9 @@ class Controller(Service):
                                   text=",".join(str(j) for j in sorted(self.links.subs)))
         finally:
             self.lock.release()
-        self.publish_status(msg)
+        # on the I/O worker, behind the stale-change reports queued there: the manager reads one
+        # controller's reports in the order of their ticks (services/manager/detect.py)
+        self.defer(self.publish_status, msg)
 
 
 def run(opts: ControllerOptions) -> int:

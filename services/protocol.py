@@ -56,6 +56,10 @@ from dcmg_model.schema import Event
 # time constant, not the last sample (services/plant.py); the manager models a held DG on the
 # same mean of the commands it sees in the telemetry (services/manager/core.py)
 HOLD_TAU = 0.05  # [s]
+# a controller reports a peer stale at once (the detecting tick) and, if it is still stale this
+# many ticks later, once more ("still stale"): the manager confirms a lost link on that report's
+# own tick (services/manager/detect.py), never on telemetry that may run ahead of a queued clearing report
+STALE_CONFIRM_TICKS = 10  # [ticks]
 
 SCHEMA_VERSION = 6  # 6: Command.sp, Measurement.xi (the converter execution, docs/protocol.md);
 # 5: Config.term and ManagerLease (the standby manager, docs/protocol.md "Managers");

@@ -255,8 +255,6 @@ class ManagerCore:
             return
         with self.lock:
             self.tick = msg.tick
-            for l in self.lost.tick(msg.tick, self.live) if self.auto else ():
-                self._lost(l, msg.tick, t)
             if msg.u:
                 self.u_last, self.VI_last = msg.u, (msg.V, msg.I_t)
                 self._track_u(msg.tick, msg.u)

@@ -2,10 +2,14 @@
 (the wall clock is injected), so that each rule is tested on its own.
 
 * :class:`LostLinkDetector` - a consensus link is lost when its listener has reported
-  it stale continuously for LOST_AFTER_TICKS plant ticks (and LOST_AFTER_S of wall time
-  since that report arrived), or in two reports at the same tick LOST_AFTER_S apart
-  (the plant's ticks are not advancing), both controllers alive and the link in force
-  for LOST_GRACE_TICKS before it went stale.
+  it stale continuously for LOST_AFTER_TICKS plant ticks, judged on the reports' own ticks:
+  a report at least LOST_AFTER_TICKS after the first one of the run still names it (the
+  controller sends one then, its "still stale" report, protocol.STALE_CONFIRM_TICKS; a
+  controller's reports come in the order of their ticks), or two reports at the same tick
+  LOST_AFTER_S apart (the plant's ticks are not advancing), both controllers alive and the
+  link in force for LOST_GRACE_TICKS before it went stale.  Telemetry never confirms a loss:
+  it can run ahead of a clearing report still queued (a jittered delay around the stale
+  threshold flips the reported set every few ticks).
 * :class:`ChangeDetector` - the measured telemetry against the estimate the design in
   force was made for (services/manager/estimate.py): a line switched or a DG gone/back
   (status contacts) triggers at once; a load change when a DG's measured load current,
@@ -41,8 +45,10 @@ from typing import Callable
 
 import numpy as np
 
-LOST_AFTER_TICKS = 10  # a link reported stale this many plant ticks in a row is lost
-LOST_AFTER_S = 0.05  # ... and reported at least this long ago [s wall] (a clearing report has arrived)
+from ..protocol import STALE_CONFIRM_TICKS
+
+LOST_AFTER_TICKS = STALE_CONFIRM_TICKS  # a link reported stale this many plant ticks in a row is lost
+LOST_AFTER_S = 0.05  # two reports at one tick this far apart [s wall]: the plant is not advancing
 LOST_GRACE_TICKS = 100  # ... and the link in force this many ticks before it went stale
 RESTORE_AFTER_TICKS = 200  # a lost link whose shares are fresh again this many plant ticks is restored
 LOAD_SETTLE_TICKS = 50  # a load change is designed for once the loads are steady this many ticks
@@ -97,11 +103,12 @@ class LostLinkDetector:
                 since[l] = tick
                 self.stale_wall[l] = t_now
             nrep[l] = nrep.get(l, 0) + 1
-        # two reports at the same tick count only when LOST_AFTER_S apart: a periodic status
-        # sent in the same millisecond as the stale-change report is not a stalled plant
-        same = {l for l in now_stale if nrep[l] >= 2 and tick == since[l]
-                and t_now - self.stale_wall.get(l, t_now) >= LOST_AFTER_S}
-        return self._confirm(tick, live, same)
+        # the run of LOST_AFTER_TICKS on this report's tick; two reports at the same tick count
+        # only when LOST_AFTER_S apart: a periodic status sent in the same millisecond as the
+        # stale-change report is not a stalled plant
+        ok = {l for l in now_stale if tick - since[l] >= LOST_AFTER_TICKS
+              or (nrep[l] >= 2 and tick == since[l] and t_now - self.stale_wall.get(l, t_now) >= LOST_AFTER_S)}
+        return self._confirm(live, ok) if tick > 0 else set()  # tick 0: the plant has not started
 
     def fresh(self, dg: int, tick: int, fresh_peers, live: set[int]) -> set[Link]:
         """A controller's status: the watched peers (its lost links, Config.watch) whose shares
@@ -125,21 +132,11 @@ class LostLinkDetector:
             self.stale_wall.pop(l, None)
         return out
 
-    def tick(self, tick: int, live: set[int]) -> set[Link]:
-        """A plant tick (telemetry): links stale long enough become lost."""
-        return self._confirm(tick, live) if self.stale_since else set()
-
-    def _confirm(self, tick: int, live: set[int], same_tick=()) -> set[Link]:
-        now = self.clock()
+    def _confirm(self, live: set[int], ok: set[Link]) -> set[Link]:
         since = self.stale_since
-        ok = {l for l, k0 in since.items()
-              if (tick - k0 >= LOST_AFTER_TICKS and now - self.stale_wall.get(l, now) >= LOST_AFTER_S)
-              or l in same_tick}
         ok = {l for l in ok if l[0] in live and l[1] in live
               and since[l] - self.link_since.get(l, 1 << 62) >= LOST_GRACE_TICKS}
         new = ok - self.lost
-        if not new or tick <= 0:
-            return set()
         self.lost |= new
         for l in new:
             self.lost_since[l] = since[l]

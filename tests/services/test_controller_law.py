@@ -191,7 +191,8 @@ def test_switch_from_a_law_with_a_lead_and_a_transfer_left():
 
 def test_stale_peer_term_dropped():
     """A peer whose newest share is more than stale_ticks old has its term dropped (the
-    command lists it; the stale set change goes to the status at once); back when it is."""
+    command lists it; the stale set change goes to the status at once, a still stale peer once
+    more STALE_CONFIRM_TICKS later); back when it is."""
     c = _ctrl()
     law = _law(peers=((1, 0.8), (2, -0.6), (3, -0.4)))
     c.on_config(_cfg(1, law, 0, stale_ticks=3), None)
@@ -208,7 +209,10 @@ def test_stale_peer_term_dropped():
         assert m.u == pytest.approx(law.u(*_state(k), m.xi, sh, stale, k), abs=1e-12), k
     assert c.counters["stale_terms"] == 30 - 13
     texts = [a[0] for n, a in c.deferred if n == "publish_status"]
-    assert [(s.tick, s.stale_peers) for s in texts] == [(13, [2]), (30, [])]
+    # the change at once, "still stale" once STALE_CONFIRM_TICKS later (the manager confirms a
+    # lost link on that report's tick), the clearing change
+    assert [(s.tick, s.stale_peers, s.text) for s in texts] == [
+        (13, [2], "stale change"), (13 + P.STALE_CONFIRM_TICKS, [2], "still stale"), (30, [], "stale change")]
 
 
 def test_lockstep_waits_for_the_peers_then_drops_a_missing_one():

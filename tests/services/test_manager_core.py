@@ -62,10 +62,11 @@ def test_a_lost_link_gets_its_certified_design_from_the_table(paper):
         core.handle((_telemetry(sc, 200), t))
         core.lost.clock = lambda: t
         core.handle((P.Status(P.SCHEMA_VERSION, "controller", 1, 200, 1, {}, stale_peers=[0]), t))
-        core.handle((_telemetry(sc, 200 + LOST_AFTER_TICKS - 1), t))
-        assert not core.triggers
+        core.handle((_telemetry(sc, 200 + LOST_AFTER_TICKS), t))
         t += LOST_AFTER_S + 0.01
         core.handle((_telemetry(sc, 200 + LOST_AFTER_TICKS), t))
+        assert not core.triggers  # telemetry confirms nothing: the listener's report does
+        core.handle((P.Status(P.SCHEMA_VERSION, "controller", 1, 200 + LOST_AFTER_TICKS, 1, {}, stale_peers=[0]), t))
         assert [x.reason for x in core.triggers] == ["lost links [(1, 0)]"]
         core.redesign()
         assert core.epoch == 2 and len(sent) == 1

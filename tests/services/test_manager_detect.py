@@ -32,15 +32,26 @@ def _detector():
     return d, clk
 
 
-def test_a_link_is_lost_after_ten_stale_ticks_and_the_wall_time():
+def test_a_link_is_lost_on_a_report_ten_stale_ticks_after_the_first():
     d, clk = _detector()
     assert d.report(1, 500, [0], LIVE) == set()
-    assert d.tick(500 + LOST_AFTER_TICKS - 1, LIVE) == set()  # 9 ticks: not yet
-    assert d.tick(500 + LOST_AFTER_TICKS, LIVE) == set()  # 10 ticks, but no wall time has passed
-    clk.t += LOST_AFTER_S + 1e-3
-    assert d.tick(500 + LOST_AFTER_TICKS, LIVE) == {(1, 0)}
+    clk.t += 1.0  # wall time alone confirms nothing: only a report at a later tick
+    assert d.report(1, 500 + LOST_AFTER_TICKS - 1, [0], LIVE) == set()  # 9 ticks: not yet
+    assert d.report(1, 500 + LOST_AFTER_TICKS, [0], LIVE) == {(1, 0)}  # the "still stale" report
     assert d.lost == {(1, 0)} and d.lost_since[(1, 0)] == 500
-    assert d.tick(600, LIVE) == set()  # reported once
+    assert d.report(1, 600, [0], LIVE) == set()  # reported once
+
+
+def test_a_clearing_report_behind_the_telemetry_does_not_lose_a_flipping_link():
+    """A jittered delay around the stale threshold (chaos seed paper-18): the listener's
+    reports flip stale / fresh every few ticks; whatever the telemetry's tick when they are
+    read, no run of LOST_AFTER_TICKS is ever reported, so the link is not lost."""
+    d, clk = _detector()
+    for k in range(1000, 1200, 4):
+        assert d.report(1, k, [0], LIVE) == set()
+        clk.t += 0.2  # the manager's queue far behind
+        assert d.report(1, k + 2, [], LIVE) == set()
+    assert not d.lost and not d.stale_since
 
 
 def test_a_burst_cleared_in_time_is_not_a_lost_link():
@@ -51,7 +62,7 @@ def test_a_burst_cleared_in_time_is_not_a_lost_link():
     d.report(1, 503, [], LIVE)  # the burst ends: cleared
     assert not d.stale_since
     clk.t += 1.0
-    assert d.tick(520, LIVE) == set()
+    assert d.report(1, 520, [], LIVE) == set() and not d.lost
 
 
 def test_two_reports_at_one_tick_far_apart_mean_a_stalled_plant():
@@ -59,23 +70,24 @@ def test_two_reports_at_one_tick_far_apart_mean_a_stalled_plant():
     d.report(1, 600, [0], LIVE)
     clk.t += LOST_AFTER_S + 0.001
     assert d.report(1, 600, [0], LIVE) == {(1, 0)}
+    d2, clk2 = _detector()  # ... but not at tick 0: the plant has not started
+    d2.report(1, 0, [0], LIVE)
+    clk2.t += 1.0
+    assert d2.report(1, 0, [0], LIVE) == set()
 
 
 def test_absent_peers_and_fresh_links_are_not_lost():
     d, clk = _detector()
     d.report(1, 500, [0], {1, 2, 3})  # DG 0's controller is gone: absent, not a lost link
-    clk.t += 1.0
-    assert d.tick(600, {1, 2, 3}) == set() and not d.stale_since
+    assert d.report(1, 600, [], {1, 2, 3}) == set() and not d.stale_since
     # a link in force for less than LOST_GRACE_TICKS before it went stale (a fresh subscriber)
     d.note_links({1: {0, 2}}, activation=1000, old={1: {0}})
     assert d.link_since[(1, 0)] == 0 and d.link_since[(1, 2)] == 1000  # carried over / new
     d.report(1, 1000 + LOST_GRACE_TICKS - 1, [2], LIVE)
-    clk.t += 1.0
-    assert d.tick(1200, LIVE) == set()
+    assert d.report(1, 1200, [2], LIVE) == set()
     d.report(1, 1300, [], LIVE)
     d.report(1, 1000 + LOST_GRACE_TICKS, [2], LIVE)
-    clk.t += 1.0
-    assert d.tick(1300, LIVE) == {(1, 2)}
+    assert d.report(1, 1000 + LOST_GRACE_TICKS + LOST_AFTER_TICKS, [2], LIVE) == {(1, 2)}
 
 
 @pytest.fixture(scope="module")
@@ -187,8 +199,7 @@ def test_a_lost_link_whose_shares_are_fresh_again_is_restored():
 
     d, clk = _detector()
     d.report(1, 500, [0], LIVE)
-    clk.t += 1.0
-    assert d.tick(520, LIVE) == {(1, 0)}
+    assert d.report(1, 520, [0], LIVE) == {(1, 0)}
     assert d.fresh(1, 2000, [0, 3], LIVE) == set()  # (1, 3) is not a lost link: ignored
     assert d.fresh(1, 2000 + RESTORE_AFTER_TICKS - 1, [0], LIVE) == set()
     assert d.fresh(1, 2150, [], LIVE) == set()  # not fresh any more: starts over
@@ -198,5 +209,4 @@ def test_a_lost_link_whose_shares_are_fresh_again_is_restored():
     assert d.lost == set() and not d.stale_since and not d.fresh_since
     # lost again later: detected as any other
     d.report(1, 3000, [0], LIVE)
-    clk.t += 1.0
-    assert d.tick(3020, LIVE) == {(1, 0)}
+    assert d.report(1, 3020, [0], LIVE) == {(1, 0)}
