@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -27,6 +26,20 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from services.drill_files import load_drill, timeline  # noqa: E402
+
+
+def _keep(drill: Path, dst: Path) -> None:
+    """A failing seed's drill file, its grid named relative to where it is kept (a replay
+    from another checkout finds it)."""
+    import os
+    import re
+
+    text = drill.read_text()
+    m = re.search(r'^grid = "(/[^"]+)"$', text, re.M)
+    if m:
+        rel = os.path.relpath(m.group(1), dst.parent)
+        text = text[:m.start(1)] + rel + text[m.end(1):]
+    dst.write_text(text)
 
 
 def run_seed(work: Path, grid: str | None, seed: int, faults: int) -> dict:
@@ -111,7 +124,7 @@ def main(argv=None) -> int:
         if not r["passed"] and drill.exists():
             keep = ROOT / "benchmarks" / "results" / "chaos-failures"
             keep.mkdir(parents=True, exist_ok=True)
-            shutil.copy(drill, keep / f"{r['grid']}-{seed}.toml")
+            _keep(drill, keep / f"{r['grid']}-{seed}.toml")
             r["kept_as"] = str((keep / f"{r['grid']}-{seed}.toml").relative_to(ROOT))
     res = {"faults": ns.faults, "commit": _commit(), "rows": rows, "passed": sum(r["passed"] for r in rows),
            "runs": len(rows)}

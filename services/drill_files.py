@@ -11,7 +11,7 @@ from typing import Union
 
 import msgspec
 
-from dcmg_model.schema import DGLeaveEvent, Event, LineEvent, LoadEvent
+from dcmg_model.schema import DGLeaveEvent, DGTripEvent, Event, LineEvent, LoadEvent
 
 
 class LinkFault(msgspec.Struct, tag="link", tag_field="type", forbid_unknown_fields=True):
@@ -220,6 +220,29 @@ def fault_ends(d: Drill) -> dict[float, float]:
     for e in d.events:
         if isinstance(e, LoadEvent) and e.ramp > 0:
             out[e.t] = max(out.get(e.t, e.t), e.t + e.ramp)
+    return out
+
+
+def recoveries(d: Drill) -> dict[float, float]:
+    """{t: when what happened at t is undone}: a link fault's `until`, a killed process's
+    `restart_at`, a tripped or leaving DG's reclose, an opened line's reclose (the next such
+    event of the same DG or line).  A fault whose handling and `after_s` run past its own
+    recovery is judged with it (drill_judge.judge_faults)."""
+    out: dict[float, float] = {}
+    for f in d.faults:
+        end = f.until if isinstance(f, LinkFault) else f.restart_at
+        if end is not None:
+            out[f.t] = min(out.get(f.t, end), end)
+    evs = sorted(d.events, key=lambda e: e.t)
+    for n, e in enumerate(evs):
+        if isinstance(e, (DGTripEvent, DGLeaveEvent)) and not getattr(e, "reclose", False):
+            back = next((x.t for x in evs[n + 1:] if isinstance(x, DGTripEvent) and x.reclose and x.dg == e.dg), None)
+        elif isinstance(e, LineEvent) and not e.closed:
+            back = next((x.t for x in evs[n + 1:] if isinstance(x, LineEvent) and x.closed and x.line == e.line), None)
+        else:
+            continue
+        if back is not None:
+            out[e.t] = min(out.get(e.t, back), back)
     return out
 
 

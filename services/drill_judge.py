@@ -21,7 +21,7 @@ import msgspec
 import numpy as np
 
 from . import records as R
-from .drill_files import Criteria, Drill, LinkFault, fault_ends, timeline
+from .drill_files import Criteria, Drill, LinkFault, fault_ends, recoveries, timeline
 
 
 def _crit(name, value, limit, ok, note=""):
@@ -264,6 +264,16 @@ def judge_faults(d: Drill, ser: Series, recs: list[R.Reconfig], tl, ends: dict |
             ent["settling_s"] = 0.0 if bad.size == 0 else (float(ts[bad[-1]] + h - tf)
                                                            if bad[-1] + 1 < ts.size else None)
         out.append(ent)
+    # a fault undone before it was handled and after_s had passed (a 2-s isolation whose certified
+    # re-design came 1.2 s after it) has no steady state of its own to judge: it is judged with
+    # its recovery, the next entry, whose window holds the state after both (its band during holds
+    # throughout)
+    back = recoveries(d)
+    for n, ent in enumerate(out[:-1]):
+        nxt = out[n + 1]
+        if ent["band_after"] is None and nxt["band_after"] is not None \
+                and abs(back.get(ent["t"], -1.0) - nxt["t"]) <= 1e-9 * max(1.0, nxt["t"]):
+            ent["judged_with"] = nxt["t"]
     return out
 
 
@@ -271,7 +281,7 @@ def fault_criteria(c: Criteria, faults: list[dict]) -> list[dict]:
     """The band-after, settling and sharing criteria over the per-fault entries: each
     holds in every fault's window; a fault without a window fails both, named."""
     out = []
-    empty = [f["t"] for f in faults if f["band_after"] is None]
+    empty = [f["t"] for f in faults if f["band_after"] is None and f.get("judged_with") is None]
     why = (f"no window after the faults at {empty} (the next one came before {c.after_s:g} s "
            "after it was over and handled)") if empty else ""
     if c.band_after is not None:

@@ -42,6 +42,7 @@ from .reconfig import Reconfigurer
 from .redesign import Redesigner, SolverProcess
 from .sync import SyncCheck
 
+RESUME_PRECOMPUTE_S = 1.0  # [s] a restarted manager's start-up table at most (the rest in the background)
 
 class Trigger(msgspec.Struct):
     reason: str
@@ -130,11 +131,16 @@ class ManagerCore:
                 k0 = self.config_key()
                 if rd.anticipated and "loads" in kinds(opts.contingencies):
                     k0 = (*k0[:3], rd.anticipated[0])
-                r = self.table.fill(budget_s=opts.precompute_s, kinds=kinds(opts.contingencies), key=k0,
-                                    must=("splits",))  # islands get their design at once
+                # a restarted manager (--resume) is back in control first: at most RESUME_PRECOMPUTE_S,
+                # the rest in the background (chaos seed islands8-2: 14.5 s of start-up table on the
+                # 8-DG grid, while two controllers were killed and came back unseen)
+                budget = min(opts.precompute_s, RESUME_PRECOMPUTE_S) if resume else opts.precompute_s
+                r = self.table.fill(budget_s=budget, kinds=kinds(opts.contingencies), key=k0,
+                                    must=() if resume else ("splits",))  # islands get their design at once
                 self.precomputed = r
-                log(self.name, "contingency table at start: {solved} certified re-designs in {s:.1f} s, "
-                               "{failed} without one, {left} left for the background".format(**r))
+                log(self.name, "contingency table at start{}: {solved} certified re-designs in {s:.1f} s, "
+                               "{failed} without one, {left} left for the background".format(
+                                   " (resumed)" if resume else "", **r))
             self.solver = self.table.solver = SolverProcess(rd)  # the solves while the system runs
 
 
@@ -203,9 +209,14 @@ class ManagerCore:
             if ev.current:
                 self.cert_done.append(ev)
             else:
-                log(self.name, f"certified re-design for '{ev.req.reason}' superseded by a later change")
-                self.orphans.update(ev.req.also)
-                self.orphans[ev.req.trigger] = ev.req.t_trig
+                late = {**ev.req.also, ev.req.trigger: ev.req.t_trig}
+                rc = None if self.triggers else self.book.answer_superseded(late)
+                if rc is not None:
+                    log(self.name, f"certified re-design for '{ev.req.reason}' superseded by a later change: "
+                                   f"answered by epoch {rc.epoch} in force (certified)")
+                else:
+                    log(self.name, f"certified re-design for '{ev.req.reason}' superseded by a later change")
+                    self.orphans.update(late)
         elif isinstance(ev, CertFailed):
             self.counters["redesign_failed"] += 1
             log(self.name, f"no certified re-design after '{ev.req.reason}' ({ev.why}); the immediate "

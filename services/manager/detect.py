@@ -57,7 +57,7 @@ LOAD_WINDOW_TICKS = 20  # the window of the measured load currents [ticks]
 FIRST_ESTIMATE_TICKS = 100  # the first estimate (the first reference) is made from this many ticks
 K_SIGMA = 5.0  # the threshold is at least K_SIGMA sigma of (window mean - reference)
 K_MOVE = 4.0  # a move is K_MOVE sigma of the difference of two window means
-K_SLOPE = 3.0  # a slope outside the covered band by K_SLOPE sigma triggers
+K_SLOPE = 5.0  # a slope outside the covered band by K_SLOPE sigma triggers (a test repeated at every pair: as K_SIGMA)
 LOAD_SCALE_MIN = 0.1  # I_nom,i is at least this fraction of the DGs' mean nominal load current
 
 Link = tuple[int, int]  # (i, j): DG i listens to DG j

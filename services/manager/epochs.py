@@ -115,6 +115,24 @@ class EpochBook:
                                            V_r=list(new.equilibrium.V_r), certified=new.certified))
         return self.configs
 
+    def answer_superseded(self, triggers: dict[int, float]) -> R.Reconfig | None:
+        """Earlier triggers ({id: monotonic trigger time}) whose certified re-design was
+        superseded by a later change: answered by the epoch in force when that one is certified
+        (the configuration they were made for is gone, the one in force is certified); its
+        record names them, timed from their trigger to its 'active everywhere'.  None (nothing
+        done) when the epoch in force is not certified: a later certified re-design answers them."""
+        rc = next((r for r in reversed(self.reconfigs) if r.epoch == self.epoch), None)
+        if rc is None or not rc.certified or not triggers:
+            return None
+        rc.answers = sorted(set(rc.answers or [rc.trigger]) | set(triggers))
+        ck = self.clock.setdefault(self.epoch, {})
+        ck["t_answers"] = {**(ck.get("t_answers") or {}), **triggers}
+        a = self.acks.get(self.epoch)
+        if rc.all_active_s is not None and a is not None and a["t"] is not None:
+            for k, v in triggers.items():
+                rc.all_active_s_by_trigger[str(k)] = max(a["t"] - v, 0.0)
+        return rc
+
     def restart_config(self, i: int, tick: int, u_held: float, V: float, I_t, P_n) -> P.Config | None:
         """DG i's config in force with v0 such that its first command equals the command the
         plant holds for it (bumpless restart, LocalLaw.v_for); None when it cannot be matched."""

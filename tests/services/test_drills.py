@@ -845,3 +845,27 @@ def test_lost_or_late_secondary_messages_never_destabilise_the_grid(tmp_path, na
     frac = hit / window_cmds
     want = 0.2 if d.execution == "converter" else 0.1  # loss 0.1 + delay 0.11 of the rest; delay 0.1
     assert 0.6 * want <= frac <= 1.4 * want, (frac, {k: v for k, v in c.items() if "fault" in k})
+
+
+def test_judge_a_fault_undone_before_it_was_handled_is_judged_with_its_recovery():
+    """An isolation from 1 s to 2 s whose certified re-design came 0.5 s after it has no
+    window of its own ([2.5, 2) is empty): it is judged with its end, whose window holds
+    the state after both; a window left empty by a fault that is not its recovery (a load
+    step 0.5 s after another) still fails, named."""
+    from dcmg_model import scenarios
+    from dcmg_model.schema import LoadEvent
+
+    g = scenarios.paper_grid()
+    ser = _series(g, 4.0, lambda t: [1.0, 1.0, 1.0, 1.0])
+    d = msgspec.convert({"name": "iso", "duration": 4.0, "keep_scenario_events": False,
+                         "faults": [{"type": "link", "t": 1.0, "kind": "isolate", "dst": 2, "until": 2.0}]}, D.Drill)
+    recs = [_reconfig(1, "initial", 0), _reconfig(2, "lost links", 1500, trigger=1, tick_trigger=1010)]
+    faults, crit = _judge(d, ser, recs)
+    assert [f["t"] for f in faults] == [1.0, 2.0]
+    assert faults[0]["band_after"] is None and faults[0]["judged_with"] == 2.0
+    assert faults[1]["window"] == [pytest.approx(3.0), pytest.approx(4.001)]
+    assert crit[SHARING]["pass"] and crit["band 1 s after each fault is handled"]["pass"]
+    d2 = _step_drill(LoadEvent(t=1.0, dg="DG2", part="I", scale=0.5), LoadEvent(t=1.5, dg="DG3", part="I", scale=0.5))
+    faults, crit = _judge(d2, ser, [_reconfig(1, "initial", 0)])
+    assert faults[0]["band_after"] is None and "judged_with" not in faults[0]
+    assert not crit[SHARING]["pass"] and "[1.0]" in crit[SHARING]["note"]

@@ -112,6 +112,47 @@ def test_an_unknown_configuration_gets_a_reaction_then_its_certificate(paper):
         _close(core)
 
 
+def test_a_superseded_certificate_is_answered_by_the_certified_epoch_in_force(paper):
+    """DG 2's controller leaves (a reaction, its certificate asked for) and comes back before
+    that certificate is done: the return is certified at once (the start configuration);
+    the late certificate, for a configuration no longer in force, is superseded - its trigger
+    is answered by the certified epoch in force, so every trigger ends certified (chaos seeds
+    islands8-3, -4: the judge saw the leave end on its uncertified reaction)."""
+    from services.drill_judge import triggers
+    from services.manager.contingency import CertDone
+
+    sc, d0 = paper
+    core, sent, _ = _core(sc, d0)
+    try:
+        for i in range(sc.grid.N):
+            core.handle(("alive", i, True, 0.0))
+        core.handle(_telemetry(sc, 100, d0.equilibrium.u_s))
+        core.handle(("alive", 2, False, 5.0))
+        core.redesign()
+        react = core.book.reconfigs[-1]
+        req = core.table.request
+        assert react.phase == "reaction" and req is not None
+        core.handle(("alive", 2, True, 6.0))
+        core.redesign()
+        back = core.book.reconfigs[-1]
+        assert back.certified and back.trigger != react.trigger and core.epoch == 3
+        for i in range(sc.grid.N):
+            core.handle((P.ConfigAck(P.SCHEMA_VERSION, i, 3, back.activation_tick, True, back.activation_tick), 6.2))
+        core.handle(CertDone(req, 0.5, False))  # done, but DG 2 is back: superseded
+        assert not core.orphans and react.trigger in back.answers
+        assert back.all_active_s_by_trigger[str(react.trigger)] == pytest.approx(1.2, abs=0.05)
+        tr = {t["reason"]: t for t in triggers(core.book.reconfigs)}
+        assert all(t["certified"] for t in tr.values()) and len(tr) == 2, tr
+        # ... but not by an uncertified epoch in force: then the next certified re-design does
+        core.handle(("alive", 1, False, 7.0))
+        core.redesign()
+        assert not core.book.reconfigs[-1].certified
+        core.handle(CertDone(msgspec.structs.replace(req, trigger=99), 0.5, False))
+        assert core.orphans == {99: req.t_trig}
+    finally:
+        _close(core)
+
+
 def test_bad_telemetry_is_counted_and_named_not_fatal(paper, capsys):
     sc, d0 = paper
     core, _, _ = _core(sc, d0, redesign=False)

@@ -159,7 +159,7 @@ def test_the_slope_is_learnt_when_the_voltage_moves(paper):
     plant.feed(det, 100)
     V0 = plant.V.copy()
     trig = []
-    for n in range(40):  # 40 excursions, 100 ms each, 0.3 s apart
+    for n in range(80):  # 80 excursions, 100 ms each, 0.3 s apart (K_SLOPE = 5 sigma: 40 were not enough)
         plant.V = V0 + (1.0 if n % 2 else -1.0)
         trig += plant.feed(det, 20, stop_at_trigger=False)
         plant.V = V0.copy()
@@ -244,3 +244,23 @@ def test_design_load_states_travel_in_the_artifact(paper, tmp_path):
     del doc["load_states"]
     old = loads_design(msgspec.json.encode(doc))
     assert old.load_states == [] and old.global_.k == d0.global_.k
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_no_slope_trigger_from_voltage_excursions_of_a_load_inside_the_band(paper, seed):
+    """The slope check runs at every new pair of windows, a sequential test over many looks:
+    with a load whose incremental conductance lies inside the band the design covers, random
+    voltage excursions of 0.1-0.5 V (as transients elsewhere make them) over 20000 samples
+    (100 s at 5 ticks a sample) trigger nothing (chaos seed islands8-2: a 3-sigma rule fired
+    on such noise, an uncertified re-design the certified one never followed)."""
+    sc, d0 = paper
+    rng = np.random.default_rng(seed)
+    plant = Plant(sc.grid, Loads.nominal(sc.grid), seed=seed)
+    det = ChangeDetector(sc.grid, d0)
+    V0 = plant.V.copy()
+    trig = plant.feed(det, 200, stop_at_trigger=False)
+    while plant.tick < 20000 * EVERY:
+        plant.V = V0 + rng.uniform(-0.5, 0.5) * np.sign(rng.uniform(-1, 1, sc.grid.N))
+        trig += plant.feed(det, int(rng.integers(4, 40)), stop_at_trigger=False)
+    assert det.est.pairs > 100, det.est.pairs  # the slope was learnt from many pairs
+    assert trig == [], trig[:3]
