@@ -125,7 +125,7 @@ class Designer:
             src = resolve(source)
             p, s = self.solve(src)
             return self._design(src, p, s, t0, Covers(forbidden_edges=_edges(self.options.forbidden_links)),
-                                verify, simulate, secondary="search")
+                                verify, simulate, secondary="search", earn=self.options.secondary_earns)
 
     def redesign(self, source, force_solve: bool = True) -> Design:
         """Re-design after a load change on the same topology: the previous gains are kept and
@@ -187,7 +187,7 @@ class Designer:
         return d
 
     def _design(self, src, p: Problem, s: Solution, t0: float, covers: Covers, verify: bool = False,
-                simulate: bool = False, secondary: str | None = None, rescale=None) -> Design:
+                simulate: bool = False, secondary: str | None = None, rescale=None, earn: bool = False) -> Design:
         """secondary: "search" runs the secondary stage after the global one (codesign.secondary:
         kappa chosen and its extended loop certified), "keep" re-certifies the last design's
         kappa for this problem, None leaves the design without a secondary layer; `rescale` (a
@@ -218,6 +218,12 @@ class Designer:
                    options=DesignOptions.of(self.options),
                    load_states=[LoadStateEntry(Y=st.loads.Y.tolist(), I=st.loads.I.tolist(), P=st.loads.P.tolist())
                                 for st in p.states])  # what it is certified for (the manager's envelope)
+        if earn and isinstance(src, Scenario) and sec is not None:
+            from .secondary import earned
+            new = earned(d, src, p, s)  # the layer kept only where it earns its place (Options.secondary_earns)
+            if new is not None:
+                d.secondary = self._last_secondary = new
+                d.timing.total_s = float(time.perf_counter() - t0)
         self.last_solution = s
         self.last_problem = p
         self._last_covers = covers

@@ -71,6 +71,11 @@ class Options:
     execution: str = "networked"
     control_period: float = 1e-3  # [s] the networked execution's h, the converter's secondary period T_s
     primary_steps: int = 10  # converter: firmware periods per control period (10 kHz at 1 ms)
+    # the secondary layer is kept only where it earns its place (codesign.secondary.earned): in
+    # the nonlinear run of a scenario's declared events (Designer.design of a Scenario) the
+    # sharing-spread integral of every event below that of no coordination (k = 0, no layer);
+    # else the scan's larger admissible magnitudes are tried (re-certified), then the layer is dropped
+    secondary_earns: bool = True
     p_dg: float = 0.1  # paper: p_i
     p_line: float = 0.01  # paper: p-bar_l
 

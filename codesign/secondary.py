@@ -56,6 +56,7 @@ import time
 from dataclasses import dataclass, field
 
 import cvxpy as cp
+import msgspec
 import numpy as np
 import scipy.linalg as sl
 
@@ -1018,6 +1019,95 @@ def certify_kappa(grid: Grid, states: list[LoadState], K0, k, kappa, T_p: float 
     held, _ = held_states(grid, states, K0, k, kappa)
     sec = extended_sector(grid, states, held)
     return ExtendedLMI(extended_model(grid, sec.Y_A, K0, k, kappa, T_p), sec).certify(kappa, T_p)
+
+
+EARN_TRIES = 6  # larger admissible magnitudes tried (a nonlinear run each) before the layer is dropped
+EARN_MAX_S = 60.0  # [s] the check runs on design scenarios: load events only, at most this long
+
+
+def event_integrals(scenario, law) -> list[float]:
+    """Per declared event (every stage after the first): the sharing-spread integral [s] of the
+    nonlinear run of `scenario` under `law`, V_r re-chosen at every load event as the manager
+    does (the figure of codesign.verify's consensus_earns_links_every_event)."""
+    from dcmg_model.equilibrium import operating_point
+    from dcmg_model.metrics import metrics
+    from dcmg_model.simulate import simulate
+
+    def redesign(grid, state):  # as codesign.verify's runs: V_r re-chosen at every load event
+        return operating_point(grid, state.loads, state.closed, state.active)
+    res = simulate(scenario, law, redesign=redesign)
+    return [float(st["sharing_spread_integral"]) for st in metrics(res)["stages"][1:]]
+
+
+def earned(design, scenario, p, s, tries: int = EARN_TRIES, base=None):
+    """The secondary layer kept only where it earns its place: in the nonlinear run of the
+    scenario's declared events the sharing-spread integral of every event is below that of no
+    coordination (k = 0, no layer: `base`, computed if None) - what verify's
+    consensus_earns_links_every_event checks of the whole law.  The stage (choose_kappa) takes
+    the smallest magnitude c whose linear prediction 1-2 s after an event, references held,
+    meets the target; the integrators of a slow layer keep what a transient put into them and
+    give it back slowly, so on stiff families (lines with R/L ~ 1000-2500 1/s) that choice lost
+    events against k = 0 where a larger c wins them (lv24 seed 1: c = 0.128 lost all four, c/2
+    and c/4 lost more, 8 c won all four; docs/formulations.md).  So the scan's next admissible
+    magnitudes (stable, sampled at h and the margin: the stage's own rule) are tried upwards,
+    those at the chosen T_p first, then the other T_p's, each certified, up to `tries` runs; if none earns its place the layer is
+    dropped (c = 0 and the reason with the figures: verify then fails secondary_layer_present,
+    an honest failure).  Returns the new Secondary, or None when the design's layer earns its
+    place as it is (or it has none, or the scenario no event).  It runs on design scenarios:
+    load events only, at most EARN_MAX_S long (a drill's timeline of breakers and lines, or a
+    30-min soak, is not one: None)."""
+    from dcmg_model.model import HierarchicalLaw
+
+    from .artifact import Secondary, law_from_design
+    from dcmg_model.schema import LoadEvent
+    sec = design.secondary
+    evs = getattr(scenario, "events", None) or []
+    if sec is None or not sec.c > 0 or not evs:
+        return None
+    if any(not isinstance(e, LoadEvent) for e in evs) or float(scenario.duration) > EARN_MAX_S:
+        return None  # a drill's timeline (breakers, lines, a 30-min soak) is not a design scenario
+    t0 = time.perf_counter()
+    grid, eq = design.grid, design.equilibrium
+    if base is None:
+        base = event_integrals(scenario, HierarchicalLaw(grid, design.K0, np.zeros_like(design.k), np.array(eq.V_r),
+                                                         np.array(eq.u_s), np.array(eq.I_t)))
+
+    def losing(d):
+        got = event_integrals(scenario, law_from_design(d))
+        return got, [n for n, (a, b) in enumerate(zip(got, base)) if not a < b]
+
+    got, bad = losing(design)
+    trail = [{"c": sec.c, "T_p": sec.T_p, "integrals": got, "losing_events": bad}]
+    if not bad:
+        return None
+    W = np.asarray(sec.kappa, float) / sec.c
+    rows = {(float(r["c"]), float(r["T_p"])) for r in (sec.figures or {}).get("scan", [])
+            if r.get("admissible") and float(r["c"]) > sec.c * (1 + 1e-9)}
+    same = sorted(x for x in rows if abs(x[1] - sec.T_p) <= 1e-12)  # the same T_p upwards, then the others'
+    up = same + sorted((x for x in rows if abs(x[1] - sec.T_p) > 1e-12), key=lambda x: (x[0], x[1]))
+
+    def fig():
+        return clean({**(sec.figures or {}), "earned": {"base_k0": base, "tried": trail, "time_s": time.perf_counter() - t0}})
+    for c, T_p in up[:tries]:
+        try:
+            r = certify_kappa(p.grid, p.states, s.K0, s.k, c * W, T_p)
+        except ValueError as e:
+            r = {"valid": False, "status": f"no equilibrium: {e}"}
+        if not r["valid"]:
+            trail.append({"c": c, "T_p": T_p, "certified": False, "status": r.get("status")})
+            continue
+        cert = {**sec.certificate, **{kk: r[kk] for kk in ("status", "min_eig", "P_min_eig", "slack_trace") if kk in r}}
+        cand = Secondary(kappa=(c * W).tolist(), c=c, T_p=T_p, certified=True, certificate=clean(cert))
+        got, bad = losing(msgspec.structs.replace(design, secondary=cand))
+        trail.append({"c": c, "T_p": T_p, "integrals": got, "losing_events": bad})
+        if not bad:
+            cand.figures = fig()
+            return cand
+    lost = trail[0]["losing_events"]
+    return Secondary(kappa=np.zeros_like(W).tolist(), c=0.0, certified=False, figures=fig(),
+                     reason=f"no secondary magnitude earns its place: c = {sec.c:.4g} and {len(trail) - 1} larger "
+                            f"admissible ones left the sharing-spread integral of some event above no coordination "
+                            f"(k = 0; c = {sec.c:.4g}: events {[n + 1 for n in lost]}); dropped")
 
 
 def rescaled(p, s, prev, opts: StageOptions | None = None):

@@ -331,3 +331,42 @@ def test_a_16_dg_grid_gets_a_certified_secondary_layer():
     kap = np.asarray(sec.kappa)
     r = certify_kappa(p.grid, p.states, d.K0, d.k, kap, sec.T_p)
     assert r["valid"] and r["method"] == "riccati" and "attempts" not in r
+
+
+def test_a_layer_that_loses_an_event_gets_a_larger_magnitude_or_is_dropped():
+    """Options.secondary_earns (codesign.secondary.earned): on the lv24 family's seed 1 the
+    stage's smallest magnitude meeting the linear target (c = 0.128) leaves the nonlinear
+    sharing-spread integral of every declared event above no coordination (k = 0, no layer);
+    the scan's next admissible magnitudes are certified and tried upwards until every event
+    is won; with no try left the layer is dropped with its reason.  The consensus alone is
+    untouched, and the paper design's layer, which earns its place, is kept as it is."""
+    from codesign.artifact import law_from_design
+    from codesign.pipeline import Designer
+    from codesign.problem import Options
+    from codesign.secondary import earned, event_integrals
+    from dcmg_model import scenarios
+    from dcmg_model.model import HierarchicalLaw
+
+    sc = scenarios.random(5, seed=1, family="lv24")
+    D = Designer("robust", "soft", Options(secondary_earns=False))
+    d = D.design(sc)
+    p, s = D.last_problem, D.last_solution
+    eq = d.equilibrium
+    base = event_integrals(sc, HierarchicalLaw(d.grid, d.K0, np.zeros_like(d.k), np.array(eq.V_r),
+                                               np.array(eq.u_s), np.array(eq.I_t)))
+    first = event_integrals(sc, law_from_design(d))
+    assert d.secondary.c > 0 and any(a >= b for a, b in zip(first, base)), (first, base)
+    new = earned(d, sc, p, s, base=base)
+    assert new is not None and new.certified and new.c > d.secondary.c
+    won = event_integrals(sc, law_from_design(msgspec.structs.replace(d, secondary=new)))
+    assert all(a < b for a, b in zip(won, base)), (won, base)
+    assert new.figures["earned"]["tried"][-1]["losing_events"] == []
+    r = certify_kappa(sc.grid, p.states, d.K0, d.k, np.asarray(new.kappa), new.T_p)  # re-checked on its own
+    assert r["valid"]
+    gone = earned(d, sc, p, s, tries=0, base=base)
+    assert gone.c == 0.0 and not gone.certified and "dropped" in gone.reason and "events [1, 2, 3, 4]" in gone.reason
+    # a design whose layer earns its place: unchanged (the paper's)
+    Dp = Designer("robust", "soft")
+    dp = Dp.design(scenarios.paper())
+    assert "earned" not in (dp.secondary.figures or {}) and dp.secondary.c > 0
+    assert earned(dp, scenarios.paper(), Dp.last_problem, Dp.last_solution) is None

@@ -85,15 +85,21 @@ def test_a_lost_link_gets_its_certified_design_from_the_table(paper):
         _close(core)
 
 
+def _dg2_leaves(core, sc, d0):
+    """Every controller alive, the first telemetry, then DG 2's controller leaves (not in the
+    table: only links were precomputed) and the worker re-designs."""
+    for i in range(sc.grid.N):
+        core.handle(("alive", i, True, 0.0))
+    core.handle(_telemetry(sc, 100, d0.equilibrium.u_s))
+    core.handle(("alive", 2, False, 5.0))
+    core.redesign()
+
+
 def test_an_unknown_configuration_gets_a_reaction_then_its_certificate(paper):
     sc, d0 = paper
     core, sent, _ = _core(sc, d0)
     try:
-        for i in range(sc.grid.N):
-            core.handle(("alive", i, True, 0.0))
-        core.handle(_telemetry(sc, 100, d0.equilibrium.u_s))
-        core.handle(("alive", 2, False, 5.0))  # not in the table: only links were precomputed
-        core.redesign()
+        _dg2_leaves(core, sc, d0)
         rec = core.book.reconfigs[-1]
         assert rec.phase == "reaction" and not rec.certified and rec.absent == [2]
         assert all(2 not in c.law.peer_js() for c in sent[-1].values())
@@ -124,11 +130,7 @@ def test_a_superseded_certificate_is_answered_by_the_certified_epoch_in_force(pa
     sc, d0 = paper
     core, sent, _ = _core(sc, d0)
     try:
-        for i in range(sc.grid.N):
-            core.handle(("alive", i, True, 0.0))
-        core.handle(_telemetry(sc, 100, d0.equilibrium.u_s))
-        core.handle(("alive", 2, False, 5.0))
-        core.redesign()
+        _dg2_leaves(core, sc, d0)
         react = core.book.reconfigs[-1]
         req = core.table.request
         assert react.phase == "reaction" and req is not None
