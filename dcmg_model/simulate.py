@@ -513,6 +513,9 @@ def _run_continuous(a, state, law, x, t0, t1, t_eval, method, rtol, prog, counte
     else:
         fun = cl.rhs
     te = t_eval if (t_eval.size and t_eval[-1] >= t1 - 1e-12) else np.append(t_eval, t1)
+    # the stage's samples were selected within 1e-12 s of [t0, t1]: a ramp step off the output
+    # grid (t0 = 0.578 + 5e-13) put the first one just outside t_span, which solve_ivp refuses
+    te = np.clip(te, t0, t1)
     sol = solve_ivp(fun, (t0, t1), x, method=method, jac=cl.jac, rtol=rtol,
                     atol=_atol_vector(N, L, cl.S), t_eval=te)
     if sol.status != 0:
