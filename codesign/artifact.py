@@ -311,6 +311,15 @@ def law_from_design(design: Design, grid: Grid | None = None):
                            kappa=design_kappa(design), T_p=design_tp(design))
 
 
+def k0_law(design: Design, grid: Grid | None = None):
+    """The design's local law alone: its K0 and operating point, no consensus (k = 0) and no
+    secondary layer - the "no coordination" baseline of verify and of the secondary rule."""
+    from dcmg_model.model import HierarchicalLaw
+    g = design.grid if grid is None else grid
+    eq = design.equilibrium
+    return HierarchicalLaw(g, design.K0, np.zeros_like(design.k), np.array(eq.V_r), np.array(eq.u_s), np.array(eq.I_t))
+
+
 def _check(design: Design, source: str) -> Design:
     N, L = design.grid.N, design.grid.L
     validate_grid(design.grid)

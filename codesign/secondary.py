@@ -1029,13 +1029,10 @@ def event_integrals(scenario, law) -> list[float]:
     """Per declared event (every stage after the first): the sharing-spread integral [s] of the
     nonlinear run of `scenario` under `law`, V_r re-chosen at every load event as the manager
     does (the figure of codesign.verify's consensus_earns_links_every_event)."""
-    from dcmg_model.equilibrium import operating_point
     from dcmg_model.metrics import metrics
-    from dcmg_model.simulate import simulate
+    from dcmg_model.simulate import ideal_redesign, simulate
 
-    def redesign(grid, state):  # as codesign.verify's runs: V_r re-chosen at every load event
-        return operating_point(grid, state.loads, state.closed, state.active)
-    res = simulate(scenario, law, redesign=redesign)
+    res = simulate(scenario, law, redesign=ideal_redesign)
     return [float(st["sharing_spread_integral"]) for st in metrics(res)["stages"][1:]]
 
 
@@ -1050,16 +1047,15 @@ def earned(design, scenario, p, s, tries: int = EARN_TRIES, base=None):
     events against k = 0 where a larger c wins them (lv24 seed 1: c = 0.128 lost all four, c/2
     and c/4 lost more, 8 c won all four; docs/formulations.md).  So the scan's next admissible
     magnitudes (stable, sampled at h and the margin: the stage's own rule) are tried upwards,
-    those at the chosen T_p first, then the other T_p's, each certified, up to `tries` runs; if none earns its place the layer is
-    dropped (c = 0 and the reason with the figures: verify then fails secondary_layer_present,
-    an honest failure).  Returns the new Secondary, or None when the design's layer earns its
+    those at the chosen T_p first, then the other T_p's, each certified, up to `tries` runs; if
+    none earns its place the layer is dropped (c = 0 and the reason with the figures: verify
+    then fails secondary_layer_present, an honest failure).  Returns the new Secondary, or None when the design's layer earns its
     place as it is (or it has none, or the scenario no event).  It runs on design scenarios:
     load events only, at most EARN_MAX_S long (a drill's timeline of breakers and lines, or a
     30-min soak, is not one: None)."""
-    from dcmg_model.model import HierarchicalLaw
-
-    from .artifact import Secondary, law_from_design
     from dcmg_model.schema import LoadEvent
+
+    from .artifact import Secondary, k0_law, law_from_design
     sec = design.secondary
     evs = getattr(scenario, "events", None) or []
     if sec is None or not sec.c > 0 or not evs:
@@ -1067,10 +1063,8 @@ def earned(design, scenario, p, s, tries: int = EARN_TRIES, base=None):
     if any(not isinstance(e, LoadEvent) for e in evs) or float(scenario.duration) > EARN_MAX_S:
         return None  # a drill's timeline (breakers, lines, a 30-min soak) is not a design scenario
     t0 = time.perf_counter()
-    grid, eq = design.grid, design.equilibrium
     if base is None:
-        base = event_integrals(scenario, HierarchicalLaw(grid, design.K0, np.zeros_like(design.k), np.array(eq.V_r),
-                                                         np.array(eq.u_s), np.array(eq.I_t)))
+        base = event_integrals(scenario, k0_law(design))
 
     def losing(d):
         got = event_integrals(scenario, law_from_design(d))

@@ -26,13 +26,13 @@ import time
 
 import numpy as np
 
-from dcmg_model.equilibrium import operating_point
 from dcmg_model.metrics import metrics as sim_metrics
 from dcmg_model.model import DroopLaw, HierarchicalLaw, PlantState, disturbance_input, linearize
 from dcmg_model.network import arrays
 from dcmg_model.schema import Grid, Scenario
+from dcmg_model.simulate import ideal_redesign
 
-from .artifact import Design, Verification, law_from_design
+from .artifact import Design, Verification, k0_law, law_from_design
 from .errormodel import DesignError, declared_load_states, tight_sector
 
 
@@ -138,8 +138,6 @@ def recertify(design: Design, scenario: Scenario | None = None) -> dict:
             "min_eig": min_eig(W), "P_min_eig": Pm, "gamma": float(np.sqrt(r["x"][V["g2"]][0]))}
 
 
-def _redesign(grid, state):
-    return operating_point(grid, state.loads, state.closed, state.active)
 
 
 def _transient_dev(res) -> list[float]:
@@ -165,12 +163,10 @@ def simulation_checks(design: Design, scenario: Scenario) -> dict:
     runs = {}
     droop_inner, droop_rule = droop_inner_loop(design, sc)
     laws = {"design": law_from_design(design),
-            "k0": HierarchicalLaw(grid, design.K0, np.zeros_like(design.k),
-                                  np.array(design.equilibrium.V_r), np.array(design.equilibrium.u_s),
-                                  np.array(design.equilibrium.I_t)),
+            "k0": k0_law(design),
             "droop": DroopLaw(grid, K0=droop_inner)}
     for name, law in laws.items():
-        res = simulate(sc, law, redesign=_redesign if name != "droop" else None)
+        res = simulate(sc, law, redesign=ideal_redesign if name != "droop" else None)
         runs[name] = (res, sim_metrics(res))
     md, mk, mr = runs["design"][1], runs["k0"][1], runs["droop"][1]
     td, tr = _transient_dev(runs["design"][0]), _transient_dev(runs["droop"][0])
@@ -439,9 +435,9 @@ def converter_checks(design: Design, scenario: Scenario | None, tm, latency: flo
         t1 = time.perf_counter()
         law = law_from_design(design)
         res = run(scenario, law, control_period=tm.T_s, execution="converter", primary_steps=tm.M,
-                  setpoint_delay=tm.D, redesign=_redesign)
+                  setpoint_delay=tm.D, redesign=ideal_redesign)
         conv = window_figures(res, design.grid)
-        net = window_figures(run(scenario, law_from_design(design), control_period=tm.T_s, redesign=_redesign),
+        net = window_figures(run(scenario, law_from_design(design), control_period=tm.T_s, redesign=ideal_redesign),
                              design.grid)
         ev = conv[1:]
         sm = {"stages": conv, "networked_stages": net, "window_recovery_s": WINDOW_RECOVERY_S,

@@ -305,6 +305,13 @@ def _describe(grid: Grid, e) -> str:
 ATOL = {"V": 1e-5, "I_t": 1e-5, "v": 1e-8, "I_l": 1e-5, "delta": 1e-7}  # [V], [A], [V s], [A], [V]
 
 
+def ideal_redesign(grid, state: PlantState):
+    """The `redesign` of an ideal manager: the operating point re-chosen for the plant state
+    after every event (its loads, lines and DGs in service) - what codesign.verify's runs use."""
+    from .equilibrium import operating_point
+    return operating_point(grid, state.loads, state.closed, state.active)
+
+
 def simulate(scenario: Scenario, law, *, control_period: float | None = None,
              redesign: Callable | None = None, progress: Callable | None = None,
              method: str = "LSODA", rtol: float = 1e-6, output_dt: float | None = None,

@@ -44,6 +44,7 @@ from .sync import SyncCheck
 
 RESUME_PRECOMPUTE_S = 1.0  # [s] a restarted manager's start-up table at most (the rest in the background)
 
+
 class Trigger(msgspec.Struct):
     reason: str
     t: float  # monotonic [s]

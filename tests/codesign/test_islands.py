@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 
 from codesign.pipeline import Designer
-from codesign.verify import _redesign, verify
+from codesign.verify import verify
 from dcmg_model.equilibrium import operating_point
 from dcmg_model.io import load_grid
 from dcmg_model.network import arrays
 from dcmg_model.schema import LineEvent, Scenario
-from dcmg_model.simulate import simulate
+from dcmg_model.simulate import ideal_redesign, simulate
 
 GRID8 = Path(__file__).parents[2] / "services" / "drills" / "grids" / "islands8.toml"
 BRIDGE = 8  # L9
@@ -56,7 +56,7 @@ def test_offline_split_and_reclose_share_within_each_island(designed):
     g, _, d = designed
     law = d.law(g)
     sc = Scenario("split", g, 5.0, [LineEvent(1.0, "L9", False), LineEvent(3.0, "L9", True)])
-    r = simulate(sc, law, control_period=1e-3, redesign=_redesign)
+    r = simulate(sc, law, control_period=1e-3, redesign=ideal_redesign)
     P_n = arrays(g).P_n
     closed = np.ones(g.L, bool)
     closed[BRIDGE] = False

@@ -340,20 +340,17 @@ def test_a_layer_that_loses_an_event_gets_a_larger_magnitude_or_is_dropped():
     the scan's next admissible magnitudes are certified and tried upwards until every event
     is won; with no try left the layer is dropped with its reason.  The consensus alone is
     untouched, and the paper design's layer, which earns its place, is kept as it is."""
-    from codesign.artifact import law_from_design
+    from codesign.artifact import k0_law, law_from_design
     from codesign.pipeline import Designer
     from codesign.problem import Options
     from codesign.secondary import earned, event_integrals
     from dcmg_model import scenarios
-    from dcmg_model.model import HierarchicalLaw
 
     sc = scenarios.random(5, seed=1, family="lv24")
     D = Designer("robust", "soft", Options(secondary_earns=False))
     d = D.design(sc)
     p, s = D.last_problem, D.last_solution
-    eq = d.equilibrium
-    base = event_integrals(sc, HierarchicalLaw(d.grid, d.K0, np.zeros_like(d.k), np.array(eq.V_r),
-                                               np.array(eq.u_s), np.array(eq.I_t)))
+    base = event_integrals(sc, k0_law(d))
     first = event_integrals(sc, law_from_design(d))
     assert d.secondary.c > 0 and any(a >= b for a, b in zip(first, base)), (first, base)
     new = earned(d, sc, p, s, base=base)
