@@ -35,8 +35,11 @@ def initial_design(scenario, path: str | None, execution: str = "networked", per
 
     if path:
         return load_design(path)
+    # secondary_earns off: a run's scenario may be a drill's timeline (the events only the plant
+    # and the judge know); the secondary rule simulates a scenario's events, so it is for the
+    # engineer's design scenario (`dcmg design`), never for the timeline a run is drilled with
     return design(scenario, options=Options(execution=execution, control_period=float(period),
-                                            primary_steps=int(primary_steps)))
+                                            primary_steps=int(primary_steps), secondary_earns=False))
 
 
 def run(opts: ManagerOptions) -> int:
