@@ -213,6 +213,7 @@ class Plant(Service):
         if self.u_avg[i] is not None:
             self.u[i] = self.u_avg[i]
             self.counters[f"held.{i}"] += 1
+            self.out.set_held(i, True)
 
     def missed(self, i: int) -> None:
         """(lock held) DG i's command of this tick is not there (late, lost): the policy
@@ -294,6 +295,8 @@ class Plant(Service):
             if self.fw is None:
                 return
         if self.fw is None:
+            if self.out._held and self.out._held[i]:
+                self.out.set_held(i, False)  # its controller is back
             self.u[i] = msg.u
             ua = self.u_avg[i]
             self.u_avg[i] = msg.u if ua is None else ua + self.hold_a * (msg.u - ua)

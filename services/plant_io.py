@@ -48,6 +48,7 @@ class TickPublisher:
         self._batch_seq = 0
         self._read = (-1, None)  # (tick, readings V, I_t, I_load, I_l) of the latest tick
         self._contacts = None  # the breakers of the latest Telemetry (a change: a Telemetry at once)
+        self._held: list[bool] = []  # Telemetry.held (replaced, never mutated: a change is a new list)
         self.fw = None  # the converter execution: the firmware whose v_i the measurements carry
         self.fw_u = None  # and fw_u(k, xp): its commands now (Measurement.u_now)
 
@@ -76,6 +77,15 @@ class TickPublisher:
         self.L = len(self._closed)
         if self._contacts is None:
             self.sensors.prefetch(0, self._channels(), ahead=0)
+
+    def set_held(self, i: int, on: bool) -> None:
+        """DG i's converter holds a command (on) or takes its controller's commands again
+        (Telemetry.held; a change sends a Telemetry at the next tick)."""
+        cur = self._held or [False] * self.N
+        if cur[i] != on:
+            new = list(cur)
+            new[i] = on
+            self._held = new if any(new) else []
 
     def _channels(self) -> dict[str, int]:
         return {"V": self.N, "I_t": self.N, "I_load": self.N, "I_l": self.L}
@@ -119,13 +129,13 @@ class TickPublisher:
         if resend:
             return
         ct, uu, xi, dl = applied if applied is not None else (-1, [], [], [])
-        contacts = (self._closed, self._tripped, self._leaving, self._reclose, self._dead)
+        contacts = (self._closed, self._tripped, self._leaving, self._reclose, self._dead, self._held)
         if k % self.telemetry_every == 0 or contacts != self._contacts or final:
             # at a fixed rate and when a status contact changes: never at a load event
             self._contacts = contacts
             self.pub_tel.put(enc(P.Telemetry(V_, k, t_k, mV, mI, mL, mIl, self._closed, self._tripped,
                                              stamp, ct, uu, xi, final, self._leaving, self._reclose,
-                                             self._dead)))
+                                             self._dead, self._held)))
         row = enc(P.TruthRow(V_, k, t_k, V, I_t, I_load, I_l, self._closed, self._tripped,
                              Y, I, Pw, stamp, descr, ct, uu, xi, final, self._leaving, dl))
         rows = self._rows

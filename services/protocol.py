@@ -220,6 +220,10 @@ class Telemetry(msgspec.Struct, tag="telemetry", **_S):
     reclose: list[bool] = []
     # per DG: its PCC is de-energised (its island has no DG breaker closed: status contacts)
     dead: list[bool] = []
+    # per DG: its converter holds a command (its controller is silent, the networked execution):
+    # u is the held value, the trailing mean of the controller's commands (HOLD_TAU) - the
+    # converter's own status, as a hold indicator on a real one; [] when none holds
+    held: list[bool] = []
 
 
 class Permit(msgspec.Struct, tag="permit", **_S):

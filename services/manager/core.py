@@ -87,8 +87,12 @@ class ManagerCore:
         self.seen_ctl: set[int] = set()
         self.u_last = self.VI_last = self.Il_last = None  # the latest telemetry's u, (V, I_t), I_l
         # the trailing mean of the telemetry's u over HOLD_TAU (what the plant holds for a silent
-        # controller: a held DG is modelled on it, not on the last, noisy, command)
+        # controller: a held DG is modelled on it, not on the last, noisy, command); once the
+        # telemetry says a converter holds (Telemetry.held), its entry is the held value itself -
+        # the manager's mean of the few commands the telemetry carries is not the converter's mean
+        # of all of them (a chaos seed: 0.73 V apart, the held bus predicted 0.23 V off)
         self.u_mean: list[float] | None = None
+        self.held: list[bool] = []  # the latest Telemetry.held
         self._u_tick = -1
         self.plant_done = False
         self._busy = threading.Event()  # the worker is re-designing (the table filler pauses)
@@ -248,6 +252,8 @@ class ManagerCore:
             return f"reclose has {len(msg.reclose)} entries, expected 0 or {L}"
         if len(msg.dead) not in (0, N):
             return f"dead has {len(msg.dead)} entries, expected 0 or {N}"
+        if len(msg.held) not in (0, N):
+            return f"held has {len(msg.held)} entries, expected 0 or {N}"
         if msg.u and len(msg.u) != N:
             return f"u has {len(msg.u)} entries, expected {N}"
         for f in ("V", "I_t", "I_load"):  # an unmetered line's I_l is NaN by design
@@ -267,6 +273,7 @@ class ManagerCore:
             return
         with self.lock:
             self.tick = msg.tick
+            self.held = list(msg.held)
             if msg.u:
                 self.u_last, self.VI_last = msg.u, (msg.V, msg.I_t)
                 self._track_u(msg.tick, msg.u)
@@ -325,7 +332,25 @@ class ManagerCore:
         else:
             a = 1.0 - math.exp(-(tick - self._u_tick) * self.book.h / P.HOLD_TAU)
             self.u_mean = [m + a * (float(x) - m) for m, x in zip(self.u_mean, u)]
+        for j, on in enumerate(self.held):
+            if on:
+                self.u_mean[j] = float(u[j])  # the held value, exactly
         self._u_tick = tick
+
+    def awaiting_hold(self) -> bool:
+        """(worker thread) A controller is absent (its DG not tripped) and the telemetry does not
+        say its converter holds yet: the held value is not known (the networked execution; a
+        converter of the converter execution keeps its local loop and holds no command)."""
+        opts = getattr(self.design, "options", None)
+        if opts is not None and opts.execution != "networked":
+            return False
+        with self.lock:
+            if not self.seen_ctl or self.u_mean is None:
+                return False
+            tripped = self.change.state.tripped
+            held = self.held
+            # a controller never seen (not started yet) has no commands for its converter to hold
+            return any(not tripped[j] and not (held and held[j]) for j in self.absent() & self.seen_ctl)
 
     def _lost(self, l, tick, t):
         i, j = l

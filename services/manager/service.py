@@ -36,6 +36,9 @@ from .epochs import REPORT_FILE, sign_config
 from .lease import Lease
 
 GATHER_S = 0.002  # [s] simultaneous changes are gathered this long into one re-design
+# [s] a controller gone: the re-design waits at most this long for the telemetry that says its
+# converter holds (Telemetry.held: the held value, not the manager's estimate of it)
+HELD_WAIT_S = 0.1
 LEASE_PERIOD_S = 1.0  # [s] a manager's lease message at least this often (lease.py)
 
 
@@ -257,12 +260,19 @@ class Manager(Service):
                 continue
             if not (core.triggers or core.cert_done):
                 continue
-            t_end = time.monotonic() + GATHER_S  # gather simultaneous changes
-            while (left := t_end - time.monotonic()) > 0:
+            t0 = time.monotonic()
+            t_end = t0 + GATHER_S  # gather simultaneous changes
+            while (left := t_end - time.monotonic()) > 0 or (
+                    not core.plant_done and not self.stop.is_set() and core.awaiting_hold()
+                    and (left := t0 + HELD_WAIT_S - time.monotonic()) > 0):
                 try:
-                    core.handle(core.events.get(timeout=left))
+                    core.handle(core.events.get(timeout=min(left, 0.005)))
                 except queue.Empty:
-                    break
+                    continue
+            if not core.plant_done and not self.stop.is_set() and core.awaiting_hold():
+                core.counters["held_unknown"] += 1
+                log(core.name, f"no telemetry of the held commands within {HELD_WAIT_S:g} s; the absent "
+                               "DGs modelled on the mean of the commands seen")
             if core.plant_done or self.stop.is_set():
                 core.triggers, core.cert_done = [], []
                 continue

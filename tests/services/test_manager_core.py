@@ -172,9 +172,13 @@ def test_bad_telemetry_is_counted_and_named_not_fatal(paper, capsys):
     dead.dead = [True] * (N + 1)
     core.handle(rc)
     core.handle(dead)
-    assert core.counters["rejected.telemetry"] == 6 and core.tick == -1
-    assert core.rejected == {"V": 1, "V[1]": 1, "I_load[2]": 1, "u": 1, "reclose": 1, "dead": 1}
+    held = _telemetry(sc, 2)
+    held.held = [True]  # the converters' hold contacts: per DG
+    core.handle(held)
+    assert core.counters["rejected.telemetry"] == 7 and core.tick == -1
+    assert core.rejected == {"V": 1, "V[1]": 1, "I_load[2]": 1, "u": 1, "reclose": 1, "dead": 1, "held": 1}
     err = capsys.readouterr().err + capsys.readouterr().out
+    assert f"held has 1 entries, expected 0 or {N}" in err
     assert "V has 1 entries, expected 4" in err and "V[1] = nan is not finite" in err, err
     assert "I_load[2] = inf" in err and "u has 1 entries" in err
     assert f"reclose has 1 entries, expected 0 or {L}" in err and f"dead has {N + 1} entries, expected 0 or {N}" in err
@@ -182,7 +186,7 @@ def test_bad_telemetry_is_counted_and_named_not_fatal(paper, capsys):
     tel = _telemetry(sc, 3)
     tel.I_l = [0.0] * (L - 1) + [float("nan")]
     core.handle(tel)
-    assert core.tick == 3 and core.counters["rejected.telemetry"] == 6 and N == 4
+    assert core.tick == 3 and core.counters["rejected.telemetry"] == 7 and N == 4
 
 
 def _noisy_run(core, sc, loads_of, n, seed=0, t0=0.0):
@@ -349,6 +353,45 @@ def test_held_command_is_the_trailing_mean_of_the_commands(paper):
     core.on_telemetry(_telemetry(sc, 10 * 60 + 20, u=[60.0] * N), 0.0)  # 20 ticks after the last
     a = 1.0 - math.exp(-20 * 1e-3 / P.HOLD_TAU)
     assert core.u_mean[0] == pytest.approx(m0 + a * (60.0 - m0), rel=1e-12)
+
+
+def test_a_held_converter_is_modelled_on_the_value_it_holds(paper):
+    """Once the telemetry says a converter holds (Telemetry.held), the manager's held command
+    of that DG is the applied value itself, not its mean of the few noisy commands the
+    telemetry carried (the plant's mean is over every command); until then a re-design for
+    the absent controller waits for it (awaiting_hold), and a controller never seen (not
+    started yet, nothing to hold) does not make it wait."""
+    sc, d0 = paper
+    core, _, _ = _core(sc, d0)
+    N = sc.grid.N
+    try:
+        for i in range(N):
+            core.handle(("alive", i, True, 0.0))
+        for n in range(40):
+            core.on_telemetry(_telemetry(sc, 5 * (n + 1), u=[48.5 + (3.0 if n % 2 else -3.0)] * N), 0.0)
+        assert not core.awaiting_hold()
+        core.handle(("alive", 1, False, 0.0))  # controller 1 gone: its converter's hold not reported yet
+        assert core.absent() == {1} and core.awaiting_hold()
+        far = core.u_mean[1]
+        tel = _telemetry(sc, 205, u=[48.5, 48.731, 48.5, 48.5])
+        tel.held = [False, True, False, False]
+        core.on_telemetry(tel, 0.0)
+        assert core.u_mean[1] == 48.731 and far != 48.731 and not core.awaiting_hold()
+        assert core.u_mean[0] != 48.5  # the others: still the trailing mean
+        core.on_telemetry(_telemetry(sc, 210, u=[48.5] * N), 0.0)  # the hold contact off again
+        assert core.awaiting_hold()
+        # DG 1's breaker open: a tripped DG has no converter in the grid to hold a command
+        core.on_telemetry(_telemetry(sc, 215, u=[48.5] * N, tripped=[False, True, False, False]), 0.0)
+        assert core.change.state.tripped[1] and not core.awaiting_hold()
+    finally:
+        _close(core)
+    core2, _, _ = _core(sc, d0)
+    try:
+        core2.handle(("alive", 0, True, 0.0))  # controllers 1..3 never seen
+        core2.on_telemetry(_telemetry(sc, 5, u=[48.5] * N), 0.0)
+        assert core2.absent() == {1, 2, 3} and not core2.awaiting_hold()
+    finally:
+        _close(core2)
 
 
 def test_activation_counts_from_the_newest_telemetry_tick(paper):

@@ -116,6 +116,7 @@ def test_plant_lockstep_against_fake_controllers(tmp_path):
     keys = P.Keys(g.name)
     lock = threading.Lock()
     rows, batches, tel, resent = [], [], [], []
+    tel_held: dict[int, tuple] = {}  # Telemetry.held per telemetry tick
     v = [float(x) for x in x0[2 * N:3 * N]]
     last = [-1] * N
     tokens: list = []
@@ -149,7 +150,9 @@ def test_plant_lockstep_against_fake_controllers(tmp_path):
 
     def on_tel(sample):
         with lock:
-            tel.append(P.decode(sample.payload.to_bytes(), P.Telemetry).tick)
+            m = P.decode(sample.payload.to_bytes(), P.Telemetry)
+            tel.append(m.tick)
+            tel_held[m.tick] = tuple(m.held)
 
     alive = threading.Event()
     def on_design(q):
@@ -232,5 +235,10 @@ def test_plant_lockstep_against_fake_controllers(tmp_path):
     contacts = {k for k in range(1, 601) if (by[k].closed, by[k].tripped, by[k].leaving)
                 != (by[k - 1].closed, by[k - 1].tripped, by[k - 1].leaving)}
     assert {350, 500} <= contacts and len(contacts) == 3, contacts  # the line, leaving, its breaker
-    assert every5 | contacts <= set(tel_ticks) and set(tel_ticks) - every5 <= contacts | {600}
+    # a converter's hold (Telemetry.held) is a status contact too: DG 2's command late at tick 150
+    # (held for that tick, its next command takes it back), DG 4's controller gone at 451
+    hk = sorted(tel_held)
+    held_changes = {k for a, k in zip(hk, hk[1:]) if tel_held[k] != tel_held[a]}
+    assert {151, 152, 451} <= held_changes and tel_held[151][2] and not tel_held[152] and tel_held[451][3], held_changes
+    assert every5 | contacts <= set(tel_ticks) and set(tel_ticks) - every5 <= contacts | held_changes | {600}
     assert by[102].events and 102 not in tel_ticks

@@ -54,7 +54,7 @@ def test_telemetry_carries_no_load_model_field():
     tel = set(P.Telemetry.__struct_fields__)
     assert not tel & {"Y", "I", "P", "events"}, tel
     assert tel == {"v", "tick", "t", "V", "I_t", "I_load", "I_l", "closed", "tripped", "stamp",
-                   "cmd_tick", "u", "xi", "final", "leaving", "reclose", "dead"}  # + status contacts
+                   "cmd_tick", "u", "xi", "final", "leaving", "reclose", "dead", "held"}  # + status contacts
     assert {"Y", "I", "P", "events", "V", "I_t", "I_load", "I_l"} <= set(P.TruthRow.__struct_fields__)
     assert P.Keys("g").truth == "dcmg/g/truth"
     # a Telemetry payload of the schema before (with Y, I, P, events) is rejected, not misread
