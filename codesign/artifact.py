@@ -94,6 +94,9 @@ class Covers(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=True):
     extra_load_states: int = 0  # present load states added to the scenario's declared ones
     removed_links: list[list[int]] = []  # reaction: links the manager set to 0 (not re-certified)
     estimate: EstimateBand | None = None  # the manager's load estimate the certificate covers
+    # DGs whose local stage (K0 and its local certificate) the DG solved itself and the
+    # designer re-checked before the global stage (codesign.local_stage)
+    local_by_dgs: list[int] = []
 
     def text(self) -> str:
         out = {"design": ["a full co-design"], "redesign": ["local gains K0 kept, global stage re-run"],
@@ -104,6 +107,8 @@ class Covers(msgspec.Struct, forbid_unknown_fields=True, omit_defaults=True):
             out.append(f"links forbidden: edges {self.forbidden_edges}" if self.forbidden_edges else "no link lost")
         if self.removed_links:
             out.append(f"links removed {self.removed_links}")
+        if self.local_by_dgs:
+            out.append(f"local stages of DGs {self.local_by_dgs} solved by the DGs, re-checked")
         if self.gone_dgs:
             out.append(f"DGs {self.gone_dgs} without consensus (each modelled running its local law)")
         if self.open_lines:

@@ -173,7 +173,9 @@ class Designer:
             s = self.form.solve(p, loc=self.form.local_of(p, previous.K0) if keep else None)
             cov = Covers(basis="redesign" if keep else "design",
                          forbidden_edges=_edges(tuple(named) + tuple(self.options.forbidden_links)),
-                         gone_dgs=sorted(set(gone)))
+                         gone_dgs=sorted(set(gone)),
+                         # the DGs' own local stages (Designer.global_stage) stay theirs when kept
+                         local_by_dgs=list(previous.certificate.covers.local_by_dgs) if keep else [])
             d = self._design(src, p, s, t0, cov, secondary="search",
                              rescale=previous.secondary if previous is not None else None)
         k = d.k
@@ -183,6 +185,25 @@ class Designer:
         if not d.certificate.valid:
             raise DesignError("certificate", f"the re-design is not certified: min eig {d.certificate.min_eig:.3e}, "
                               f"slack {d.certificate.slack_trace}, status {d.certificate.status}",
+                              {"min_eig": d.certificate.min_eig, "status": d.certificate.status})
+        return d
+
+    def global_stage(self, source, loc: dict, covers: Covers) -> Design:
+        """The design on local gains solved elsewhere: `loc` the local-stage result of every DG
+        (codesign.local_stage.global_loc: the DGs' own local stages, each re-checked against this
+        Designer's problem of `source`); only the global stage (and the secondary one) runs."""
+        if not self.form.keeps_local_gains:
+            raise DesignError("global (given local gains)", f"formulation {self.formulation!r} makes its own "
+                              "local gains; given local stages need 'robust'")
+        with self._serial(), blas_threads(1), cold_starts():
+            t0 = time.perf_counter()
+            src = resolve(source)
+            p = self.problem(src)
+            s = self.form.solve(p, loc=loc)
+            d = self._design(src, p, s, t0, covers, secondary="search")
+        if not d.certificate.valid:
+            raise DesignError("certificate", f"the design on the given local gains is not certified: min eig "
+                              f"{d.certificate.min_eig:.3e}, status {d.certificate.status}",
                               {"min_eig": d.certificate.min_eig, "status": d.certificate.status})
         return d
 

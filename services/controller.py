@@ -353,6 +353,8 @@ class Controller(Service):
                                  self.counters, self.name, R_t=float(arr.R_t[dg]))
         validate(opts)  # (after ConfigIntake: its messages name the transfer options as before)
         self.opts, self.grid, self.N, self.mode = opts, grid, grid.N, opts.mode
+        self.scenario = scenario  # the design card (its own local stage, --local-stages dg)
+        self.q_local = self.local_msg = None
         # the converter execution: the network part only, as set-points (LocalLaw.setpoint)
         self.converter = self.cfgs.converter = opts.execution == "converter"
         self.reset = (0.0, 0)  # (dv, id) of the last integrator correction (SetPoint.reset)
@@ -390,6 +392,12 @@ class Controller(Service):
         self.subscribe(k.config(i), P.Config, self.on_config)
         self.subscribe(k.meas(i), P.Measurement, self.on_meas)
         self.subscribe_faults(self.on_faults)
+        if self.opts.local_stages == "dg":  # this DG's own local stage, published before the config
+            from . import security
+            from .local_stages import publish_own
+
+            self.q_local, self.local_msg = publish_own(self.session, k, self.scenario, i, security.load_key(),
+                                                       lambda text, lvl="info": log(self.name, text, lvl))
         # the current config from the manager (also after a restart)
         t0 = time.monotonic()
         while not self.stopping() and self.config is None and not self.pending:

@@ -522,11 +522,12 @@ def run_up(opts: UpOptions, hook=None) -> int:
                 m_out.mkdir(parents=True, exist_ok=True)
                 sup.spawn_service(name, "manager", ManagerOptions(
                     **base(name), design=str(out / "design.json"), period=opts.period, out=str(m_out),
-                    redesign=opts.redesign, redesign_initial=opts.redesign_initial, manager_id=m, **margin))
+                    redesign=opts.redesign, redesign_initial=opts.redesign_initial, manager_id=m,
+                    local_stages=opts.local_stages, **margin))
             for i in range(N):
                 sup.spawn_service(f"controller/{i}", "controller", ControllerOptions(
                     **base(f"controller/{i}"), dg=i, mode=mode, rt_priority=opts.rt_priority,
-                    execution=opts.execution))
+                    execution=opts.execution, local_stages=opts.local_stages))
             plant = sup.spawn_service("plant", "plant", PlantOptions(
                 **base("plant"), mode=mode, period=opts.period, duration=sc.duration,
                 execution=opts.execution, primary_steps=opts.primary_steps, stats_out=str(stats_path), timeout=opts.timeout, rt_priority=opts.rt_priority,

@@ -76,6 +76,12 @@ SensorSeed = opt(int, "seed of the sensors' noise (a function of seed, channel, 
                  ge=0, le=2 ** 63 - 1)
 PERIOD = 1e-3  # [s] the control period h
 Execution = Literal["networked", "converter"]
+LocalStages = Literal["manager", "dg"]
+LOCAL_STAGES_HELP = ("who solves each DG's local stage (K0 and its local certificate): 'manager' (the "
+                     "starting design's), or 'dg': every controller solves its own at start and publishes "
+                     "it signed on local/<i>; the manager re-checks each (numpy, never on trust), refuses a "
+                     "forged or wrong one and runs only the global stage on the accepted gains "
+                     "(services/local_stages.py)")
 EXECUTION_HELP = ("where the law runs (docs/theory.md \"Two executions\"): networked (the whole law in the "
                   "controller process, per control period) or converter (the local PI in the emulated "
                   "converter at the primary rate, the network part in the controller as set-points per "
@@ -184,6 +190,7 @@ class ControllerOptions(ServiceOptions, kw_only=True):
                   "or the integrator absorbs the step (docs/drills.md)") = "feedforward"
     transfer_ticks: opt(int, "ticks over which the transfer's feed-forward ramps to 0", ge=0) = 50
     rt_priority: RtPriority = 0
+    local_stages: opt(LocalStages, LOCAL_STAGES_HELP) = "manager"
 
 
 class ManagerOptions(ServiceOptions, kw_only=True):
@@ -227,6 +234,9 @@ class ManagerOptions(ServiceOptions, kw_only=True):
     sync_hold_s: opt(float, "[s] plant time the check must hold before the permit", gt=0) = 0.1
     sync_timeout_s: opt(float, "[s] plant time after the request within which the check must hold, "
                                "else the close is refused", gt=0) = 5.0
+    local_stages: opt(LocalStages, LOCAL_STAGES_HELP) = "manager"
+    local_timeout_s: opt(float, "[s] --local-stages dg: wait at most this long for every DG's local stage "
+                                "(a DG without one keeps the manager's own; below the launcher's --start-timeout)", gt=0) = 30.0
     manager_id: opt(int, "this manager's id: with a standby (dcmg up --managers 2) the lowest live id "
                          "is active, the others follow its state and take over when it goes "
                          "(services/manager/lease.py); identity 'manager' for 0, 'manager-<id>' else",
@@ -284,6 +294,7 @@ class UpOptions(Options, kw_only=True):
     duration: opt(float | None, "[s] (default: the scenario's)", gt=0) = None
     period: opt(float, "control period [s]", gt=0) = PERIOD
     execution: opt(Execution, EXECUTION_HELP) = "networked"
+    local_stages: opt(LocalStages, LOCAL_STAGES_HELP) = "manager"
     primary_steps: PrimarySteps = PRIMARY_STEPS
     out: opt(str, "output directory") = "out/up"
     listen: opt(str, "the launcher's zenoh router endpoint", metavar="ENDPOINT") = DEFAULT_ENDPOINT

@@ -340,6 +340,33 @@ class Status(msgspec.Struct, tag="status", **_S):
     fresh_peers: list[int] = []  # controller: watched peers (Config.watch) whose shares are fresh again
 
 
+class LocalStageMsg(msgspec.Struct, tag="local", **_S):
+    """Controller i -> manager on `local/<i>` (a put at start and the answer of its queryable):
+    the local stage DG i solved for itself (codesign.local_stage.solve_dg) - its gains K0 and
+    the certificate of Th:Local_CPL they meet (storage P, sector multiplier tau, local gain
+    gamma) - and the figures it solved with (its load sector [a, b] and gain window, for the
+    record: the manager re-checks against its own model of the DG, codesign.local_stage.check).
+    Signed like a Config (services/security.py), with DG i's own key: the identity
+    `controller` and an HMAC-SHA256 tag `sig` over the message with sig = b""."""
+
+    v: int
+    dg: int
+    K0: list[float]  # [k_V, k_I, k_v]
+    P: list[list[float]]  # 3 x 3 storage
+    tau: float
+    gamma: float
+    a: float  # [S] the load sector the DG solved for
+    b: float  # [S]
+    head: float  # [V] the converter headroom it solved with
+    solve_s: float  # [s] wall time of its solve
+    grid_digest: str  # the blake2b digest of the grid the DG solved for (a stale design card shows)
+    controller: str = ""  # identity (security.controller_identity)
+    sig: bytes = b""
+    # non-empty: the DG found no local controller of its own (the DesignError's text; K0, P empty):
+    # the manager keeps its own for that DG at once instead of waiting for one
+    why: str = ""
+
+
 class Control(msgspec.Struct, tag="ctl", **_S):
     """Launcher -> all: 'start' (begin ticking) or 'stop'."""
 
@@ -349,7 +376,7 @@ class Control(msgspec.Struct, tag="ctl", **_S):
 
 
 Message = Union[Measurement, Command, Share, Config, ConfigAck, Telemetry, TruthBatch,
-                ControllerLog, EventMsg, Status, Control, Permit]
+                ControllerLog, EventMsg, Status, Control, Permit, LocalStageMsg]
 
 _ENC = msgspec.msgpack.Encoder()
 _DECODERS: dict[type, msgspec.msgpack.Decoder] = {}
@@ -392,6 +419,7 @@ QOS = {
     "share": ("REAL_TIME", "DROP", "BLOCK", True, "Share"),
     "telemetry": ("DATA_HIGH", "DROP", "BLOCK", True, "Telemetry"),
     "config": ("INTERACTIVE_HIGH", "BLOCK", "BLOCK", False, "Config"),
+    "local": ("INTERACTIVE_HIGH", "BLOCK", "BLOCK", False, "LocalStageMsg"),
     "ack": ("INTERACTIVE_HIGH", "BLOCK", "BLOCK", True, "ConfigAck"),
     "permit": ("INTERACTIVE_HIGH", "BLOCK", "BLOCK", True, "Permit"),
     "events": ("INTERACTIVE_HIGH", "BLOCK", "BLOCK", False, "EventMsg"),
@@ -457,6 +485,10 @@ class Keys:
 
     def ack(self, i) -> str:
         return f"{self.base}/ack/{i}"
+
+    def local(self, i) -> str:
+        """DG i's own local stage (LocalStageMsg)."""
+        return f"{self.base}/local/{i}"
 
     @property
     def telemetry(self) -> str:

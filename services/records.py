@@ -90,6 +90,25 @@ class HistoryEntry(msgspec.Struct, **_S):
     certified: bool | None = None
 
 
+class LocalStageRecord(msgspec.Struct, **_S):
+    """manager.json `local_stages` (--local-stages dg, services/local_stages.py): a DG's published
+    local stage and the manager's re-check of it."""
+
+    dg: int
+    accepted: bool
+    why: str = ""  # why it was refused ('' when accepted)
+    K0: list[float] = []
+    gamma: float | None = None
+    solve_s: float | None = None  # [s] the DG's own solve
+    controller: str = ""  # the identity it was signed as
+    max_eig_F: float | None = None  # the re-check: scaled max eig of the local LMI matrix (< 0)
+    min_eig_P: float | None = None  # scaled min eig of the storage (> 0)
+    gain_used_V: float | None = None
+    headroom_V: float | None = None
+    kept: str = ""  # a refused or missing one: what the design uses instead
+    global_s: float | None = None  # [s] the manager's global stage on the accepted gains
+
+
 class ManagerReport(msgspec.Struct, **_S):
     """manager.json: the run as the manager saw it."""
 
@@ -99,6 +118,7 @@ class ManagerReport(msgspec.Struct, **_S):
     counters: dict[str, int]
     lost_links: list[list[int]]
     syncs: list[SyncRecord] = []  # the synchronism check's answers to reclose requests
+    local_stages: list[LocalStageRecord] = []  # --local-stages dg: each DG's, re-checked
 
 
 class RefState(msgspec.Struct, **_S):

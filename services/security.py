@@ -325,7 +325,8 @@ def grants(grid: str, n_dg: int) -> dict[str, dict[str, list[str]]]:
         "put": [K.config(star), K.events, K.permit, K.status("manager"), K.manager_state],
         "declare_queryable": [K.config(star), K.design],
         "reply": [K.config(star), K.design],
-        "declare_subscriber": [K.telemetry, K.ack(star), K.status("**"), K.manager_state],
+        "declare_subscriber": [K.telemetry, K.ack(star), K.status("**"), K.manager_state, K.local(star)],
+        "query": [K.local(star)],  # the DGs' own local stages (--local-stages dg)
         "liveliness_token": [K.alive("manager")],
     })
     g["plant"] = role({
@@ -353,9 +354,11 @@ def grants(grid: str, n_dg: int) -> dict[str, dict[str, list[str]]]:
     })
     for i in range(n_dg):
         g[controller_identity(i)] = role({
-            "put": [K.cmd(i), K.share(i), K.ack(i), K.log(i), K.status("controller", i)],
+            "put": [K.cmd(i), K.share(i), K.ack(i), K.log(i), K.status("controller", i), K.local(i)],
             "declare_subscriber": [K.meas(i), K.share(star), K.config(i)],
             "query": [K.config(i)],
+            "declare_queryable": [K.local(i)],  # its own local stage (--local-stages dg)
+            "reply": [K.local(i)],
             "liveliness_token": [K.alive("controller", i)],
         })
     return g

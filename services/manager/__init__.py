@@ -45,7 +45,49 @@ def initial_design(scenario, path: str | None, execution: str = "networked", per
 def run(opts: ManagerOptions) -> int:
     """Run with parsed options (`dcmg manager` calls this)."""
     sc = opts.scenario.load()
-    return Manager(sc, initial_design(sc, opts.design), opts).run()
+    d0 = initial_design(sc, opts.design)
+    recs = []
+    if opts.local_stages == "dg":
+        d0, recs = dg_local_stages(sc, d0, opts)
+    m = Manager(sc, d0, opts)
+    m.core.local_stages = recs
+    return m.run()
+
+
+def dg_local_stages(sc, d0, opts: ManagerOptions):
+    """(design, records): the DGs' own local stages gathered from the bus (in a child process:
+    this one opens no Zenoh session before the Manager forks its solver), each re-checked, and
+    the global stage on the accepted gains (services/local_stages.py); the starting design `d0`
+    when the global stage has no certified design on them (said, and recorded)."""
+    import msgspec
+
+    from codesign.errormodel import DesignError
+
+    from .. import security
+    from ..local_stages import adopt, collect
+    from ..records import LocalStageRecord
+    from ..runtime import log
+
+    name = "manager" if opts.manager_id == 0 else f"manager/{opts.manager_id}"
+    msgs, bad = collect(opts.zenoh.connect, sc.grid.name, sc.grid.N, opts.local_timeout_s)
+    for b in bad:
+        log(name, f"local stage refused: {b}", "warning")
+    log(name, f"local stages: {len(msgs)} of {sc.grid.N} DGs published one")
+    try:
+        d, recs = adopt(sc, d0, msgs, security.load_key())
+    except DesignError as e:
+        log(name, f"no certified design on the DGs' local stages ({e}); the starting design stays", "warning")
+        return d0, [LocalStageRecord(dg=i, accepted=False, why=f"global stage: {e}") for i in range(sc.grid.N)]
+    for r in recs:
+        if r["accepted"]:
+            log(name, f"local stage of DG {r['dg']} accepted (re-checked: max eig {r['max_eig_F']:.3e} < 0, "
+                      f"P min eig {r['min_eig_P']:.3e} > 0, gain {r['gain_used_V']:.4g} of {r['headroom_V']:.4g} V)")
+        else:
+            log(name, f"local stage of DG {r['dg']} refused: {r['why']}; {r.get('kept', '')}", "warning")
+    log(name, f"global stage on the DGs' local gains: certified {d.certificate.valid}, "
+              f"{recs[0].get('global_s', 0.0):.2f} s")
+    fields = set(LocalStageRecord.__struct_fields__)
+    return d, [msgspec.convert({k: v for k, v in r.items() if k in fields}, LocalStageRecord) for r in recs]
 
 
 add_parser, main = service_cli("manager", "topology manager (a Zenoh service)", sys.modules[__name__ + ".service"].__doc__,

@@ -93,6 +93,7 @@ class ManagerCore:
         # of all of them (a chaos seed: 0.73 V apart, the held bus predicted 0.23 V off)
         self.u_mean: list[float] | None = None
         self.held: list[bool] = []  # the latest Telemetry.held
+        self.local_stages: list = []  # --local-stages dg: records.LocalStageRecord per DG (local_stages.adopt)
         self._u_tick = -1
         self.plant_done = False
         self._busy = threading.Event()  # the worker is re-designing (the table filler pauses)

@@ -225,6 +225,7 @@ class EpochBook:
         self.n_triggers = max([rc.trigger for rc in self.reconfigs] + [0])
         return absent
 
-    def report(self, counters, lost, syncs=()) -> R.ManagerReport:
+    def report(self, counters, lost, syncs=(), local_stages=()) -> R.ManagerReport:
         return R.ManagerReport(epoch=self.epoch, reconfigs=self.reconfigs, history=self.history,
-                               counters=dict(counters), lost_links=sorted(map(list, lost)), syncs=list(syncs))
+                               counters=dict(counters), lost_links=sorted(map(list, lost)), syncs=list(syncs),
+                               local_stages=list(local_stages))

@@ -310,5 +310,6 @@ class Manager(Service):
         if core.out:
             d = Path(core.out)
             with core.lock:
-                R.write_atomic(d / REPORT_FILE, core.book.report(self.counters, core.lost.lost, core.sync.records()))
+                R.write_atomic(d / REPORT_FILE, core.book.report(self.counters, core.lost.lost, core.sync.records(),
+                                                                 core.local_stages))
                 (d / "design.json").write_bytes(design_dumps(core.design))

@@ -8,7 +8,7 @@ import pytest
 from services import protocol as P
 
 CONTROL_PATH = ("meas", "cmd", "share", "telemetry")
-RELIABLE = ("config", "ack", "permit", "events", "ctl", "faults", "status", "truth", "log", "manager")
+RELIABLE = ("config", "local", "ack", "permit", "events", "ctl", "faults", "status", "truth", "log", "manager")
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
@@ -22,7 +22,7 @@ def test_the_table_per_mode(mode):
         assert q["priority"] in (zenoh.Priority.REAL_TIME, zenoh.Priority.DATA_HIGH), s
     for s in RELIABLE:
         assert P.qos(s, mode)["congestion_control"] == zenoh.CongestionControl.BLOCK, s
-    for s in ("config", "ack", "permit", "events", "ctl", "faults"):
+    for s in ("config", "local", "ack", "permit", "events", "ctl", "faults"):
         assert P.qos(s, mode)["priority"] == zenoh.Priority.INTERACTIVE_HIGH, s
     for s in ("truth", "log"):
         assert P.qos(s, mode)["priority"] == zenoh.Priority.BACKGROUND, s
