@@ -142,12 +142,14 @@ def adopt(scenario, design, msgs: dict, master: bytes | None):
 def publish_own(session, keys, scenario, i: int, key: bytes | None, log=None):
     """(controller setup) Solve DG i's local stage, put it on local/<i> and declare the
     queryable that answers it again (a manager that starts later asks).  Returns (queryable,
-    message); a DG without a local controller publishes nothing and says why."""
+    message); a DG without a local controller of its own publishes that (LocalStageMsg.why), so
+    the manager keeps its own for it at once."""
     from codesign.errormodel import DesignError
 
     try:
         msg = own_stage(scenario, i, key)
-    except DesignError as e:  # said on the bus too: the manager keeps its own for this DG at once
+    except (DesignError, ValueError, ArithmeticError, np.linalg.LinAlgError) as e:
+        # said on the bus too: the manager keeps its own for this DG at once
         if log:
             log(f"no local stage of my own: {e}", "warning")
         msg = P.LocalStageMsg(P.SCHEMA_VERSION, i, [], [], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, grid_digest(scenario.grid),

@@ -73,9 +73,11 @@ def dg_local_stages(sc, d0, opts: ManagerOptions):
     for b in bad:
         log(name, f"local stage refused: {b}", "warning")
     log(name, f"local stages: {len(msgs)} of {sc.grid.N} DGs published one")
+    import numpy as np
+
     try:
         d, recs = adopt(sc, d0, msgs, security.load_key())
-    except DesignError as e:
+    except (DesignError, ValueError, ArithmeticError, np.linalg.LinAlgError) as e:
         log(name, f"no certified design on the DGs' local stages ({e}); the starting design stays", "warning")
         return d0, [LocalStageRecord(dg=i, accepted=False, why=f"global stage: {e}") for i in range(sc.grid.N)]
     for r in recs:
