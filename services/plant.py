@@ -296,6 +296,14 @@ class Plant(Service):
                 return
         if self.fw is None:
             if self.out._held and self.out._held[i]:
+                if i not in self.live:
+                    # a restarted controller answers measurements before its liveliness token: the
+                    # plant does not wait for it yet, so those commands would land a tick or more
+                    # late and be held (a noisy first command held for 6 ticks gave a 6.9 %
+                    # excursion); the converter keeps the held value until the controller is live
+                    # and the plant waits for it (lockstep) - its first command applied is on time
+                    self.counters["commands_before_live"] += 1
+                    return
                 self.out.set_held(i, False)  # its controller is back
             self.u[i] = msg.u
             ua = self.u_avg[i]

@@ -46,3 +46,26 @@ def test_a_converter_controller_refuses_a_measurement_without_the_integrator_sta
     n = Controller(scenarios.paper(), ControllerOptions(dg=0))
     with pytest.raises(P.ProtocolError, match=r"carries xi = 0.1 .* this controller the networked one"):
         n.on_meas(P.Measurement(V, 1, 1e-3, 0, 48.0, 10.0, 10.0, 0, 0, False, 0.1), None)
+
+
+def test_a_held_converter_takes_commands_again_only_from_a_live_controller():
+    """DG 1's controller gone: its converter holds (Telemetry.held); a command of the restarted
+    process before its liveliness token (the plant does not wait for it yet) is not applied,
+    the hold stays; once it is live its command is applied and the hold contact clears."""
+    q = Plant(scenarios.paper(), PlantOptions())
+    q.tick = 0
+    q.live = {0, 1, 2, 3}
+    for k in range(3):
+        q.tick = k
+        q.on_command(P.Command(V, k, 1, 48.0 + k, 0.0, 1, 0), None)
+    q.live.discard(1)
+    q.hold(1)
+    held = q.u[1]
+    assert q.out._held == [False, True, False, False] and held == q.u_avg[1]
+    q.tick = 3
+    q.on_command(P.Command(V, 3, 1, 60.0, 0.0, 1, 0), None)  # the new process, not live yet
+    assert q.u[1] == held and q.out._held[1] and q.counters["commands_before_live"] == 1
+    q.live.add(1)
+    q.tick = 4
+    q.on_command(P.Command(V, 4, 1, 47.0, 0.0, 1, 0), None)
+    assert q.u[1] == 47.0 and q.out._held == []
