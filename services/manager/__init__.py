@@ -60,6 +60,7 @@ def dg_local_stages(sc, d0, opts: ManagerOptions):
     the global stage on the accepted gains (services/local_stages.py); the starting design `d0`
     when the global stage has no certified design on them (said, and recorded)."""
     import msgspec
+    import numpy as np
 
     from codesign.errormodel import DesignError
 
@@ -73,8 +74,6 @@ def dg_local_stages(sc, d0, opts: ManagerOptions):
     for b in bad:
         log(name, f"local stage refused: {b}", "warning")
     log(name, f"local stages: {len(msgs)} of {sc.grid.N} DGs published one")
-    import numpy as np
-
     try:
         d, recs = adopt(sc, d0, msgs, security.load_key())
     except (DesignError, ValueError, ArithmeticError, np.linalg.LinAlgError) as e:
